@@ -1,0 +1,122 @@
+"""The one mission loop, for every backend (in-process physics, MAVLink over UDP, ...).
+
+A backend implements `Fleet`; a controller (the APF + constraint-dynamics `Coordinator` or a
+baseline) maps `FleetState` -> `FleetSetpoint`. Time is the vehicles' clock, never wall time.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+
+from mission.config import Scenario
+from mission.trajectory import Trajectory
+
+# Recording continues this long after every vehicle is within goal tolerance, so settle time
+# ("within tolerance from then on") is meaningful.
+SETTLE_HOLD_S = 3.0
+
+
+@dataclass(frozen=True)
+class FleetState:
+    t: float                 # s, vehicle clock since mission start
+    pos: np.ndarray          # (N, 3) ENU m, common frame
+    vel: np.ndarray          # (N, 3) ENU m/s
+    tilt: np.ndarray         # (N,) rad
+    healthy: np.ndarray      # (N,) bool; False = telemetry missing/non-finite, do not follow
+
+
+@dataclass(frozen=True)
+class FleetSetpoint:
+    pos: np.ndarray          # (N, 3) ENU m; a row of NaN = do not command that vehicle
+    vel: np.ndarray          # (N, 3) ENU m/s feed-forward
+    acc: np.ndarray          # (N, 3) ENU m/s^2 feed-forward
+
+
+class Fleet(Protocol):
+    n: int
+
+    def state(self) -> FleetState: ...
+
+    def send(self, sp: FleetSetpoint) -> None: ...
+
+    def advance_to(self, t: float) -> FleetState:
+        """Return once the vehicles' clock reached t (in-process: step physics; UDP: receive)."""
+        ...
+
+
+class Controller(Protocol):
+    ref_pos: np.ndarray
+    edges: np.ndarray
+    desired: np.ndarray
+
+    def step(self, t: float, state: FleetState) -> FleetSetpoint: ...
+
+    def remove_vehicle(self, i: int) -> None: ...
+
+
+def sanitize(state: FleetState) -> FleetState:
+    """Mark vehicles with non-finite telemetry unhealthy (their rows are then ignored)."""
+    finite = (np.all(np.isfinite(state.pos), axis=1) & np.all(np.isfinite(state.vel), axis=1)
+              & np.isfinite(state.tilt))
+    healthy = np.asarray(state.healthy, dtype=bool) & finite
+    if np.array_equal(healthy, state.healthy):
+        return state
+    return FleetState(t=state.t, pos=state.pos, vel=state.vel, tilt=state.tilt, healthy=healthy)
+
+
+def fly_mission(scenario: Scenario, fleet: Fleet, controller,
+                progress: Callable[[float, str], None] | None = None) -> Trajectory:
+    """Fly until duration_s, or SETTLE_HOLD_S after every active vehicle is within tolerance.
+
+    One cycle per 1/rate_hz of vehicle time: read state, controller step (timed), send, advance.
+    A vehicle whose telemetry turns non-finite/unhealthy is removed from the formation once
+    (controller.remove_vehicle) and recorded as an event.
+    """
+    period = 1.0 / scenario.rate_hz
+    goals = np.asarray(scenario.goals, dtype=float)
+    n = fleet.n
+    active = np.ones(n, dtype=bool)
+    ts, pos, vel, tilt, act, ref, step_ms, events = [], [], [], [], [], [], [], []
+    has_ref = hasattr(controller, "ref_pos")
+    state = sanitize(fleet.state())
+    t0 = state.t
+    settled_since = None
+    next_progress = 1.0
+    k = 0
+    while True:
+        t = state.t - t0
+        lost = active & ~state.healthy
+        for i in np.flatnonzero(lost):
+            controller.remove_vehicle(int(i))
+            events.append({"t": float(t), "vehicle": int(i), "event": "lost"})
+        active &= ~lost
+        if hasattr(controller, "goals"):
+            goals = np.asarray(controller.goals, dtype=float)
+        rel = FleetState(t=t, pos=state.pos, vel=state.vel, tilt=state.tilt, healthy=state.healthy)
+        c0 = time.perf_counter()
+        sp = controller.step(t, rel)
+        step_ms.append((time.perf_counter() - c0) * 1e3)
+        fleet.send(sp)
+        ts.append(t)
+        pos.append(np.array(state.pos, dtype=float))
+        vel.append(np.array(state.vel, dtype=float))
+        tilt.append(np.array(state.tilt, dtype=float))
+        act.append(active.copy())
+        if has_ref:
+            ref.append(np.array(controller.ref_pos, dtype=float))
+        err = np.linalg.norm(state.pos - goals, axis=1)
+        inside = bool(np.all(err[active] <= scenario.goal_tolerance_m)) if active.any() else True
+        settled_since = (settled_since if settled_since is not None else t) if inside else None
+        if progress is not None and t >= next_progress:
+            progress(t, f"t={t:6.1f}s  max goal distance {np.nanmax(err[active]) if active.any() else 0.0:7.2f} m")
+            next_progress += 1.0
+        if t >= scenario.duration_s - 1e-9 or (settled_since is not None and t - settled_since >= SETTLE_HOLD_S):
+            break
+        k += 1
+        state = sanitize(fleet.advance_to(t0 + k * period))
+    return Trajectory(t=np.array(ts), pos=np.array(pos), vel=np.array(vel), tilt=np.array(tilt),
+                      active=np.array(act), ref_pos=np.array(ref) if has_ref else None,
+                      step_ms=np.array(step_ms), events=tuple(events))
