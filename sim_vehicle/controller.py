@@ -1,0 +1,281 @@
+"""PX4-like cascaded multicopter controller for N vehicles at once (NED, body FRD).
+
+position P -> velocity PID (+ velocity and acceleration feed-forward) -> acceleration
+-> thrust vector with tilt limit and vertical priority -> attitude (quaternion-free,
+rotation-matrix error) -> body-rate PID -> mixer with saturation -> motor commands.
+
+The hover thrust (MPC_THR_HOVER) is taken from the airframe, as a tuned PX4 has it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim_vehicle.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
+from sim_vehicle.physics import QuadFleet
+
+_E3 = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class ControllerGains:
+    """Loop gains. Velocity-loop gains are in acceleration units (PX4's *_ACC params)."""
+    pos_p_xy: float = 1.8  # MPC_XY_P, 1/s
+    pos_p_z: float = 1.8  # MPC_Z_P, 1/s
+    vel_p_xy: float = 6.0  # MPC_XY_VEL_P_ACC, 1/s
+    vel_i_xy: float = 0.4  # MPC_XY_VEL_I_ACC, 1/s^2
+    vel_d_xy: float = 0.1  # MPC_XY_VEL_D_ACC, s
+    vel_p_z: float = 6.0  # MPC_Z_VEL_P_ACC, 1/s
+    vel_i_z: float = 1.0  # MPC_Z_VEL_I_ACC, 1/s^2
+    vel_d_z: float = 0.0  # MPC_Z_VEL_D_ACC, s
+    vel_i_max: float = 3.0  # cap on each velocity integrator, m/s^2
+    att_p: tuple[float, float, float] = (8.0, 8.0, 3.0)  # MC_ROLL_P, MC_PITCH_P, MC_YAW_P, 1/s
+    # Body-rate PID in angular-acceleration units (torque = inertia * output), so the
+    # same gains fit any airframe; PX4's MC_*RATE_* are in normalised torque instead.
+    rate_p: tuple[float, float, float] = (25.0, 25.0, 10.0)  # 1/s
+    rate_i: tuple[float, float, float] = (10.0, 10.0, 5.0)  # 1/s^2
+    rate_d: tuple[float, float, float] = (0.3, 0.3, 0.0)  # dimensionless (on measured rate)
+    rate_i_max: float = 5.0  # cap on each rate integrator, rad/s^2
+    rate_max: tuple[float, float, float] = (3.8, 3.8, 3.5)  # MC_ROLLRATE_MAX..., rad/s
+    thrust_min: float = 0.08  # MPC_THR_MIN, fraction of full collective thrust
+    thrust_max: float = 0.95  # MPC_THR_MAX
+
+    def __post_init__(self) -> None:
+        for name in self.__dataclass_fields__:
+            value = np.asarray(getattr(self, name), dtype=float)
+            if not np.all(np.isfinite(value)) or np.any(value < 0):
+                raise ValueError(f"ControllerGains.{name} must be finite and >= 0, got {getattr(self, name)!r}")
+        if not 0 <= self.thrust_min < self.thrust_max <= 1:
+            raise ValueError(f"ControllerGains needs 0 <= thrust_min < thrust_max <= 1, got "
+                             f"{self.thrust_min!r}, {self.thrust_max!r}")
+
+
+@dataclass
+class FlightLimits:
+    """Per-vehicle limits (n,) the autopilot edits when parameters change."""
+    xy_vel_max: np.ndarray  # MPC_XY_VEL_MAX, m/s
+    z_vel_max_up: np.ndarray  # MPC_Z_VEL_MAX_UP, m/s
+    z_vel_max_dn: np.ndarray  # MPC_Z_VEL_MAX_DN, m/s
+    tilt_max: np.ndarray  # MPC_TILTMAX_AIR, rad
+
+    @classmethod
+    def default(cls, n: int) -> "FlightLimits":
+        return cls(xy_vel_max=np.full(n, 12.0), z_vel_max_up=np.full(n, 3.0),
+                   z_vel_max_dn=np.full(n, 1.5), tilt_max=np.full(n, 0.35))
+
+    def validate(self, n: int) -> None:
+        """Raise ValueError naming the field if a limit has the wrong shape or value."""
+        for name in ("xy_vel_max", "z_vel_max_up", "z_vel_max_dn", "tilt_max"):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.shape != (n,):
+                raise ValueError(f"FlightLimits.{name} must have shape ({n},), got {value.shape}")
+            if not np.all(np.isfinite(value)) or np.any(value <= 0):
+                raise ValueError(f"FlightLimits.{name} must be finite and > 0, got {value!r}")
+        if np.any(np.asarray(self.tilt_max) >= np.pi / 2):
+            raise ValueError(f"FlightLimits.tilt_max must be below pi/2 rad, got {self.tilt_max!r}")
+
+
+@dataclass(frozen=True)
+class SetpointBatch:
+    """NED setpoints, one row per vehicle; NaN means "not given" (PX4 type_mask semantics).
+
+    Per axis: position given -> position control, with vel/acc on that axis as feed-forward;
+    only velocity -> velocity control; only acceleration -> acceleration control; nothing ->
+    hold zero velocity on that axis. yaw NaN holds the current heading; yaw_rate NaN is 0.
+    """
+    pos: np.ndarray = field(default_factory=lambda: np.full((1, 3), np.nan))  # m
+    vel: np.ndarray = field(default_factory=lambda: np.full((1, 3), np.nan))  # m/s
+    acc: np.ndarray = field(default_factory=lambda: np.full((1, 3), np.nan))  # m/s^2
+    yaw: np.ndarray = field(default_factory=lambda: np.full(1, np.nan))  # rad
+    yaw_rate: np.ndarray = field(default_factory=lambda: np.full(1, np.nan))  # rad/s
+
+    def __post_init__(self) -> None:
+        n = np.asarray(self.pos).shape[0] if np.ndim(self.pos) == 2 else -1
+        for name, shape in (("pos", (n, 3)), ("vel", (n, 3)), ("acc", (n, 3)), ("yaw", (n,)), ("yaw_rate", (n,))):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if n < 1 or value.shape != shape:
+                raise ValueError(f"SetpointBatch.{name} must have shape {shape if n >= 1 else '(n, 3)'}, got {value.shape}")
+            if np.any(np.isinf(value)):
+                raise ValueError(f"SetpointBatch.{name} contains inf")
+            object.__setattr__(self, name, value)
+
+    @property
+    def n(self) -> int:
+        return self.pos.shape[0]
+
+    @classmethod
+    def empty(cls, n: int) -> "SetpointBatch":
+        nan3 = np.full((n, 3), np.nan)
+        return cls(pos=nan3, vel=nan3.copy(), acc=nan3.copy(), yaw=np.full(n, np.nan), yaw_rate=np.full(n, np.nan))
+
+    @classmethod
+    def hold(cls, pos: np.ndarray, yaw: np.ndarray) -> "SetpointBatch":
+        pos = np.atleast_2d(np.asarray(pos, dtype=float))
+        n = pos.shape[0]
+        nan3 = np.full((n, 3), np.nan)
+        return cls(pos=pos, vel=nan3, acc=nan3.copy(), yaw=np.broadcast_to(np.asarray(yaw, dtype=float), (n,)).copy(),
+                   yaw_rate=np.full(n, np.nan))
+
+
+def _normalize(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+class CascadedController:
+    """Computes (n, 4) motor commands from fleet state and setpoints; integrators are per vehicle."""
+
+    def __init__(self, n: int, airframe: Airframe = DEFAULT_AIRFRAME, gains: ControllerGains = ControllerGains(),
+                 limits: FlightLimits | None = None) -> None:
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"CascadedController n must be a positive integer, got {n!r}")
+        self.n = int(n)
+        self.airframe = airframe
+        self.gains = gains
+        self.limits = FlightLimits.default(n) if limits is None else limits
+        self.limits.validate(self.n)
+        g = gains
+        self._kp_pos = np.array([g.pos_p_xy, g.pos_p_xy, g.pos_p_z])
+        self._kp_vel = np.array([g.vel_p_xy, g.vel_p_xy, g.vel_p_z])
+        self._ki_vel = np.array([g.vel_i_xy, g.vel_i_xy, g.vel_i_z])
+        self._kd_vel = np.array([g.vel_d_xy, g.vel_d_xy, g.vel_d_z])
+        self._att_p = np.asarray(g.att_p, dtype=float)
+        self._rate_p = np.asarray(g.rate_p, dtype=float)
+        self._rate_i = np.asarray(g.rate_i, dtype=float)
+        self._rate_d = np.asarray(g.rate_d, dtype=float)
+        self._rate_max = np.asarray(g.rate_max, dtype=float)
+        self._inertia = np.asarray(airframe.inertia_kgm2, dtype=float)
+        self._t_max_total = 4 * airframe.max_thrust_per_motor_n  # N
+        self._mix = np.linalg.inv(airframe.allocation)  # [T, tau] -> rotor thrusts
+        self.vel_int = np.zeros((n, 3))  # velocity-loop integrator, m/s^2
+        self.rate_int = np.zeros((n, 3))  # rate-loop integrator, rad/s^2
+        self._last_t: float | None = None
+        # Outputs of the last update, for telemetry and tests.
+        self.acc_sp = np.zeros((n, 3))
+        self.rate_sp = np.zeros((n, 3))
+
+    def reset(self, mask: np.ndarray) -> None:
+        """Zero the integrators of the vehicles in the (n,) bool mask (e.g. on arming)."""
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != (self.n,):
+            raise ValueError(f"reset mask must have shape ({self.n},), got {mask.shape}")
+        self.vel_int[mask] = 0.0
+        self.rate_int[mask] = 0.0
+
+    def update(self, t: float, fleet: QuadFleet, sp: SetpointBatch) -> np.ndarray:
+        """One control step at sim time t; returns (n, 4) normalised motor commands in [0, 1]."""
+        if fleet.n != self.n or sp.n != self.n:
+            raise ValueError(f"controller has n={self.n}, got fleet n={fleet.n} and setpoint n={sp.n}")
+        self.limits.validate(self.n)
+        dt = fleet.dt if self._last_t is None or not t > self._last_t else min(t - self._last_t, 0.1)
+        self._last_t = t
+        lim = self.limits
+        airborne = ~fleet.on_ground[:, None]  # integrators stay frozen on the ground, as PX4's when landed
+
+        # Position P with velocity feed-forward, per axis (NaN = not given).
+        pos_given = ~np.isnan(sp.pos)
+        vel_given = ~np.isnan(sp.vel)
+        acc_given = ~np.isnan(sp.acc)
+        vel_ff = np.where(vel_given, sp.vel, 0.0)
+        vel_sp = np.where(pos_given, self._kp_pos * (np.where(pos_given, sp.pos, 0.0) - fleet.pos) + vel_ff, vel_ff)
+        # Clip to the limits: horizontal by norm (direction kept), vertical per direction.
+        xy_speed = np.linalg.norm(vel_sp[:, :2], axis=1)
+        vel_sp[:, :2] *= (np.minimum(1.0, lim.xy_vel_max / np.maximum(xy_speed, 1e-12)))[:, None]
+        vel_sp[:, 2] = np.clip(vel_sp[:, 2], -lim.z_vel_max_up, lim.z_vel_max_dn)
+
+        # Velocity PID; an axis with only acceleration given skips it.
+        vel_ctrl = pos_given | vel_given | ~acc_given
+        vel_err = vel_sp - fleet.vel
+        acc_sp = np.where(vel_ctrl, self._kp_vel * vel_err + self.vel_int - self._kd_vel * fleet.acc, 0.0) \
+            + np.where(acc_given, sp.acc, 0.0)
+
+        thrust_vec, saturated = self._thrust_vector(acc_sp, lim.tilt_max)
+        # Anti-windup: integrate only where the thrust vector was not limited.
+        grow = vel_ctrl & airborne & ~saturated
+        self.vel_int = np.clip(self.vel_int + np.where(grow, self._ki_vel * vel_err * dt, 0.0),
+                               -self.gains.vel_i_max, self.gains.vel_i_max)
+        self.acc_sp = acc_sp
+
+        # Attitude: body z opposite the thrust vector, heading from yaw setpoint.
+        rot = fleet.rotation()
+        yaw_now = np.arctan2(rot[:, 1, 0], rot[:, 0, 0])
+        yaw_sp = np.where(np.isnan(sp.yaw), yaw_now, sp.yaw)
+        yaw_rate_ff = np.nan_to_num(sp.yaw_rate, nan=0.0)
+        collective_n = np.linalg.norm(thrust_vec, axis=1)
+        body_z_sp = -thrust_vec / np.maximum(collective_n, 1e-12)[:, None]
+        x_c = np.stack([np.cos(yaw_sp), np.sin(yaw_sp), np.zeros(self.n)], axis=1)
+        body_y_sp = _normalize(np.cross(body_z_sp, x_c))
+        body_x_sp = np.cross(body_y_sp, body_z_sp)
+        rot_sp = np.stack([body_x_sp, body_y_sp, body_z_sp], axis=2)
+        # e_R = 0.5 vee(R_sp^T R - R^T R_sp), the SO(3) attitude error in body axes.
+        err_m = np.einsum("nji,njk->nik", rot_sp, rot)
+        err_m = err_m - np.transpose(err_m, (0, 2, 1))
+        att_err = 0.5 * np.stack([err_m[:, 2, 1], err_m[:, 0, 2], err_m[:, 1, 0]], axis=1)
+        # Yaw-rate feed-forward is about world down; express it in body axes.
+        rate_sp = -self._att_p * att_err + yaw_rate_ff[:, None] * rot[:, 2, :]
+        rate_sp = np.clip(rate_sp, -self._rate_max, self._rate_max)
+        self.rate_sp = rate_sp
+
+        # Body-rate PID (D on measured angular acceleration) plus gyroscopic compensation.
+        rate_err = rate_sp - fleet.omega
+        omega_dot = (self._last_omega_dot(fleet))
+        ang_acc = self._rate_p * rate_err + self.rate_int - self._rate_d * omega_dot
+        self.rate_int = np.clip(self.rate_int + np.where(airborne, self._rate_i * rate_err * dt, 0.0),
+                                -self.gains.rate_i_max, self.gains.rate_i_max)
+        torque = self._inertia * ang_acc + np.cross(fleet.omega, self._inertia * fleet.omega)
+
+        # Collective along the current body z (the part of the thrust vector we can produce now).
+        collective = np.maximum(np.einsum("ni,ni->n", thrust_vec, -rot[:, :, 2]), 0.0)
+        return self._mix_motors(collective, torque)
+
+    def _last_omega_dot(self, fleet: QuadFleet) -> np.ndarray:
+        """Angular acceleration estimate from successive gyro readings."""
+        prev = getattr(self, "_prev_omega", None)
+        self._prev_omega = fleet.omega.copy()
+        if prev is None:
+            return np.zeros_like(fleet.omega)
+        return (fleet.omega - prev) / fleet.dt
+
+    def _thrust_vector(self, acc_sp: np.ndarray, tilt_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Desired thrust force (n, 3) NED in N, and an (n, 3) mask of axes that hit a limit.
+
+        Vertical has priority: vertical thrust is limited first, then the horizontal part is
+        cut to what the tilt limit and the remaining thrust margin allow (PX4 ControlMath).
+        """
+        m = self.airframe.mass_kg
+        t_min = self.gains.thrust_min * self._t_max_total
+        t_max = self.gains.thrust_max * self._t_max_total
+        want = m * (acc_sp - GRAVITY_MPS2 * _E3)  # thrust force needed, NED (z negative = up)
+        up = np.clip(-want[:, 2], t_min, t_max)
+        z_sat = up != -want[:, 2]
+        xy_cap = np.minimum(np.tan(tilt_max) * up, np.sqrt(np.maximum(t_max ** 2 - up ** 2, 0.0)))
+        xy_norm = np.linalg.norm(want[:, :2], axis=1)
+        scale = np.minimum(1.0, xy_cap / np.maximum(xy_norm, 1e-12))
+        xy_sat = scale < 1.0
+        thrust = np.column_stack([want[:, :2] * scale[:, None], -up])
+        return thrust, np.column_stack([xy_sat, xy_sat, z_sat])
+
+    def _mix_motors(self, collective_n: np.ndarray, torque: np.ndarray) -> np.ndarray:
+        """Rotor thrusts from collective + torque with PX4-like desaturation, as commands in [0, 1].
+
+        Roll/pitch keep priority over collective (the collective shifts to fit them), and yaw
+        gets only the margin that is left.
+        """
+        f_max = self.airframe.max_thrust_per_motor_n
+        mix = self._mix
+        base = collective_n[:, None] * mix[:, 0]  # (n, 4)
+        rp = torque[:, :2] @ mix[:, 1:3].T
+        yaw = torque[:, 2:3] * mix[:, 3]
+        # Roll/pitch alone wider than the motor range: scale them down.
+        span = rp.max(axis=1) - rp.min(axis=1)
+        rp *= np.minimum(1.0, f_max / np.maximum(span, 1e-12))[:, None]
+        thr = base + rp
+        low, high = thr.min(axis=1), thr.max(axis=1)
+        shift = np.where(low < 0, -low, np.where(high > f_max, f_max - high, 0.0))
+        thr += shift[:, None]
+        # Largest yaw fraction that keeps every rotor inside [0, f_max].
+        with np.errstate(divide="ignore", invalid="ignore"):
+            room = np.where(yaw > 0, (f_max - thr) / yaw, np.where(yaw < 0, -thr / yaw, np.inf))
+        k = np.clip(room.min(axis=1), 0.0, 1.0)
+        thr += k[:, None] * yaw
+        return np.clip(thr / f_max, 0.0, 1.0)

@@ -1,0 +1,223 @@
+"""6-DOF rigid-body dynamics of N quadrotors stepped together as arrays.
+
+World frame NED (x north, y east, z down), body frame FRD, quaternion [w, x, y, z]
+rotating body vectors into NED, like PX4. Each vehicle's position is in its own
+local frame whose origin is on the ground (z = 0 is the ground, z > 0 is below it);
+nothing couples vehicles, so row i never depends on row j.
+
+Integration: exact first-order motor lag, semi-implicit Euler for translation and
+body rates, exponential-map quaternion update; fixed step dt (250 Hz default).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_vehicle.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
+
+_U64 = np.uint64
+
+
+@dataclass(frozen=True)
+class Wind:
+    """Constant mean wind plus first-order Gauss-Markov gusts, per vehicle and axis.
+
+    Gusts are a deterministic function of (seed, vehicle index, step number), so a
+    vehicle sees the same gusts whatever the fleet size.
+    """
+    mean_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)  # air velocity over ground, NED
+    gust_std_mps: float = 0.0  # stationary standard deviation of each gust axis
+    gust_time_constant_s: float = 2.0  # correlation time of the gusts
+
+    def __post_init__(self) -> None:
+        mean = np.asarray(self.mean_ned_mps, dtype=float)
+        if mean.shape != (3,) or not np.all(np.isfinite(mean)):
+            raise ValueError(f"Wind.mean_ned_mps must be three finite numbers, got {self.mean_ned_mps!r}")
+        if not (np.isfinite(self.gust_std_mps) and self.gust_std_mps >= 0):
+            raise ValueError(f"Wind.gust_std_mps must be finite and >= 0, got {self.gust_std_mps!r}")
+        if not (np.isfinite(self.gust_time_constant_s) and self.gust_time_constant_s > 0):
+            raise ValueError(f"Wind.gust_time_constant_s must be finite and > 0, got {self.gust_time_constant_s!r}")
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """Counter-based hash (uint64 arrays, wrapping arithmetic): stateless, vectorised randomness."""
+    x = x + _U64(0x9E3779B97F4A7C15)
+    x = (x ^ (x >> _U64(30))) * _U64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> _U64(27))) * _U64(0x94D049BB133111EB)
+    return x ^ (x >> _U64(31))
+
+
+def _normal_noise(seed: int, vehicle: np.ndarray, step: int) -> np.ndarray:
+    """(n, 3) standard normals keyed by (seed, vehicle, step, axis), via Box-Muller."""
+    with np.errstate(over="ignore"):
+        base = _splitmix64(np.uint64(seed) * _U64(0xD1B54A32D192ED03) + _U64(step))
+        key = base + vehicle.astype(np.uint64)[:, None] * _U64(0x9E3779B97F4A7C15) * _U64(7) \
+            + np.arange(6, dtype=np.uint64)[None, :]
+        bits = _splitmix64(key)
+    u = ((bits >> _U64(11)).astype(float) + 0.5) / 2.0 ** 53  # (0, 1), never 0
+    r = np.sqrt(-2.0 * np.log(u[:, :3]))
+    return r * np.cos(2 * np.pi * u[:, 3:])
+
+
+def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
+    """(n, 4) [w, x, y, z] -> (n, 3, 3) rotation matrices body -> world."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    r = np.empty((q.shape[0], 3, 3))
+    r[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    r[:, 0, 1] = 2 * (x * y - w * z)
+    r[:, 0, 2] = 2 * (x * z + w * y)
+    r[:, 1, 0] = 2 * (x * y + w * z)
+    r[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    r[:, 1, 2] = 2 * (y * z - w * x)
+    r[:, 2, 0] = 2 * (x * z - w * y)
+    r[:, 2, 1] = 2 * (y * z + w * x)
+    r[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return r
+
+
+def quat_from_euler(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """ZYX Euler angles (rad) -> (n, 4) quaternions [w, x, y, z]."""
+    cr, sr = np.cos(np.asarray(roll) / 2), np.sin(np.asarray(roll) / 2)
+    cp, sp = np.cos(np.asarray(pitch) / 2), np.sin(np.asarray(pitch) / 2)
+    cy, sy = np.cos(np.asarray(yaw) / 2), np.sin(np.asarray(yaw) / 2)
+    return np.stack([cr * cp * cy + sr * sp * sy,
+                     sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy,
+                     cr * cp * sy - sr * sp * cy], axis=-1)
+
+
+def quat_to_euler(q: np.ndarray) -> np.ndarray:
+    """(n, 4) quaternions -> (n, 3) roll, pitch, yaw (ZYX, rad)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
+    bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
+                     aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+class QuadFleet:
+    """N independent quadrotors; state is public, mutable numpy arrays (one row per vehicle)."""
+
+    def __init__(self, n: int, airframe: Airframe = DEFAULT_AIRFRAME, dt: float = 1 / 250,
+                 wind: Wind = Wind(), seed: int = 0) -> None:
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"QuadFleet n must be a positive integer, got {n!r}")
+        if not (np.isfinite(dt) and 0 < dt <= 0.02):
+            raise ValueError(f"QuadFleet dt must be in (0, 0.02] s, got {dt!r}")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"QuadFleet seed must be a non-negative integer, got {seed!r}")
+        self.n = int(n)
+        self.airframe = airframe
+        self.dt = float(dt)
+        self.wind = wind
+        self.seed = int(seed)
+        self.step_count = 0
+        self.t = 0.0
+        self.pos = np.zeros((n, 3))
+        self.vel = np.zeros((n, 3))
+        self.quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+        self.omega = np.zeros((n, 3))
+        self.motor = np.zeros((n, 4))
+        self.motor_health = np.ones((n, 4))
+        self.on_ground = np.ones(n, dtype=bool)
+        # Per-vehicle so a fault injector can change one vehicle's wind.
+        self.wind_mean_ned = np.tile(np.asarray(wind.mean_ned_mps, dtype=float), (n, 1))
+        self.gust_ned = np.zeros((n, 3))
+        self.acc = np.zeros((n, 3))  # NED acceleration over the last step, m/s^2
+        self._inertia = np.asarray(airframe.inertia_kgm2, dtype=float)
+        self._drag = np.asarray(airframe.drag_coeff_n_s_per_m, dtype=float)
+        self._alloc = airframe.allocation  # (4, 4): thrusts -> [T, tau_x, tau_y, tau_z]
+        self._lag = 1.0 - np.exp(-self.dt / airframe.motor_time_constant_s)
+        self._gust_phi = np.exp(-self.dt / wind.gust_time_constant_s)
+        self._vehicle_ids = np.arange(n)
+
+    @property
+    def air_velocity_ned(self) -> np.ndarray:
+        """(n, 3) wind velocity at each vehicle (mean + gust), NED m/s."""
+        return self.wind_mean_ned + self.gust_ned
+
+    def rotation(self) -> np.ndarray:
+        """(n, 3, 3) body FRD -> NED."""
+        return quat_to_rotmat(self.quat)
+
+    def euler(self) -> np.ndarray:
+        """(n, 3) roll, pitch, yaw in rad (ZYX, NED)."""
+        return quat_to_euler(self.quat)
+
+    def tilt(self) -> np.ndarray:
+        """(n,) angle between body z and the vertical, rad."""
+        q = self.quat
+        cos_tilt = 1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2)  # R[2, 2]
+        return np.arccos(np.clip(cos_tilt, -1.0, 1.0))
+
+    def thrust_n(self) -> np.ndarray:
+        """(n, 4) rotor thrusts now, N (lagged motor state times health)."""
+        return self.motor * self.motor_health * self.airframe.max_thrust_per_motor_n
+
+    def specific_force(self) -> np.ndarray:
+        """(n, 3) non-gravitational acceleration in NED (what an accelerometer reads, rotated)."""
+        return self.acc - np.array([0.0, 0.0, GRAVITY_MPS2])
+
+    def step(self, motor_cmd: np.ndarray) -> None:
+        """Advance every vehicle by dt with normalised motor commands (n, 4), clipped to [0, 1]."""
+        cmd = np.asarray(motor_cmd, dtype=float)
+        if cmd.shape != (self.n, 4):
+            raise ValueError(f"motor_cmd must have shape ({self.n}, 4), got {cmd.shape}")
+        # NaN would poison the state for good; treat it as motor off.
+        cmd = np.clip(np.nan_to_num(cmd, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
+        dt, af = self.dt, self.airframe
+
+        self.motor += (cmd - self.motor) * self._lag
+        wrench = self.thrust_n() @ self._alloc.T  # (n, 4): T, tau_x, tau_y, tau_z
+        rot = self.rotation()
+
+        if self.wind.gust_std_mps > 0:
+            noise = _normal_noise(self.seed, self._vehicle_ids, self.step_count)
+            self.gust_ned = self._gust_phi * self.gust_ned \
+                + self.wind.gust_std_mps * np.sqrt(1 - self._gust_phi ** 2) * noise
+        drag = -self._drag * (self.vel - self.air_velocity_ned)
+        thrust_ned = -rot[:, :, 2] * wrench[:, :1]  # thrust along -z body
+        acc = (thrust_ned + drag) / af.mass_kg
+        acc[:, 2] += GRAVITY_MPS2
+
+        # Ground: a vehicle resting on it stays put while the net force pushes it down.
+        resting = (self.pos[:, 2] >= 0.0) & (acc[:, 2] >= 0.0)
+        acc[resting] = 0.0
+        self.vel[resting] = 0.0
+
+        torque = wrench[:, 1:]
+        j_omega = self._inertia * self.omega
+        omega_dot = (torque - np.cross(self.omega, j_omega)) / self._inertia
+        self.omega += omega_dot * dt
+        self.vel += acc * dt
+        self.pos += self.vel * dt
+
+        half = 0.5 * self.omega * dt  # exponential map of the body-rate increment
+        angle = np.linalg.norm(half, axis=1, keepdims=True)
+        dq = np.concatenate([np.cos(angle), half * np.sinc(angle / np.pi)], axis=1)
+        q = _quat_mul(self.quat, dq)
+        self.quat = q / np.linalg.norm(q, axis=1, keepdims=True)
+
+        # Touchdown or resting: no sinking, no sliding, no tipping over on the ground.
+        ground = self.pos[:, 2] >= 0.0
+        if np.any(ground):
+            self.pos[ground, 2] = 0.0
+            self.vel[ground] = 0.0
+            acc[ground] = 0.0
+            self.omega[ground] = 0.0
+            yaw = quat_to_euler(self.quat[ground])[:, 2]
+            self.quat[ground] = quat_from_euler(np.zeros_like(yaw), np.zeros_like(yaw), yaw)
+        self.on_ground = ground
+        self.acc = acc
+        self.step_count += 1
+        self.t = self.step_count * self.dt
