@@ -5,9 +5,16 @@ raises ConfigError naming the file, the field path and the bad value.
 """
 from __future__ import annotations
 
+import copy
+import dataclasses
+import re
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
+import yaml
+
+from mission.formation import SHAPES, build_edges, slot_offsets
 
 Vec3 = tuple[float, float, float]
 
@@ -112,3 +119,537 @@ class Scenario:
     def goals(self) -> np.ndarray:
         """(N, 3) ENU goal of each vehicle: target plus its formation offset."""
         return np.asarray(self.target, dtype=float) + self.formation.offsets
+
+
+# ---------------------------------------------------------------------------------------------
+# Loader
+# ---------------------------------------------------------------------------------------------
+#
+# YAML key names are the dataclass field names without their unit suffix (``max_speed_mps`` ->
+# ``max_speed``, ``dt_s`` -> ``dt``), except where _YAML_NAME says otherwise. A param field added
+# to FieldParams / ConstraintParams / LimitParams is therefore loadable with no loader change; it
+# is checked for type and finiteness, and for range if it has an entry in _RANGES.
+
+METHODS = ("apf-cd", "leader-follower", "virtual-structure", "behavior")
+PARAM_SETS = ("tuned", "paper")
+OBSTACLE_TYPES = ("ellipsoid", "cylinder", "hemisphere")
+PERSONAS = ("px4", "ardupilot")
+EDGE_MODES = ("auto-rigid", "all-pairs", "explicit")
+G = 9.81
+MAX_VEHICLES = 10000
+_PORT_SPAN = 40            # PX4 SITL layout: vehicle i sends to base + i and listens on base + 40 + i
+
+_UNIT_SUFFIXES = ("_mps2", "_mps", "_rad", "_per_s", "_m", "_s")
+_YAML_NAME = {"wind_enu_mps": "wind"}
+
+# The parameter sets: defaults (YAML names) that keys in the file override.
+# paper: exactly the published gains; the reference limits are effectively off (the paper has
+# none) but stay physical: tilt below 90 deg, downward acceleration above -g.
+_PAPER = {
+    "field": dict(eps=1.0, kp=0.5, m=2.0, k=2.0, eta=0.8, ko=2.0, d_l=10.0, k_s=5.0,
+                  vertical_gain=0.0, vortex_gain=0.0),
+    "constraints": dict(ks=10.0, kd=5.0),
+    "limits": dict(max_speed=1000.0, tilt_max=1.55, accel_z_min=-9.0, accel_z_max=1000.0),
+    "top": dict(dt=0.01),
+}
+# tuned: method.md's guidance for real limits (the coordinator engineer tunes these numbers).
+_TUNED = {
+    "field": dict(eps=1.0, kp=0.5, m=2.0, k=2.0, eta=100.0, ko=2.0, d_l=10.0, k_s=5.0,
+                  vertical_gain=2.0, vortex_gain=1.0),
+    "constraints": dict(ks=1000.0, kd=100.0),
+    "limits": dict(max_speed=5.0, tilt_max=0.2, accel_z_min=-3.0, accel_z_max=5.0,
+                   min_separation=1.0),
+    "top": dict(dt=0.01),
+}
+_SETS = {"paper": _PAPER, "tuned": _TUNED}
+
+
+@dataclass(frozen=True)
+class _Range:
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False      # lo < x instead of lo <= x
+    hi_open: bool = False
+
+    def problem(self) -> str:
+        parts = []
+        if self.lo is not None:
+            parts.append(f"{'>' if self.lo_open else '>='} {self.lo:g}")
+        if self.hi is not None:
+            parts.append(f"{'<' if self.hi_open else '<='} {self.hi:g}")
+        return "must be " + " and ".join(parts)
+
+    def ok(self, x: float) -> bool:
+        if self.lo is not None and (x <= self.lo if self.lo_open else x < self.lo):
+            return False
+        if self.hi is not None and (x >= self.hi if self.hi_open else x > self.hi):
+            return False
+        return True
+
+
+_POS = _Range(0.0, lo_open=True)
+_NONNEG = _Range(0.0)
+_RANGES = {
+    "field.eps": _POS, "field.kp": _NONNEG, "field.m": _Range(1.0, 10.0), "field.k": _Range(1.0, 10.0),
+    "field.eta": _NONNEG, "field.ko": _POS, "field.d_l": _POS, "field.k_s": _NONNEG,
+    "field.inside_gain": _NONNEG, "field.vertical_gain": _NONNEG, "field.vertical_margin": _NONNEG,
+    "field.vortex_gain": _NONNEG, "field.stall_speed": _NONNEG, "field.stall_time": _POS,
+    "field.separation_gain": _NONNEG,
+    "constraints.ks": _NONNEG, "constraints.kd": _NONNEG,
+    "limits.max_speed": _POS, "limits.tilt_max": _Range(0.0, np.pi / 2, lo_open=True, hi_open=True),
+    "limits.accel_z_min": _Range(-G, 0.0, lo_open=True), "limits.accel_z_max": _POS,
+    "limits.min_separation": _NONNEG, "limits.drag": _NONNEG,
+    "rate_hz": _Range(0.0, 1000.0, lo_open=True), "dt": _Range(0.0, 1.0, lo_open=True),
+    "duration": _Range(0.0, 1e6, lo_open=True), "goal_tolerance": _POS,
+    "formation.spacing": _Range(0.0, 1e4, lo_open=True),
+    "sim.gust_std": _NONNEG,
+}
+
+_MISSING = object()
+
+
+def _yaml_name(field_name: str) -> str:
+    if field_name in _YAML_NAME:
+        return _YAML_NAME[field_name]
+    for suf in _UNIT_SUFFIXES:
+        stem = field_name[: -len(suf)]
+        # keep short names whole: "k_s" is the paper's K_s, not "k" in seconds
+        if field_name.endswith(suf) and len(stem) >= 2:
+            return stem
+    return field_name
+
+
+def _show(value) -> str:
+    try:
+        text = repr(value)
+    except RecursionError:
+        return "<deeply nested value>"
+    text = text.replace("\n", "\\n")
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _key_text(key) -> str:
+    if isinstance(key, str) and key.isprintable() and key and len(key) <= 60:
+        return key
+    return f"<key {_show(key)}>"
+
+
+class _Ctx:
+    """Where we are: the file name for messages and which paths came from overrides."""
+
+    def __init__(self, source: str, overridden: frozenset[str]):
+        self.source = source
+        self.overridden = overridden
+
+    def fail(self, path: str, problem: str, value=_MISSING):
+        msg = f"{self.source}: {path}: {problem}"
+        if value is not _MISSING:
+            msg += f" (got {_show(value)})"
+        if path in self.overridden:
+            msg += " [from override]"
+        raise ConfigError(msg)
+
+
+def _join(path: str, key) -> str:
+    return f"{path}.{_key_text(key)}" if path else _key_text(key)
+
+
+def _mapping(ctx: _Ctx, path: str, raw, allowed, required=()) -> dict:
+    """A dict with string keys, all in `allowed`, every `required` key present."""
+    if not isinstance(raw, dict):
+        ctx.fail(path or "(top level)", "must be a mapping of key: value", raw)
+    allowed = tuple(allowed)
+    for key in raw:
+        if key not in allowed:
+            ctx.fail(_join(path, key), f"unknown key (allowed: {', '.join(allowed)})", raw[key])
+    for key in required:
+        if key not in raw:
+            ctx.fail(_join(path, key), "required field missing")
+    return raw
+
+
+def _float(ctx: _Ctx, path: str, raw, rng: _Range | None = None) -> float:
+    if isinstance(raw, bool) or not isinstance(raw, (int, float)):
+        ctx.fail(path, "must be a number", raw)
+    try:
+        x = float(raw)
+    except OverflowError:
+        ctx.fail(path, "must be a finite number", raw)
+    if not np.isfinite(x):
+        ctx.fail(path, "must be a finite number", raw)
+    rng = rng if rng is not None else _RANGES.get(path)
+    if rng is not None and not rng.ok(x):
+        ctx.fail(path, rng.problem(), raw)
+    return x
+
+
+def _int(ctx: _Ctx, path: str, raw, lo: int, hi: int) -> int:
+    if isinstance(raw, bool) or not isinstance(raw, int):
+        ctx.fail(path, "must be an integer", raw)
+    if not lo <= raw <= hi:
+        ctx.fail(path, f"must be an integer in [{lo}, {hi}]", raw)
+    return int(raw)
+
+
+def _bool(ctx: _Ctx, path: str, raw) -> bool:
+    if not isinstance(raw, bool):
+        ctx.fail(path, "must be true or false", raw)
+    return raw
+
+
+def _choice(ctx: _Ctx, path: str, raw, choices) -> str:
+    if not isinstance(raw, str) or raw not in choices:
+        ctx.fail(path, f"must be one of {' | '.join(choices)}", raw)
+    return raw
+
+
+def _vec(ctx: _Ctx, path: str, raw, n: int = 3, what: str = "numbers",
+         rng: _Range | None = None) -> tuple[float, ...]:
+    problem = f"must be {n} finite {what}"
+    if not isinstance(raw, list) or len(raw) != n:
+        ctx.fail(path, problem, raw)
+    out = []
+    for x in raw:
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            ctx.fail(path, problem, raw)
+        try:
+            xf = float(x)
+        except OverflowError:
+            ctx.fail(path, problem, raw)
+        if not np.isfinite(xf) or (rng is not None and not rng.ok(xf)):
+            ctx.fail(path, problem, raw)
+        out.append(xf)
+    return tuple(out)
+
+
+def _rows(ctx: _Ctx, path: str, raw, cols: int, what: str = "numbers") -> np.ndarray:
+    """A non-empty list of rows of `cols` finite numbers -> (R, cols) float array."""
+    if not isinstance(raw, list) or not raw:
+        ctx.fail(path, f"must be a non-empty list of [{cols} numbers] rows", raw)
+    return np.array([_vec(ctx, f"{path}[{i}]", row, cols, what) for i, row in enumerate(raw)], dtype=float)
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+def _params(ctx: _Ctx, section: str, raw, cls, defaults: dict, skip=()):
+    """One of the param dataclasses from its YAML section over the parameter set's defaults."""
+    fields_ = [f for f in dataclasses.fields(cls) if f.name not in skip]
+    names = {_yaml_name(f.name): f for f in fields_}
+    raw = {} if raw is None else raw
+    _mapping(ctx, section, raw, names)
+    merged = {**defaults, **raw}
+    kwargs = {}
+    for yname, f in names.items():
+        if yname not in merged:
+            continue
+        path = f"{section}.{yname}"
+        value, default = merged[yname], f.default
+        if isinstance(default, bool):
+            kwargs[f.name] = _bool(ctx, path, value)
+        elif isinstance(default, int):
+            kwargs[f.name] = _int(ctx, path, value, 0, 2**31 - 1)
+        elif isinstance(default, float):
+            kwargs[f.name] = _float(ctx, path, value)
+        elif isinstance(default, str):
+            if not isinstance(value, str):
+                ctx.fail(path, "must be a string", value)
+            kwargs[f.name] = value
+        else:
+            ctx.fail(path, "cannot be set from a scenario file", value)
+    return cls(**kwargs)
+
+
+def _parse_obstacle(ctx: _Ctx, path: str, raw) -> ObstacleSpec:
+    if not isinstance(raw, dict):
+        ctx.fail(path, "must be a mapping with a type", raw)
+    if "type" not in raw:
+        ctx.fail(f"{path}.type", f"required field missing (one of {' | '.join(OBSTACLE_TYPES)})")
+    kind = _choice(ctx, f"{path}.type", raw["type"], OBSTACLE_TYPES)
+    size_keys = {"ellipsoid": ("radii",), "cylinder": ("radius", "height"), "hemisphere": ("radius",)}[kind]
+    allowed = ("type", "center", *size_keys, "velocity", "waypoints")
+    _mapping(ctx, path, raw, allowed, required=size_keys)
+    if kind == "ellipsoid":
+        radii = _vec(ctx, f"{path}.radii", raw["radii"], 3, "positive numbers", _POS)
+    else:
+        r = _float(ctx, f"{path}.radius", raw["radius"], _POS)
+        h = _float(ctx, f"{path}.height", raw["height"], _POS) if kind == "cylinder" else r
+        radii = (r, r, h)
+    velocity = _vec(ctx, f"{path}.velocity", raw["velocity"]) if "velocity" in raw else (0.0, 0.0, 0.0)
+    waypoints: tuple[tuple[float, float, float, float], ...] = ()
+    if "waypoints" in raw:
+        if "center" in raw:
+            ctx.fail(f"{path}.center", "give center or waypoints, not both (waypoints set the centre path)",
+                     raw["center"])
+        if "velocity" in raw:
+            ctx.fail(f"{path}.velocity", "give velocity or waypoints, not both", raw["velocity"])
+        wp = _rows(ctx, f"{path}.waypoints", raw["waypoints"], 4)
+        if len(wp) < 2:
+            ctx.fail(f"{path}.waypoints", "needs at least 2 [t, x, y, z] rows", raw["waypoints"])
+        if wp[0, 0] < 0 or np.any(np.diff(wp[:, 0]) <= 0):
+            ctx.fail(f"{path}.waypoints", "times (first column) must be >= 0 and strictly increasing",
+                     raw["waypoints"])
+        waypoints = tuple(tuple(float(x) for x in row) for row in wp)
+        center = tuple(float(x) for x in wp[0, 1:])
+    else:
+        if "center" not in raw:
+            ctx.fail(f"{path}.center", "required field missing")
+        center = _vec(ctx, f"{path}.center", raw["center"])
+    return ObstacleSpec(kind=kind, center=center, radii=radii, velocity=velocity, waypoints=waypoints)
+
+
+def _inside(ob: ObstacleSpec, p: np.ndarray) -> np.ndarray:
+    """(N,) bool: points strictly inside the obstacle at its t = 0 pose (a spawn/goal sanity check)."""
+    d = p - np.asarray(ob.center)
+    r = np.asarray(ob.radii)
+    if ob.kind == "ellipsoid":
+        return np.sum((d / r) ** 2, axis=1) < 1.0
+    if ob.kind == "hemisphere":
+        return (np.linalg.norm(d, axis=1) < r[0]) & (d[:, 2] >= 0.0)
+    return (np.hypot(d[:, 0], d[:, 1]) < r[0]) & (d[:, 2] >= 0.0) & (d[:, 2] <= r[2])
+
+
+def _min_pair_distance(p: np.ndarray) -> tuple[float, int, int]:
+    from scipy.spatial import cKDTree
+    if len(p) < 2:
+        return np.inf, -1, -1
+    dist, idx = cKDTree(p).query(p, k=2)
+    i = int(np.argmin(dist[:, 1]))
+    return float(dist[i, 1]), min(i, int(idx[i, 1])), max(i, int(idx[i, 1]))
+
+
+def _apply_overrides(ctx_source: str, raw, overrides) -> tuple[dict, frozenset[str]]:
+    """Set dotted paths (``a.b``, ``obstacles[1].radius``) in the raw YAML tree before validation."""
+    if overrides is None:
+        return raw, frozenset()
+    if not isinstance(overrides, dict):
+        raise ConfigError(f"{ctx_source}: overrides: must be a dict of dotted path -> value "
+                          f"(got {_show(overrides)})")
+    if not isinstance(raw, dict):
+        return raw, frozenset()      # the top-level error is reported by the normal validation
+    tree = copy.deepcopy(raw)
+    done = set()
+    for dotted, value in overrides.items():
+        if not isinstance(dotted, str) or not _OVERRIDE_PATH.fullmatch(dotted):
+            raise ConfigError(f"{ctx_source}: override {_show(dotted)}: must be a dotted path like "
+                              f"'constraints.enabled' or 'obstacles[0].radius' (got {_show(value)})")
+        tokens = _OVERRIDE_TOKEN.findall(dotted)
+        node = tree
+        for n_tok, (key, index) in enumerate(tokens):
+            last = n_tok == len(tokens) - 1
+            slot = key if key else int(index)
+            if isinstance(slot, str):
+                if not isinstance(node, dict):
+                    raise ConfigError(f"{ctx_source}: override {dotted!r}: {slot!r} is inside a "
+                                      f"non-mapping (got {_show(node)})")
+                if last:
+                    node[slot] = copy.deepcopy(value)
+                else:
+                    if node.get(slot) is None:
+                        node[slot] = {} if tokens[n_tok + 1][0] else []
+                    node = node[slot]
+            else:
+                if not isinstance(node, list) or not -len(node) <= slot < len(node):
+                    raise ConfigError(f"{ctx_source}: override {dotted!r}: index [{slot}] out of range "
+                                      f"(got {_show(node)})")
+                if last:
+                    node[slot] = copy.deepcopy(value)
+                else:
+                    node = node[slot]
+        done.add(dotted)
+    return tree, frozenset(done)
+
+
+_OVERRIDE_PATH = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\[\d+\])*(\.[A-Za-z_][A-Za-z0-9_]*(\[\d+\])*)*")
+_OVERRIDE_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]")
+
+_TOP_KEYS = ("name", "method", "param_set", "vehicles", "formation", "target", "obstacles", "field",
+             "constraints", "limits", "rate_hz", "dt", "duration", "goal_tolerance", "seed", "sim")
+
+
+def _read_yaml(source: str, path: Path):
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{source}: file not found") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{source}: not UTF-8 text (byte {exc.start})") from None
+    except OSError as exc:
+        raise ConfigError(f"{source}: cannot read file: {exc.strerror or exc}") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "somewhere"
+        what = " ".join(str(exc.problem or exc.context or "invalid YAML").split())
+        raise ConfigError(f"{source}: {where}: YAML syntax error: {what}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: YAML error: {' '.join(str(exc).split())}") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: YAML nested too deeply") from None
+    except (ValueError, TypeError, OverflowError) as exc:
+        # safe_load itself raises these for e.g. an impossible date (2021-02-30)
+        raise ConfigError(f"{source}: YAML value error: {' '.join(str(exc).split())}") from None
+
+
+def load_scenario(path, overrides: dict[str, object] | None = None) -> Scenario:
+    """Load and validate a scenario YAML file; `overrides` sets dotted paths before validation.
+
+    Raises ConfigError with one line "<file>: <field.path>: <problem> (got <value>)".
+    """
+    source = str(path)
+    raw = _read_yaml(source, Path(path))
+    raw, overridden = _apply_overrides(source, raw, overrides)
+    return parse_scenario(raw, source=source, overridden=overridden)
+
+
+def parse_scenario(raw, source: str = "<scenario>", overridden: frozenset[str] = frozenset()) -> Scenario:
+    """Validate an already-parsed YAML tree (what load_scenario does after reading the file)."""
+    ctx = _Ctx(source, overridden)
+    _mapping(ctx, "", raw, _TOP_KEYS, required=("vehicles", "formation", "target"))
+
+    name = raw.get("name", Path(source).stem)
+    if not isinstance(name, str) or not name.strip() or not name.isprintable():
+        ctx.fail("name", "must be a non-empty single-line string", name)
+    method = _choice(ctx, "method", raw.get("method", "apf-cd"), METHODS)
+    param_set = _choice(ctx, "param_set", raw.get("param_set", "tuned"), PARAM_SETS)
+    pset = _SETS[param_set]
+
+    field_p = _params(ctx, "field", raw.get("field"), FieldParams, pset["field"])
+    constraints_raw = raw.get("constraints")
+    limits = _params(ctx, "limits", raw.get("limits"), LimitParams, pset["limits"])
+
+    top = {**pset["top"], **raw}
+    rate_hz = _float(ctx, "rate_hz", top.get("rate_hz", 50.0))
+    dt = _float(ctx, "dt", top["dt"])
+    duration = _float(ctx, "duration", top.get("duration", 40.0))
+    goal_tol = _float(ctx, "goal_tolerance", top.get("goal_tolerance", 0.5))
+    seed = _int(ctx, "seed", top.get("seed", 0), 0, 2**63 - 1)
+
+    # vehicles and formation
+    veh = _mapping(ctx, "vehicles", raw["vehicles"], ("count", "spawn", "anchor"), required=("count",))
+    n = _int(ctx, "vehicles.count", veh["count"], 1, MAX_VEHICLES)
+    form = _mapping(ctx, "formation", raw["formation"],
+                    ("shape", "spacing", "offsets", "edges", "explicit_edges"), required=("shape",))
+    shape = _choice(ctx, "formation.shape", form["shape"], SHAPES)
+    spacing = _float(ctx, "formation.spacing", form.get("spacing", 4.0))
+    explicit = None
+    if shape == "explicit":
+        if "offsets" not in form:
+            ctx.fail("formation.offsets", "required field missing (shape is explicit)")
+        explicit = _rows(ctx, "formation.offsets", form["offsets"], 3)
+        if len(explicit) != n:
+            ctx.fail("formation.offsets", f"must have vehicles.count = {n} rows", form["offsets"])
+    elif "offsets" in form:
+        ctx.fail("formation.offsets", f"only for shape explicit (shape is {shape})", form["offsets"])
+    try:
+        offsets = slot_offsets(shape, n, spacing, explicit)
+    except ValueError as exc:
+        ctx.fail("formation.shape", str(exc), shape)
+
+    edge_mode = _choice(ctx, "formation.edges", form.get("edges", "auto-rigid"), EDGE_MODES)
+    explicit_edges: tuple[tuple[int, int], ...] = ()
+    if edge_mode == "explicit":
+        if "explicit_edges" not in form:
+            ctx.fail("formation.explicit_edges", "required field missing (edges is explicit)")
+        raw_edges = form["explicit_edges"]
+        if not isinstance(raw_edges, list) or not raw_edges:
+            ctx.fail("formation.explicit_edges", "must be a non-empty list of [i, j] pairs", raw_edges)
+        pairs = set()
+        for k, e in enumerate(raw_edges):
+            p = f"formation.explicit_edges[{k}]"
+            if (not isinstance(e, list) or len(e) != 2
+                    or any(isinstance(v, bool) or not isinstance(v, int) for v in e)):
+                ctx.fail(p, "must be a pair [i, j] of vehicle indices", e)
+            i, j = e
+            if not (0 <= i < n and 0 <= j < n) or i == j:
+                ctx.fail(p, f"must be two different indices in 0..{n - 1}", e)
+            if (min(i, j), max(i, j)) in pairs:
+                ctx.fail(p, "duplicate edge", e)
+            pairs.add((min(i, j), max(i, j)))
+        explicit_edges = tuple((int(i), int(j)) for i, j in raw_edges)
+    elif "explicit_edges" in form:
+        ctx.fail("formation.explicit_edges", f"only for edges explicit (edges is {edge_mode})",
+                 form["explicit_edges"])
+    try:
+        build_edges(edge_mode, offsets, explicit_edges)
+    except ValueError as exc:
+        ctx.fail("formation.edges", " ".join(str(exc).split())[:200], edge_mode)
+
+    constraints = _params(ctx, "constraints", constraints_raw, ConstraintParams, pset["constraints"],
+                          skip=("edges", "explicit_edges"))
+    constraints = dataclasses.replace(constraints, edges=edge_mode, explicit_edges=explicit_edges)
+
+    if "spawn" in veh:
+        if "anchor" in veh:
+            ctx.fail("vehicles.anchor", "give spawn or anchor, not both", veh["anchor"])
+        spawn = _rows(ctx, "vehicles.spawn", veh["spawn"], 3)
+        if len(spawn) != n:
+            ctx.fail("vehicles.spawn", f"must have vehicles.count = {n} rows (has {len(spawn)})", veh["spawn"])
+    else:
+        anchor = _vec(ctx, "vehicles.anchor", veh["anchor"]) if "anchor" in veh else (0.0, 0.0, 0.0)
+        spawn = np.asarray(anchor) + offsets
+
+    target = _vec(ctx, "target", raw["target"])
+
+    obstacles_raw = raw.get("obstacles", [])
+    obstacles_raw = [] if obstacles_raw is None else obstacles_raw
+    if not isinstance(obstacles_raw, list):
+        ctx.fail("obstacles", "must be a list of obstacles", obstacles_raw)
+    obstacles = tuple(_parse_obstacle(ctx, f"obstacles[{i}]", o) for i, o in enumerate(obstacles_raw))
+
+    # geometry sanity: nothing may start inside an obstacle or too close to another vehicle,
+    # and no goal may sit inside an obstacle that never moves
+    goals = np.asarray(target) + offsets
+    spawn_path = "vehicles.spawn" if "spawn" in veh else "vehicles.anchor"
+    for k, ob in enumerate(obstacles):
+        bad = np.flatnonzero(_inside(ob, spawn))
+        if bad.size:
+            ctx.fail(spawn_path, f"vehicle {bad[0]} starts inside obstacles[{k}]",
+                     [round(float(x), 3) for x in spawn[bad[0]]])
+        static = ob.waypoints == () and ob.velocity == (0.0, 0.0, 0.0)
+        bad = np.flatnonzero(_inside(ob, goals)) if static else ()
+        if len(bad):
+            ctx.fail("target", f"vehicle {bad[0]}'s goal is inside obstacles[{k}]", list(target))
+    d_min, i, j = _min_pair_distance(spawn)
+    if d_min < max(limits.min_separation_m, 1e-6):
+        ctx.fail(spawn_path, f"vehicles {i} and {j} start {d_min:.3g} m apart, closer than "
+                 f"limits.min_separation = {limits.min_separation_m:g} m",
+                 [[round(float(x), 3) for x in spawn[i]], [round(float(x), 3) for x in spawn[j]]])
+
+    sim = _parse_sim(ctx, raw.get("sim"), n)
+
+    return Scenario(
+        name=name, source=source, method=method, param_set=param_set,
+        vehicles=VehicleSpec(count=n, spawn=_frozen(spawn)),
+        formation=FormationSpec(shape=shape, offsets=_frozen(offsets), spacing_m=spacing),
+        target=target, obstacles=obstacles, field=field_p, constraints=constraints, limits=limits,
+        rate_hz=rate_hz, dt_s=dt, duration_s=duration, goal_tolerance_m=goal_tol, seed=seed, sim=sim)
+
+
+def _parse_sim(ctx: _Ctx, raw, n: int) -> SimSpec:
+    raw = {} if raw is None else raw
+    names = {_yaml_name(f.name): f.name for f in dataclasses.fields(SimSpec)}
+    _mapping(ctx, "sim", raw, names)
+    kw = {}
+    if "persona" in raw:
+        kw["persona"] = _choice(ctx, "sim.persona", raw["persona"], PERSONAS)
+    if "base_port" in raw:
+        kw["base_port"] = _int(ctx, "sim.base_port", raw["base_port"], 1024, 65535 - _PORT_SPAN - n + 1)
+    if "vehicles_per_process" in raw:
+        kw["vehicles_per_process"] = _int(ctx, "sim.vehicles_per_process", raw["vehicles_per_process"],
+                                          1, MAX_VEHICLES)
+    if "wind" in raw:
+        kw["wind_enu_mps"] = _vec(ctx, "sim.wind", raw["wind"])
+    if "gust_std" in raw:
+        kw["gust_std_mps"] = _float(ctx, "sim.gust_std", raw["gust_std"])
+    if "home" in raw:
+        lat, lon, alt = _vec(ctx, "sim.home", raw["home"], 3, "numbers [lat deg, lon deg, alt m]")
+        if not (-90.0 < lat < 90.0 and -180.0 <= lon <= 180.0 and -1000.0 <= alt <= 10000.0):
+            ctx.fail("sim.home", "must be [lat in (-90, 90), lon in [-180, 180], alt in [-1000, 10000] m]",
+                     raw["home"])
+        kw["home"] = (lat, lon, alt)
+    return SimSpec(**kw)
