@@ -1,0 +1,97 @@
+"""Starts the built-in simulated vehicles a scenario asks for, as `sim-vehicle` processes.
+
+The vehicles use the PX4 SITL port layout (vehicle i sends to base+i, listens on base+40+i,
+system id i+1), ``vehicles_per_process`` to a process, each process told its first instance.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from dataclasses import dataclass
+
+from mission.config import Scenario
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """How the coordinator reaches one vehicle."""
+    url: str             # pymavlink connection string
+    sysid: int
+
+
+def vehicle_endpoints(base_port: int, count: int) -> list[Endpoint]:
+    # Like PX4 SITL: listen on the port the vehicle sends to; answer the address it came from.
+    return [Endpoint(f"udpin:127.0.0.1:{base_port + i}", i + 1) for i in range(count)]
+
+
+def _fmt(v) -> str:
+    return ",".join(f"{float(x):.6g}" for x in v)
+
+
+class SimVehicles:
+    """Context manager owning the sim-vehicle processes of one `formation run`."""
+
+    def __init__(self, scenario: Scenario, speedup: float, base_port: int | None = None,
+                 extra_args: tuple[str, ...] = ()):
+        self.scenario = scenario
+        self.speedup = speedup
+        self.base_port = scenario.sim.base_port if base_port is None else base_port
+        self.extra_args = tuple(extra_args)
+        self.procs: list[subprocess.Popen] = []
+
+    def commands(self) -> list[list[str]]:
+        sim, n = self.scenario.sim, self.scenario.vehicles.count
+        per = max(1, sim.vehicles_per_process)
+        cmds = []
+        for first in range(0, n, per):
+            count = min(per, n - first)
+            cmd = [sys.executable, "-m", "sim_vehicle", "--count", str(count), "--instance", str(first),
+                   "--base-port", str(self.base_port), "--persona", sim.persona,
+                   "--speedup", f"{self.speedup:g}", "--home", _fmt(sim.home), "--seed", str(self.scenario.seed)]
+            for spawn in self.scenario.vehicles.spawn[first:first + count]:
+                cmd += ["--spawn", _fmt(spawn)]
+            if any(sim.wind_enu_mps):
+                cmd += ["--wind", _fmt(sim.wind_enu_mps)]
+            if sim.gust_std_mps > 0:
+                cmd += ["--gust", f"{sim.gust_std_mps:g}"]
+            cmds.append(cmd + list(self.extra_args))
+        return cmds
+
+    def endpoints(self) -> list[Endpoint]:
+        return vehicle_endpoints(self.base_port, self.scenario.vehicles.count)
+
+    def start(self) -> "SimVehicles":
+        for cmd in self.commands():
+            # Own process group: a Ctrl-C in the terminal reaches the coordinator, which lands the
+            # vehicles first and only then stops the simulators.
+            self.procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                               start_new_session=True))
+        return self
+
+    def check_alive(self) -> None:
+        for p in self.procs:
+            if p.poll() is not None:
+                err = p.stderr.read().decode(errors="replace").strip() if p.stderr else ""
+                raise RuntimeError(f"sim-vehicle exited with code {p.returncode}: {err.splitlines()[-1] if err else ''}")
+
+    def stop(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in self.procs:
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+            if p.stderr:
+                p.stderr.close()
+        self.procs.clear()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()

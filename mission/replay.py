@@ -1,0 +1,153 @@
+"""Rebuild a flight from its tlog: the trajectory every live report and `formation replay` use.
+
+A live UDP run computes its report from this same reconstruction of the received telemetry (not
+from an in-memory copy), so `formation replay flight.tlog` reproduces the live metrics exactly, and
+a tlog cut short by a crash replays up to its last complete message.
+
+Sampling rule: at each coordinator tick t_k = k / rate_hz of mission time, a vehicle's state is its
+latest LOCAL_POSITION_NED (and ATTITUDE) whose own clock (time_boot_ms) is at or before
+t0_i + t_k, where t0_i is that vehicle's clock at mission start. Positions are moved into the common
+ENU frame with each vehicle's local origin (``origins_enu``).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bridge.frames import geodetic_to_ned_offset, ned_to_enu
+from bridge.tlog import direction_of, read_tlog
+from mission.report import write_json_atomic
+from mission.trajectory import Trajectory
+
+# A vehicle whose newest sample is older than this (mission time) is not counted as flying.
+STALE_S = 1.0
+
+
+@dataclass(frozen=True)
+class FlightMeta:
+    """Sidecar of a tlog (flight.json): what is needed to turn raw telemetry back into the mission."""
+    config: str
+    overrides: dict
+    sysids: list[int]
+    origins_enu: list[list[float]]          # (N, 3) local origin of each vehicle in the common frame
+    t0_boot_s: list[float]                  # each vehicle's own clock at mission start, s
+    rate_hz: float
+    t_end_s: float | None = None            # mission time the flight ended (None: crashed mid-flight)
+    events: list[dict] = field(default_factory=list)
+    step_ms: list[float] = field(default_factory=list)
+
+    def save(self, path: str | Path) -> None:
+        write_json_atomic(path, asdict(self))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "FlightMeta":
+        data = json.loads(Path(path).read_text())
+        return cls(**data)
+
+
+def meta_path_for(tlog: str | Path) -> Path:
+    return Path(tlog).with_suffix(".json")
+
+
+@dataclass
+class _Series:
+    t: list = field(default_factory=list)
+    v: list = field(default_factory=list)
+
+    def arrays(self):
+        return np.asarray(self.t, dtype=float), np.asarray(self.v, dtype=float)
+
+
+def read_telemetry(tlog: str | Path, sysids: list[int]) -> dict:
+    """Per vehicle: LOCAL_POSITION_NED (t, [x y z vx vy vz]), ATTITUDE (t, [roll pitch]) and
+    GLOBAL_POSITION_INT (t, [lat lon alt]) in the vehicle's clock."""
+    index = {s: k for k, s in enumerate(sysids)}
+    local = [_Series() for _ in sysids]
+    att = [_Series() for _ in sysids]
+    glob = [_Series() for _ in sysids]
+    for rec in read_tlog(tlog, types={"LOCAL_POSITION_NED", "ATTITUDE", "GLOBAL_POSITION_INT"}):
+        msg = rec.msg
+        if direction_of(msg) != "in":
+            continue
+        k = index.get(msg.get_srcSystem())
+        if k is None:
+            continue
+        tb = msg.time_boot_ms * 1e-3
+        kind = msg.get_type()
+        if kind == "LOCAL_POSITION_NED":
+            local[k].t.append(tb)
+            local[k].v.append((msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
+        elif kind == "ATTITUDE":
+            att[k].t.append(tb)
+            att[k].v.append((msg.roll, msg.pitch))
+        else:
+            glob[k].t.append(tb)
+            glob[k].v.append((msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3))
+    return {"local": [s.arrays() for s in local], "attitude": [s.arrays() for s in att],
+            "global": [s.arrays() for s in glob]}
+
+
+def origins_from_global(telemetry: dict, home: tuple[float, float, float]) -> np.ndarray:
+    """Local origins in the common ENU frame from paired GLOBAL_POSITION_INT and LOCAL_POSITION_NED
+    (for logs without a sidecar: the common frame is then centred on ``home``)."""
+    origins = []
+    for (tl, vl), (tg, vg) in zip(telemetry["local"], telemetry["global"]):
+        if len(tl) == 0 or len(tg) == 0:
+            origins.append([np.nan, np.nan, np.nan])
+            continue
+        j = np.clip(np.searchsorted(tl, tg[0]), 0, len(tl) - 1)
+        global_ned = geodetic_to_ned_offset(*home, vg[0])
+        origins.append(ned_to_enu(global_ned - vl[j, :3]))
+    return np.asarray(origins, dtype=float)
+
+
+def _sample(t_series: np.ndarray, values: np.ndarray, t_query: np.ndarray, width: int):
+    """Latest sample at or before each query time; NaN before the first; also its age."""
+    if len(t_series) == 0:
+        return np.full((len(t_query), width), np.nan), np.full(len(t_query), np.inf)
+    # 1 us slack: clocks are whole milliseconds and tick times are sums of floats
+    idx = np.searchsorted(t_series, t_query + 1e-6, side="right") - 1
+    ok = idx >= 0
+    out = np.full((len(t_query), width), np.nan)
+    out[ok] = values[idx[ok]]
+    age = np.where(ok, t_query - t_series[np.maximum(idx, 0)], np.inf)
+    return out, age
+
+
+def trajectory_from_telemetry(telemetry: dict, meta: FlightMeta) -> Trajectory:
+    n = len(meta.sysids)
+    origins = np.asarray(meta.origins_enu, dtype=float).reshape(n, 3)
+    t_end = meta.t_end_s
+    if t_end is None:  # crashed mid-flight: as far as any vehicle's telemetry reaches
+        ends = [tl[-1] - t0 for (tl, _), t0 in zip(telemetry["local"], meta.t0_boot_s) if len(tl)]
+        t_end = max(ends) if ends else 0.0
+    ticks = np.arange(int(np.floor(t_end * meta.rate_hz + 1e-6)) + 1) / meta.rate_hz
+    pos = np.full((len(ticks), n, 3), np.nan)
+    vel = np.full((len(ticks), n, 3), np.nan)
+    tilt = np.full((len(ticks), n), np.nan)
+    active = np.zeros((len(ticks), n), dtype=bool)
+    for i in range(n):  # per vehicle, but each is one vectorised pass over its whole log
+        (tl, vl), (ta, va) = telemetry["local"][i], telemetry["attitude"][i]
+        q = meta.t0_boot_s[i] + ticks
+        loc, age = _sample(tl, vl, q, 6)
+        rp, _ = _sample(ta, va, q, 2)
+        pos[:, i] = ned_to_enu(loc[:, :3]) + origins[i]
+        vel[:, i] = ned_to_enu(loc[:, 3:])
+        tilt[:, i] = np.arccos(np.clip(np.cos(rp[:, 0]) * np.cos(rp[:, 1]), -1.0, 1.0))
+        active[:, i] = age <= STALE_S
+    for ev in meta.events:
+        if ev.get("event") == "lost" and 0 <= ev.get("vehicle", -1) < n:
+            active[ticks >= ev["t"], ev["vehicle"]] = False
+    ok = np.isfinite(pos).all(axis=2) & np.isfinite(tilt)
+    active &= ok
+    # Metrics skip inactive rows; keep the arrays finite for the plots.
+    pos = np.where(ok[..., None], pos, np.nan)
+    return Trajectory(t=ticks, pos=pos, vel=np.nan_to_num(vel), tilt=np.nan_to_num(tilt), active=active,
+                      step_ms=np.asarray(meta.step_ms, dtype=float), events=tuple(meta.events))
+
+
+def trajectory_from_tlog(tlog: str | Path, meta: FlightMeta) -> Trajectory:
+    return trajectory_from_telemetry(read_telemetry(tlog, meta.sysids), meta)
