@@ -1,0 +1,124 @@
+"""Constraint dynamics of the reference formation (method.md), unit mass per drone (M = I).
+
+    rho_e = |q_i - q_j|^2 - d_e^2,   J = d rho / d q  (E, 3N), 6 nonzeros per row
+    lambda = Ks rho + Kd J qdot,     qdd = f - c qdot - J^T lambda
+
+The constraint modes are stiff (rate ~ d^2 Ks: ~1500 1/s for the paper's triangle at Ks = 10,
+Kd = 5), so explicit integrators blow up at dt = 0.01. We integrate linearly-implicitly
+(backward Euler on velocity, with rho linearised at the new velocity,
+rho(q+) ~ rho + dt J v+):
+
+    [(1 + dt c) I + (dt Kd + dt^2 Ks) J^T J] v+ = v + dt (f - Ks J^T rho),   q+ = q + dt v+
+
+The matrix is symmetric positive definite for any gains and dt, so the step is unconditionally
+stable; it damps the stiff modes (numerical dissipation), which keeps the Lyapunov candidate
+V = 0.5 |qdot|^2 + 0.5 Ks |rho|^2 non-increasing without external forces.
+
+Solve: dense Cholesky for small fleets; otherwise a sparse LU of the matrix is cached and reused
+as the solver for later steps with iterative refinement (the matrix only changes as the
+formation rotates or deforms), refactored when refinement stops converging quickly.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+DENSE_MAX_DOF = 60        # 3N up to this: dense Cholesky beats sparse LU overhead
+REFINE_ITERS = 6
+REFINE_TOL = 1e-10
+
+
+def _block_ids(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row/column ids of the (E, 3, 3) blocks at (a, b), flattened in [edge, row, col] order."""
+    return np.repeat(a, 3, axis=1).ravel(), np.tile(b, (1, 3)).ravel()
+
+
+class ConstraintDynamics:
+    def __init__(self, n: int, edges: np.ndarray, desired: np.ndarray, ks: float, kd: float,
+                 drag: float = 0.0):
+        edges = np.asarray(edges, dtype=int).reshape(-1, 2)
+        desired = np.asarray(desired, dtype=float).reshape(-1)
+        if desired.shape[0] != edges.shape[0]:
+            raise ValueError(f"desired distances: need {edges.shape[0]}, got {desired.shape[0]}")
+        for name, val in (("ks", ks), ("kd", kd), ("drag", drag)):
+            if not np.isfinite(val) or val < 0:
+                raise ValueError(f"constraint dynamics {name} must be finite and >= 0, got {val!r}")
+        self.n, self.edges, self.desired = n, edges, desired
+        self.ks, self.kd, self.drag = float(ks), float(kd), float(drag)
+        e = edges.shape[0]
+        dof = 3 * n
+        i3 = 3 * edges[:, :1] + np.arange(3)                          # (E, 3) columns of vehicle i
+        j3 = 3 * edges[:, 1:] + np.arange(3)
+        # J with a fixed pattern; only .data changes
+        self._j_indices = np.concatenate([i3, j3], axis=1).ravel()
+        self._j_indptr = np.arange(0, 6 * e + 1, 6)
+        # A = a I + b J^T J: COO entries (diagonal, then per edge the 4 blocks of u u^T),
+        # summed into a fixed CSR pattern via np.bincount
+        blocks = [_block_ids(i3, i3), _block_ids(j3, j3), _block_ids(i3, j3), _block_ids(j3, i3)]
+        rows = np.concatenate([np.arange(dof)] + [r for r, _ in blocks])
+        cols = np.concatenate([np.arange(dof)] + [c for _, c in blocks])
+        keys, self._inverse = np.unique(rows * dof + cols, return_inverse=True)
+        self._keys = keys
+        self._a_indices = keys % dof
+        self._a_indptr = np.searchsorted(keys // dof, np.arange(dof + 1))
+        self._dense = dof <= DENSE_MAX_DOF
+        self._lu = None
+
+    # ---- constraint quantities ---------------------------------------------------------------
+    def residual(self, q: np.ndarray) -> np.ndarray:
+        """(E,) rho_e = |q_i - q_j|^2 - d_e^2."""
+        diff = q[self.edges[:, 0]] - q[self.edges[:, 1]]
+        return (diff ** 2).sum(axis=1) - self.desired ** 2
+
+    def jacobian(self, q: np.ndarray) -> sp.csr_matrix:
+        """Sparse (E, 3N) d rho / d q: 2 (q_i - q_j) at i, -2 (q_i - q_j) at j."""
+        u = 2.0 * (q[self.edges[:, 0]] - q[self.edges[:, 1]])
+        data = np.concatenate([u, -u], axis=1).ravel()
+        return sp.csr_matrix((data, self._j_indices, self._j_indptr), shape=(self.edges.shape[0], 3 * self.n))
+
+    def energy(self, q: np.ndarray, v: np.ndarray) -> float:
+        """Lyapunov candidate without the field: 0.5 |v|^2 + 0.5 Ks |rho|^2."""
+        rho = self.residual(q)
+        return float(0.5 * (v ** 2).sum() + 0.5 * self.ks * (rho ** 2).sum())
+
+    def constraint_force(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(N, 3) explicit constraint force -J^T (Ks rho + Kd J v) (for diagnostics and tests)."""
+        j = self.jacobian(q)
+        lam = self.ks * self.residual(q) + self.kd * (j @ v.ravel())
+        return -(j.T @ lam).reshape(-1, 3)
+
+    # ---- integration -------------------------------------------------------------------------
+    def _system(self, q: np.ndarray, dt: float) -> sp.csr_matrix:
+        u = 2.0 * (q[self.edges[:, 0]] - q[self.edges[:, 1]])
+        outer = (u[:, :, None] * u[:, None, :]).reshape(-1)           # (E*9,)
+        b = dt * self.kd + dt * dt * self.ks
+        vals = np.concatenate([np.full(3 * self.n, 1.0 + dt * self.drag), b * outer, b * outer, -b * outer, -b * outer])
+        data = np.bincount(self._inverse, weights=vals, minlength=self._keys.size)
+        return sp.csr_matrix((data, self._a_indices, self._a_indptr), shape=(3 * self.n, 3 * self.n))
+
+    def _solve(self, a: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray:
+        if self._dense:
+            return scipy.linalg.cho_solve(scipy.linalg.cho_factor(a.toarray(), check_finite=False), rhs,
+                                          check_finite=False)
+        if self._lu is not None:
+            x = self._lu.solve(rhs)
+            scale = np.linalg.norm(rhs) + 1e-300
+            for _ in range(REFINE_ITERS):
+                r = rhs - a @ x
+                if np.linalg.norm(r) <= REFINE_TOL * scale:
+                    return x
+                x = x + self._lu.solve(r)
+        self._lu = spla.splu(a.tocsc(), permc_spec="COLAMD")
+        return self._lu.solve(rhs)
+
+    def step(self, q: np.ndarray, v: np.ndarray, f_ext: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """One linearly-implicit step (module docstring): returns (q+, v+), both (N, 3)."""
+        if self.edges.shape[0] == 0:
+            v_new = (v + dt * f_ext) / (1.0 + dt * self.drag)
+            return q + dt * v_new, v_new
+        j = self.jacobian(q)
+        rhs = v.ravel() + dt * (f_ext.ravel() - self.ks * (j.T @ self.residual(q)))
+        v_new = self._solve(self._system(q, dt), rhs).reshape(-1, 3)
+        return q + dt * v_new, v_new

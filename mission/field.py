@@ -1,0 +1,132 @@
+"""3D artificial potential field (method.md), vectorised over N drones x O obstacles.
+
+Forces are accelerations on a unit-mass reference drone, ENU, force = -grad U:
+- attractive: U_a = 0.5 eps (rho_xy^m + kp rho_z^k), rho_xy / rho_z the horizontal / vertical
+  distance to the drone's own goal (target + slot offset).
+- horizontal repulsion: U_r = 0.5 eta (Ko/rho - Ko/D_L)^2 for 0 < rho < D_L, rho the planar
+  distance to the obstacle's cross-section outline at the drone's altitude; the force
+  eta (Ko/rho - Ko/D_L) Ko/rho^2 points along the outward planar normal. rho is floored at
+  RHO_MIN so the force stays finite; inside (rho <= 0) an extra inside_gain * |rho| outward push
+  (the paper's constant K_s potential inside gives no force, so it is not used).
+- vertical virtual field (ours; the paper names it without a formula):
+      F_z = vertical_gain * max_o [ w_h * w_v * w_a ]
+      w_h = clip(1 - rho_fp / D_L, 0, 1)^2     rho_fp: planar distance to the obstacle's footprint
+                                                (1 over the footprint), fades out at D_L
+      w_v = clip((top + margin - z) / margin, 0, 1)   1 up to the top, 0 at top + margin
+      w_a = clip(u_goal . u_to_obstacle, 0, 1)  only while the obstacle is ahead (horizontally)
+  so a drone approaching an obstacle it cannot get around climbs over it, and the push stops
+  once it is above top + margin or has passed.
+- local minima: a drone is stalled when its speed < stall_speed, it is farther than
+  STALL_GOAL_DIST_M from its goal and its horizontal attraction and repulsion oppose (angle >
+  120 deg). Stalled for stall_time_s -> the vortex of its nearest obstacle switches on, with a
+  direction chosen once for the whole formation: pass on the side away from the obstacle centre
+  relative to the centroid->goal line; to the right (counter-clockwise around it seen from above) when
+  the obstacle is exactly on that line. Vortex force on every drone within D_L of that obstacle:
+  vortex_gain * (1 - rho/D_L) along the tangent. It switches off once no drone is within D_L.
+  Everything is a function of the state, so runs are deterministic.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from mission.config import FieldParams
+from mission.obstacles import Obstacles
+
+RHO_MIN = 0.05            # m, floor of the repulsion distance (finite force at the surface)
+STALL_GOAL_DIST_M = 2.0   # a drone this close to its goal is arriving, not stalled
+STALL_COS = -0.5          # attraction/repulsion opposition threshold (cos 120 deg)
+
+
+class Field:
+    def __init__(self, params: FieldParams, obstacles: Obstacles, n: int):
+        self.p = params
+        self.obs = obstacles
+        self.stall_time = np.zeros(n)               # s each drone has been stalled (full index)
+        self.vortex = np.zeros(obstacles.n, int)    # per obstacle: 0 off, +1 / -1 direction
+
+    def attractive(self, q: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        p = self.p
+        e = q - goals
+        rxy = np.sqrt(e[:, 0] ** 2 + e[:, 1] ** 2)
+        rz = np.abs(e[:, 2])
+        # d/dq of 0.5 eps rho^m = 0.5 eps m rho^(m-2) e  (guarded at rho = 0 for m < 2)
+        cxy = 0.5 * p.eps * p.m * np.where(rxy > 1e-9, np.maximum(rxy, 1e-9) ** (p.m - 2.0), 0.0 if p.m > 2 else 1.0)
+        cz = 0.5 * p.eps * p.kp * p.k * np.where(rz > 1e-9, np.maximum(rz, 1e-9) ** (p.k - 2.0), 0.0 if p.k > 2 else 1.0)
+        return -np.stack([cxy * e[:, 0], cxy * e[:, 1], cz * e[:, 2]], axis=1)
+
+    def repulsive(self, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Horizontal repulsion (N, 3), plus the planar distances (N, O) and normals (N, O, 2)."""
+        p = self.p
+        out = np.zeros_like(q)
+        if self.obs.n == 0:
+            return out, np.full((q.shape[0], 0), np.inf), np.zeros((q.shape[0], 0, 2))
+        pq = self.obs.planar(q, t)
+        rho = pq.rho
+        rc = np.maximum(rho, RHO_MIN)
+        mag = np.where(rho < p.d_l, p.eta * (p.ko / rc - p.ko / p.d_l) * p.ko / rc ** 2, 0.0)
+        mag = mag + np.where(rho <= 0.0, p.inside_gain * -np.minimum(rho, 0.0), 0.0)
+        out[:, :2] = (mag[..., None] * pq.normal).sum(axis=1)
+        return out, rho, pq.normal
+
+    def vertical(self, q: np.ndarray, goals: np.ndarray, t: float) -> np.ndarray:
+        p = self.p
+        out = np.zeros_like(q)
+        if p.vertical_gain == 0.0 or self.obs.n == 0:
+            return out
+        rho_fp, n_fp = self.obs.footprint_planar(q, t)
+        w_h = np.clip(1.0 - rho_fp / p.d_l, 0.0, 1.0) ** 2
+        top = self.obs.top(t)
+        w_v = np.clip((top[None, :] + p.vertical_margin_m - q[:, 2:3]) / p.vertical_margin_m, 0.0, 1.0)
+        g = goals[:, :2] - q[:, :2]
+        u = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
+        w_a = np.clip(-(u[:, None, :] * n_fp).sum(axis=2), 0.0, 1.0)
+        out[:, 2] = p.vertical_gain * (w_h * w_v * w_a).max(axis=1)
+        return out
+
+    def force(self, q: np.ndarray, v: np.ndarray, goals: np.ndarray, t: float, dt: float,
+              idx: np.ndarray) -> np.ndarray:
+        """Total field acceleration (N_active, 3) at reference positions q, velocities v.
+
+        idx: full vehicle indices of the rows (stall timers are kept per vehicle); advances
+        the stall timers by dt and switches vortices on/off (module docstring).
+        """
+        p = self.p
+        f_att = self.attractive(q, goals)
+        f_rep, rho, normal = self.repulsive(q, t)
+        f = f_att + f_rep + self.vertical(q, goals, t)
+        if self.obs.n == 0 or p.vortex_gain == 0.0:
+            return f
+        near = rho < p.d_l                                            # (N, O)
+        # stall detection
+        a_xy, r_xy = f_att[:, :2], f_rep[:, :2]
+        opposing = (a_xy * r_xy).sum(axis=1) < STALL_COS * np.linalg.norm(a_xy, axis=1) * np.linalg.norm(r_xy, axis=1)
+        far = np.linalg.norm(q - goals, axis=1) > STALL_GOAL_DIST_M
+        stalled = (np.linalg.norm(v, axis=1) < p.stall_speed_mps) & far & opposing & near.any(axis=1)
+        self.stall_time[idx] = np.where(stalled, self.stall_time[idx] + dt, 0.0)
+        triggered = self.stall_time[idx] >= p.stall_time_s
+        if triggered.any():
+            nearest = np.argmin(rho[triggered], axis=1)
+            new = np.unique(nearest[self.vortex[nearest] == 0])
+            if new.size:
+                self.vortex[new] = self._direction(q, goals, t, new)
+        self.vortex[~near.any(axis=0)] = 0
+        active = self.vortex != 0
+        if active.any():
+            tangent = np.stack([-normal[..., 1], normal[..., 0]], axis=2) * self.vortex[None, :, None]
+            w = np.where(near & active[None, :], np.clip(1.0 - rho / p.d_l, 0.0, 1.0), 0.0)
+            f[:, :2] += p.vortex_gain * (w[..., None] * tangent).sum(axis=1)
+        return f
+
+    def _direction(self, q: np.ndarray, goals: np.ndarray, t: float, obs_idx: np.ndarray) -> np.ndarray:
+        """Vortex sign per obstacle: +1 = counter-clockwise normal rotation = pass on the right."""
+        c = q[:, :2].mean(axis=0)
+        u = goals[:, :2].mean(axis=0) - c
+        w = self.obs.centers(t)[obs_idx, :2] - c
+        lateral = u[0] * w[:, 1] - u[1] * w[:, 0]                    # > 0: obstacle left of the line
+        return np.where(lateral >= 0.0, 1, -1)
+
+    def keep(self, idx: np.ndarray) -> None:
+        """Reset the stall timers of vehicles leaving the formation (reconfiguration)."""
+        mask = np.ones(self.stall_time.size, bool)
+        mask[idx] = False
+        self.stall_time[mask] = 0.0
