@@ -1,0 +1,71 @@
+"""ArduPilot Copter: mode numbers, GUIDED entry with NAV_TAKEOFF, float parameters, stream requests."""
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from bridge.autopilots.base import AutopilotStrategy
+
+if TYPE_CHECKING:
+    from bridge.link import VehicleLink
+
+_COPTER_MODES: dict[int, str] = dict(mavutil.mode_mapping_acm)
+_COPTER_NUMBERS = {name: num for num, name in _COPTER_MODES.items()}
+
+
+class ArduCopterStrategy(AutopilotStrategy):
+    name = "ArduPilot Copter"
+    autopilot_id = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    offboard_mode = "GUIDED"
+    hold_mode = "BRAKE"
+    land_mode = "LAND"
+    land_params = (0.0, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0)  # lat/lon 0 = current position
+    # GUIDED type_masks 3576 (pos), 3527 (vel), 3520 (pos+vel), 3072 (pos+vel+acc)
+    setpoint_parts = frozenset({(True, False, False), (False, True, False), (True, True, False),
+                                (True, True, True)})
+    setpoint_loss = "position targets are held; velocity/acceleration targets stop after GUID_TIMEOUT"
+    takeoff_tolerance = 0.9   # take-off done at this fraction of the commanded altitude
+
+    def decode_mode(self, base_mode: int, custom_mode: int) -> str:
+        return _COPTER_MODES.get(custom_mode, f"MODE{custom_mode}")
+
+    def mode_params(self, mode: str) -> tuple[float, float, float]:
+        try:
+            num = _COPTER_NUMBERS[mode]
+        except KeyError:
+            raise ValueError(f"ArduPilot Copter has no mode {mode!r} "
+                             f"(known: {', '.join(sorted(_COPTER_NUMBERS))})") from None
+        return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(num), 0.0
+
+    def encode_param(self, value: float, param_type: int) -> float:
+        return float(value)  # ArduPilot casts ints to float on the wire
+
+    def decode_param(self, raw: float, param_type: int) -> float:
+        return float(round(raw)) if param_type in self._INT_TYPES else float(raw)
+
+    def request_streams(self, link: "VehicleLink", rate_hz: float) -> list[str]:
+        # ArduPilot sends little on a non-GCS port: ask both ways (newer firmware honours
+        # SET_MESSAGE_INTERVAL, older only REQUEST_DATA_STREAM, which has no reply).
+        link.send_msg(link.mav.request_data_stream_encode(
+            link.sysid, 1, mavlink.MAV_DATA_STREAM_ALL, max(1, int(round(rate_hz))), 1))
+        return super().request_streams(link, rate_hz)
+
+    def takeoff(self, link: "VehicleLink", alt_m: float) -> None:
+        link.command(mavlink.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, math.nan, 0, 0, float(alt_m)])
+
+    def start_offboard(self, link: "VehicleLink", timeout_s: float) -> None:
+        link.set_mode(self.offboard_mode, timeout_s)
+
+    def engage(self, link: "VehicleLink", takeoff_alt_m: float, timeout_s: float) -> None:
+        """GUIDED, arm, NAV_TAKEOFF to takeoff_alt_m, wait for it, then hold there by setpoint."""
+        link.set_mode(self.offboard_mode, timeout_s)
+        if not link.telemetry().armed:
+            link.arm()
+        self.takeoff(link, takeoff_alt_m)
+        z0 = link.telemetry().pos_enu[2]
+        link.wait_until(lambda t: t.pos_enu[2] - z0 >= self.takeoff_tolerance * takeoff_alt_m,
+                        timeout_s, f"take-off to {takeoff_alt_m:.1f} m")
+        link.hold_here()

@@ -1,0 +1,131 @@
+"""What differs between autopilot dialects, behind one interface.
+
+A strategy knows how a dialect encodes flight modes and parameters, which
+SET_POSITION_TARGET_LOCAL_NED type_masks it accepts, how it wants telemetry streams requested,
+when a vehicle counts as ready (position fix), and the command sequences that take a vehicle
+from the ground to external setpoint control. It talks to the vehicle only through the link's
+public methods (``command``, ``set_mode``, ``set_param``, ``send_setpoint``, ``wait_until`` ...),
+so the same strategy serves any transport.
+"""
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING, ClassVar
+
+from pymavlink.dialects.v20 import common as mavlink
+
+if TYPE_CHECKING:  # the link imports the strategies; strategies only call back into it
+    from bridge.link import Telemetry, VehicleLink
+
+# SET_POSITION_TARGET_LOCAL_NED.type_mask bits (POSITION_TARGET_TYPEMASK): a set bit = ignore.
+_POS_BITS = 0b111
+_VEL_BITS = 0b111 << 3
+_ACC_BITS = 0b111 << 6
+_YAW_BIT = 1 << 10
+_YAW_RATE_BIT = 1 << 11
+
+
+def type_mask_for(pos: bool, vel: bool, acc: bool, yaw: bool) -> int:
+    """The type_mask that uses exactly the given setpoint parts (yaw rate always ignored)."""
+    mask = _YAW_RATE_BIT
+    if not pos:
+        mask |= _POS_BITS
+    if not vel:
+        mask |= _VEL_BITS
+    if not acc:
+        mask |= _ACC_BITS
+    if not yaw:
+        mask |= _YAW_BIT
+    return mask
+
+
+def parts_name(pos: bool, vel: bool, acc: bool) -> str:
+    return "+".join(n for n, on in (("position", pos), ("velocity", vel), ("acceleration", acc)) if on) or "nothing"
+
+
+class AutopilotStrategy(ABC):
+    """Subclasses fill the class attributes and the dialect-specific methods."""
+
+    name: ClassVar[str]
+    autopilot_id: ClassVar[int]
+    offboard_mode: ClassVar[str]          # the mode in which external setpoints are followed
+    hold_mode: ClassVar[str]
+    land_mode: ClassVar[str]
+    land_params: ClassVar[tuple[float, ...]]   # MAV_CMD_NAV_LAND param1..7 for 'here'
+    # (pos, vel, acc) combinations the dialect follows; yaw can be added to each when yaw_ok
+    setpoint_parts: ClassVar[frozenset[tuple[bool, bool, bool]]]
+    yaw_ok: ClassVar[bool] = True
+    min_setpoint_rate_hz: ClassVar[float] = 2.0
+    setpoint_loss: ClassVar[str]          # what the autopilot does when setpoints stop (for reports)
+    # Int parameters are sent as floats on the wire; how is dialect-specific.
+    _INT_TYPES = frozenset({mavlink.MAV_PARAM_TYPE_UINT8, mavlink.MAV_PARAM_TYPE_INT8,
+                            mavlink.MAV_PARAM_TYPE_UINT16, mavlink.MAV_PARAM_TYPE_INT16,
+                            mavlink.MAV_PARAM_TYPE_UINT32, mavlink.MAV_PARAM_TYPE_INT32})
+
+    # ---- modes ---------------------------------------------------------------------------
+    @abstractmethod
+    def decode_mode(self, base_mode: int, custom_mode: int) -> str:
+        """HEARTBEAT base_mode/custom_mode to a mode name (e.g. 'OFFBOARD', 'GUIDED')."""
+
+    @abstractmethod
+    def mode_params(self, mode: str) -> tuple[float, float, float]:
+        """param1..3 of MAV_CMD_DO_SET_MODE for a mode name; ValueError for an unknown name."""
+
+    # ---- setpoints -----------------------------------------------------------------------
+    def type_mask(self, pos: bool, vel: bool, acc: bool, yaw: bool) -> int:
+        if (pos, vel, acc) not in self.setpoint_parts:
+            ok = ", ".join(sorted(parts_name(*p) for p in self.setpoint_parts))
+            raise ValueError(f"{self.name} does not follow a {parts_name(pos, vel, acc)} setpoint "
+                             f"(supported: {ok})")
+        return type_mask_for(pos, vel, acc, yaw and self.yaw_ok)
+
+    # ---- parameters ----------------------------------------------------------------------
+    @abstractmethod
+    def encode_param(self, value: float, param_type: int) -> float:
+        """A parameter value as the float that goes into PARAM_SET.param_value."""
+
+    @abstractmethod
+    def decode_param(self, raw: float, param_type: int) -> float:
+        """PARAM_VALUE.param_value back to the parameter's value."""
+
+    # ---- streams and readiness -----------------------------------------------------------
+    def request_streams(self, link: "VehicleLink", rate_hz: float) -> list[str]:
+        """Ask for position/attitude at rate_hz and the status messages at up to 2 Hz.
+
+        A refused interval is not fatal (the vehicle may stream it anyway); the refusals are
+        returned and recorded as link events.
+        """
+        from bridge.link import CommandError  # the link module imports this one
+        fast = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE,
+                mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
+        slow = (mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+                mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+                mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+        refused = []
+        for msg_id, hz in [(m, rate_hz) for m in fast] + [(m, min(rate_hz, 2.0)) for m in slow]:
+            try:
+                link.set_message_interval(msg_id, hz)
+            except CommandError as e:
+                refused.append(str(e))
+                link.note("stream_refused", str(e))
+        return refused
+
+    def is_ready(self, tel: "Telemetry") -> bool:
+        """A position fix: local position and a 3D GPS fix (or a global position) are known."""
+        have_local = math.isfinite(tel.pos_ned[0])
+        have_fix = tel.gps_fix_type >= 3 or math.isfinite(tel.global_lla[0])
+        return have_local and have_fix
+
+    # ---- sequences -----------------------------------------------------------------------
+    @abstractmethod
+    def takeoff(self, link: "VehicleLink", alt_m: float) -> None:
+        """Command a take-off to alt_m above the ground (vehicle armed, in the right mode)."""
+
+    @abstractmethod
+    def start_offboard(self, link: "VehicleLink", timeout_s: float) -> None:
+        """Switch into the mode that follows external setpoints and confirm it from HEARTBEAT."""
+
+    @abstractmethod
+    def engage(self, link: "VehicleLink", takeoff_alt_m: float, timeout_s: float) -> None:
+        """From armed-able on the ground to following setpoints (the fleet's start sequence)."""

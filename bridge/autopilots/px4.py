@@ -1,0 +1,94 @@
+"""PX4 multicopter: custom_mode main/sub encoding, OFFBOARD entry, bytewise int parameters."""
+from __future__ import annotations
+
+import math
+import struct
+from typing import TYPE_CHECKING
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from bridge.autopilots.base import AutopilotStrategy
+
+if TYPE_CHECKING:
+    from bridge.link import VehicleLink
+
+# px4_custom_mode.h: custom_mode = main_mode << 16 | sub_mode << 24
+_MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
+         7: "STABILIZED", 8: "RATTITUDE"}
+_AUTO_SUB = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
+             7: "RTGS", 8: "FOLLOW_TARGET", 9: "PRECLAND"}
+_MODES: dict[str, tuple[int, int]] = {name: (main, 0) for main, name in _MAIN.items() if main != 4}
+_MODES.update({f"AUTO.{name}": (4, sub) for sub, name in _AUTO_SUB.items()})
+
+# PX4 stores 32-bit ints bit for bit inside the float param_value ("bytewise" encoding).
+_PX4_INT_TYPES = frozenset({mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32,
+                            mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_UINT16,
+                            mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT8})
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    return (main << 16) | (sub << 24)
+
+
+class PX4Strategy(AutopilotStrategy):
+    name = "PX4"
+    autopilot_id = mavlink.MAV_AUTOPILOT_PX4
+    offboard_mode = "OFFBOARD"
+    hold_mode = "AUTO.LOITER"
+    land_mode = "AUTO.LAND"
+    land_params = (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan)  # NaN = current position
+    setpoint_parts = frozenset({(True, False, False), (False, True, False), (False, False, True),
+                                (True, True, False), (True, True, True)})
+    setpoint_loss = "after COM_OF_LOSS_T without setpoints: failsafe per COM_OBL_RC_ACT (hold, then land)"
+    # PX4 wants the stream running for a while before it accepts OFFBOARD (vehicle seconds).
+    offboard_prestream_s = 1.0
+
+    def decode_mode(self, base_mode: int, custom_mode: int) -> str:
+        if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return "UNKNOWN"
+        main = (custom_mode >> 16) & 0xFF
+        sub = (custom_mode >> 24) & 0xFF
+        if main == 4:
+            return f"AUTO.{_AUTO_SUB.get(sub, f'SUB{sub}')}"
+        return _MAIN.get(main, f"MAIN{main}")
+
+    def mode_params(self, mode: str) -> tuple[float, float, float]:
+        try:
+            main, sub = _MODES[mode]
+        except KeyError:
+            raise ValueError(f"PX4 has no mode {mode!r} (known: {', '.join(sorted(_MODES))})") from None
+        return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub)
+
+    def encode_param(self, value: float, param_type: int) -> float:
+        if param_type in _PX4_INT_TYPES:
+            return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        return float(value)
+
+    def decode_param(self, raw: float, param_type: int) -> float:
+        if param_type in _PX4_INT_TYPES:
+            return struct.unpack("<i", struct.pack("<f", raw))[0]
+        return float(raw)
+
+    def takeoff(self, link: "VehicleLink", alt_m: float) -> None:
+        # As MAVSDK does: the altitude goes through MIS_TAKEOFF_ALT; NaN params mean "current/default".
+        link.set_param("MIS_TAKEOFF_ALT", float(alt_m))
+        link.command(mavlink.MAV_CMD_NAV_TAKEOFF, [-1.0, 0, 0, math.nan, math.nan, math.nan, math.nan])
+
+    def start_offboard(self, link: "VehicleLink", timeout_s: float) -> None:
+        if not link.streaming:
+            link.hold_here()
+        link.wait_setpoint_stream(self.offboard_prestream_s, timeout_s)
+        link.set_mode(self.offboard_mode, timeout_s)
+
+    def engage(self, link: "VehicleLink", takeoff_alt_m: float, timeout_s: float) -> None:
+        """Stream the current position, arm on the ground, switch to OFFBOARD.
+
+        The vehicle stays on the ground until the setpoints (the formation reference) lift it,
+        so takeoff_alt_m is not used: PX4 takes off by following the setpoints.
+        """
+        if not link.streaming:
+            link.hold_here()
+        link.wait_setpoint_stream(self.offboard_prestream_s, timeout_s)
+        if not link.telemetry().armed:
+            link.arm()
+        link.set_mode(self.offboard_mode, timeout_s)

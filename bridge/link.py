@@ -1,0 +1,847 @@
+"""MAVLink vehicle links over pymavlink.
+
+``MavConnection`` owns one pymavlink connection (udpin/udpout/tcp/serial URL) and one receive
+thread; it demultiplexes frames by source system id to ``VehicleLink`` objects, so several
+vehicles behind one port (a router, a multi-vehicle simulator) are told apart. Malformed frames
+are dropped and counted, never raised. On ``udpin`` each vehicle is answered at the address it
+was last heard from (pymavlink alone would send every frame to every peer).
+
+``VehicleLink`` is one vehicle: a telemetry cache (``telemetry()`` returns a frozen snapshot),
+link statistics, an event list, commands with COMMAND_ACK handling, retries and timeouts
+(``CommandError`` names the vehicle, the command and the result), parameters in the dialect's
+encoding, actions (arm, takeoff, land, hold, offboard/guided via the autopilot strategy) and
+setpoints in the vehicle's LOCAL frame given in ENU (converted to NED by bridge.frames).
+
+Timeouts here are wall-clock bounds on waiting for a reply, never a model of vehicle time; the
+vehicle's own clock (time_boot_ms) is exposed as ``Telemetry.clock_s``.
+"""
+from __future__ import annotations
+
+import math
+import os
+import select
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")  # before mavutil picks its wire protocol
+from pymavlink import mavutil  # noqa: E402
+
+from bridge.autopilots import AutopilotStrategy, UnsupportedAutopilot, strategy_for  # noqa: E402
+from bridge.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
+from bridge.tlog import GCS_COMPID, GCS_SYSID, TlogWriter  # noqa: E402
+
+if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # someone imported mavutil in v1 mode first
+    mavutil.set_dialect(mavutil.current_dialect)
+mavlink = mavutil.mavlink
+
+_LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
+_NAN3 = (math.nan, math.nan, math.nan)
+
+
+class LinkError(RuntimeError):
+    """Base of every error raised by a vehicle link."""
+
+
+class CommandError(LinkError):
+    """A command (or parameter/mode request) failed; names the vehicle, command and result."""
+
+    def __init__(self, sysid: int, command: str, result: str, detail: str = ""):
+        self.sysid, self.command, self.result, self.detail = sysid, command, result, detail
+        msg = f"vehicle {sysid}: {command} failed: {result}"
+        super().__init__(msg + (f" ({detail})" if detail else ""))
+
+
+class LinkTimeout(LinkError):
+    """A state the caller waited for was not reached in time."""
+
+
+def command_name(command: int) -> str:
+    entry = mavlink.enums["MAV_CMD"].get(command)
+    return entry.name if entry is not None else f"MAV_CMD {command}"
+
+
+def result_name(result: int) -> str:
+    entry = mavlink.enums["MAV_RESULT"].get(result)
+    return entry.name.removeprefix("MAV_RESULT_") if entry is not None else f"RESULT {result}"
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """How to talk to vehicles; times are wall-clock seconds."""
+    gcs_sysid: int = GCS_SYSID
+    gcs_compid: int = GCS_COMPID
+    signing_key: bytes | None = None          # 32 bytes; MAVLink 2 signing of everything we send
+    heartbeat_timeout_s: float = 3.0          # no HEARTBEAT for this long -> vehicle lost
+    command_timeout_s: float = 1.0            # per attempt
+    command_retries: int = 3                  # resends after the first attempt
+    stream_rate_hz: float = 50.0              # LOCAL_POSITION_NED / ATTITUDE rate we ask for
+    keepalive_hz: float = 20.0                # resend the last setpoint this often when idle
+    gcs_heartbeat_hz: float = 1.0
+
+    def __post_init__(self):
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            raise ValueError(f"signing_key must be 32 bytes, got {len(self.signing_key)}")
+        for name in ("heartbeat_timeout_s", "command_timeout_s", "stream_rate_hz", "keepalive_hz",
+                     "gcs_heartbeat_hz"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"LinkConfig.{name} must be a positive number, got {v!r}")
+        if self.command_retries < 0:
+            raise ValueError(f"LinkConfig.command_retries must be >= 0, got {self.command_retries}")
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """A snapshot of one vehicle. NaN = not heard yet. Local frame = the vehicle's own origin."""
+    sysid: int
+    autopilot: str
+    mode: str
+    armed: bool
+    landed_state: str
+    pos_ned: np.ndarray           # (3,) m, LOCAL_POSITION_NED
+    vel_ned: np.ndarray
+    pos_enu: np.ndarray           # (3,) m, the same in ENU
+    vel_enu: np.ndarray
+    roll: float                   # rad (NED body attitude)
+    pitch: float
+    yaw_ned: float                # rad, clockwise from north
+    tilt: float                   # rad, angle between body z and vertical
+    battery_v: float
+    battery_pct: float
+    gps_fix_type: int
+    global_lla: np.ndarray        # (3,) lat deg, lon deg, alt m AMSL (GLOBAL_POSITION_INT)
+    home_lla: np.ndarray          # (3,) HOME_POSITION
+    home_local_ned: np.ndarray    # (3,) HOME_POSITION x, y, z: home in the vehicle's local frame
+    clock_s: float                # vehicle clock, s since its boot (latest time_boot_ms)
+    pos_clock_s: float            # vehicle clock of the latest LOCAL_POSITION_NED
+    last_heard: float             # wall time.monotonic() of the last frame
+    lost: bool                    # no HEARTBEAT for heartbeat_timeout_s
+
+    @property
+    def finite(self) -> bool:
+        return bool(np.all(np.isfinite(self.pos_ned)) and np.all(np.isfinite(self.vel_ned))
+                    and math.isfinite(self.tilt))
+
+
+@dataclass
+class LinkStats:
+    received: int = 0
+    lost: int = 0                 # by sequence-number gaps
+    bad: int = 0                  # bad CRC / parse errors / bad signature attributed to this vehicle
+    sent: int = 0
+    setpoints: int = 0
+    keepalives: int = 0
+    command_retries: int = 0
+    command_failures: int = 0
+    max_setpoint_gap_s: float = 0.0   # wall gap between consecutive send_setpoint calls
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class Event:
+    t_wall: float                 # time.time()
+    clock_s: float                # vehicle clock at the event (NaN if unknown)
+    sysid: int
+    name: str                     # armed, disarmed, mode, lost, regained, landed, in_air, ...
+    detail: str = ""
+
+
+@dataclass
+class _Pending:
+    result: int | None = None
+    progress: bool = False
+
+
+@dataclass
+class _Setpoint:
+    mask: int
+    pos: tuple = _NAN3
+    vel: tuple = _NAN3
+    acc: tuple = _NAN3
+    yaw: float = 0.0
+
+
+class VehicleLink:
+    """One vehicle behind a MavConnection. Create with ``MavConnection.vehicle(sysid)``."""
+
+    def __init__(self, conn: "MavConnection", sysid: int):
+        self.conn = conn
+        self.sysid = sysid
+        self.name = f"vehicle {sysid}"
+        self.cfg = conn.cfg
+        self.strategy: AutopilotStrategy | None = None
+        self.strategy_error: UnsupportedAutopilot | None = None
+        self.stats = LinkStats()
+        self.events: list[Event] = []
+        self.statustext: deque[tuple[float, int, str]] = deque(maxlen=32)
+        self._cv = threading.Condition()
+        self._cmd_lock = threading.Lock()    # one command in flight per vehicle
+        self._pending: dict[int, _Pending] = {}
+        self._params: dict[str, tuple[float, int]] = {}
+        self._param_waits: set[str] = set()
+        self._listeners: list[threading.Condition] = []
+        self._last_seq: dict[int, int] = {}
+        # telemetry cache (written by the receive thread under _cv)
+        self._autopilot = "unknown"
+        self._base_mode = 0
+        self._mode = "UNKNOWN"
+        self._armed = False
+        self._landed = "UNDEFINED"
+        self._pos_ned = np.full(3, np.nan)
+        self._vel_ned = np.full(3, np.nan)
+        self._att = (math.nan, math.nan, math.nan)
+        self._batt = (math.nan, math.nan)
+        self._fix = 0
+        self._global = np.full(3, np.nan)
+        self._home = np.full(3, np.nan)
+        self._home_local = np.full(3, np.nan)
+        self._clock = math.nan
+        self._pos_clock = math.nan
+        self._last_heard = math.nan
+        self._last_hb = math.nan
+        self._lost = False
+        # setpoint stream
+        self._sp: _Setpoint | None = None
+        self._sp_last_wall = math.nan       # last time any setpoint frame went out
+        self._sp_user_wall = math.nan       # last send_setpoint() call
+        self._sp_stream_clock0 = math.nan   # vehicle clock when the current stream started
+        self._t0 = time.monotonic()
+
+    # ------------------------------------------------------------------ receive side
+    def _event(self, name: str, detail: str = "") -> None:
+        self.events.append(Event(time.time(), self._clock, self.sysid, name, detail))
+
+    def note(self, name: str, detail: str = "") -> None:
+        """Record an event from outside the receive thread (fleet, strategies)."""
+        with self._cv:
+            self._event(name, detail)
+
+    def add_listener(self, cv: threading.Condition) -> None:
+        """Notify cv whenever new telemetry arrived (the fleet waits on one condition)."""
+        self._listeners.append(cv)
+
+    def _count_seq(self, msg) -> None:
+        comp, seq = msg.get_srcComponent(), msg.get_seq()
+        last = self._last_seq.get(comp)
+        if last is not None:
+            gap = (seq - last - 1) % 256
+            # a large "gap" is more likely a reordered/duplicated frame than 200 lost ones
+            if 0 < gap < 128:
+                self.stats.lost += gap
+        self._last_seq[comp] = seq
+
+    def _handle(self, msg) -> None:
+        """Update the cache from one frame (receive thread)."""
+        mtype = msg.get_type()
+        now = time.monotonic()
+        with self._cv:
+            self.stats.received += 1
+            self._count_seq(msg)
+            self._last_heard = now
+            tb = getattr(msg, "time_boot_ms", None)
+            if tb is not None and mtype != "SET_POSITION_TARGET_LOCAL_NED":
+                c = tb * 1e-3
+                if math.isfinite(self._clock) and c < self._clock - 1.0:
+                    self._event("reboot", f"clock went back from {self._clock:.1f} s to {c:.1f} s")
+                self._clock = c
+            handler = _HANDLERS.get(mtype)
+            if handler is not None:
+                handler(self, msg)
+            self._cv.notify_all()
+        for cv in self._listeners:
+            with cv:
+                cv.notify_all()
+
+    def _on_heartbeat(self, m) -> None:
+        if m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+            return  # a GCS, camera or gimbal sharing the system id
+        self._last_hb = time.monotonic()
+        if self._lost:
+            self._lost = False
+            self._event("regained")
+        if self.strategy is None and self.strategy_error is None:
+            try:
+                self.strategy = strategy_for(m.autopilot, self.sysid)
+                self._autopilot = self.strategy.name
+                self._event("heartbeat", self.strategy.name)
+            except UnsupportedAutopilot as e:
+                self.strategy_error = e
+                self._event("unsupported", str(e))
+        self._base_mode = m.base_mode
+        armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        if armed != self._armed:
+            self._armed = armed
+            self._event("armed" if armed else "disarmed")
+        if self.strategy is not None:
+            mode = self.strategy.decode_mode(m.base_mode, m.custom_mode)
+            if mode != self._mode:
+                self._mode = mode
+                self._event("mode", mode)
+
+    def _on_local(self, m) -> None:
+        self._pos_ned = np.array([m.x, m.y, m.z], dtype=float)
+        self._vel_ned = np.array([m.vx, m.vy, m.vz], dtype=float)
+        self._pos_clock = m.time_boot_ms * 1e-3
+
+    def _on_attitude(self, m) -> None:
+        self._att = (m.roll, m.pitch, m.yaw)
+
+    def _on_ext_state(self, m) -> None:
+        landed = _LANDED.get(m.landed_state, "UNDEFINED")
+        if landed != self._landed:
+            self._landed = landed
+            self._event({"ON_GROUND": "landed", "IN_AIR": "in_air"}.get(landed, landed.lower()))
+
+    def _on_sys_status(self, m) -> None:
+        v = m.voltage_battery * 1e-3 if m.voltage_battery != 65535 else math.nan
+        pct = float(m.battery_remaining) if m.battery_remaining >= 0 else math.nan
+        self._batt = (v, pct)
+
+    def _on_battery(self, m) -> None:
+        volts = [c for c in m.voltages if c != 65535]
+        v = sum(volts) * 1e-3 if volts else self._batt[0]
+        pct = float(m.battery_remaining) if m.battery_remaining >= 0 else self._batt[1]
+        self._batt = (v, pct)
+
+    def _on_gps(self, m) -> None:
+        self._fix = int(m.fix_type)
+
+    def _on_global(self, m) -> None:
+        self._global = np.array([m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3])
+
+    def _on_home(self, m) -> None:
+        self._home = np.array([m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3])
+        self._home_local = np.array([m.x, m.y, m.z], dtype=float)
+
+    def _on_ack(self, m) -> None:
+        if getattr(m, "target_system", 0) not in (0, self.cfg.gcs_sysid):
+            return  # another GCS's command
+        p = self._pending.get(m.command)
+        if p is not None:
+            if m.result == mavlink.MAV_RESULT_IN_PROGRESS:
+                p.progress = True
+            else:
+                p.result = m.result
+
+    def _on_param(self, m) -> None:
+        name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode(errors="replace")
+        name = name.rstrip("\x00")
+        self._params[name] = (m.param_value, m.param_type)
+        self._param_waits.discard(name)
+
+    def _on_statustext(self, m) -> None:
+        text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
+        self.statustext.append((time.monotonic(), m.severity, text.rstrip("\x00")))
+
+    def _check_lost(self, now: float) -> None:
+        with self._cv:
+            if (not self._lost and math.isfinite(self._last_hb)
+                    and now - self._last_hb > self.cfg.heartbeat_timeout_s):
+                self._lost = True
+                self._event("lost", f"no HEARTBEAT for {now - self._last_hb:.1f} s")
+                self._cv.notify_all()
+
+    # ------------------------------------------------------------------ state
+    def telemetry(self) -> Telemetry:
+        with self._cv:
+            roll, pitch, yaw = self._att
+            tilt = math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch)))) \
+                if math.isfinite(roll) and math.isfinite(pitch) else math.nan
+            return Telemetry(
+                sysid=self.sysid, autopilot=self._autopilot, mode=self._mode, armed=self._armed,
+                landed_state=self._landed, pos_ned=self._pos_ned.copy(), vel_ned=self._vel_ned.copy(),
+                pos_enu=ned_to_enu(self._pos_ned), vel_enu=ned_to_enu(self._vel_ned),
+                roll=roll, pitch=pitch, yaw_ned=yaw, tilt=tilt,
+                battery_v=self._batt[0], battery_pct=self._batt[1], gps_fix_type=self._fix,
+                global_lla=self._global.copy(), home_lla=self._home.copy(),
+                home_local_ned=self._home_local.copy(), clock_s=self._clock,
+                pos_clock_s=self._pos_clock, last_heard=self._last_heard, lost=self._lost)
+
+    @property
+    def streaming(self) -> bool:
+        """True while a setpoint stream is kept alive for this vehicle."""
+        return self._sp is not None
+
+    def wait_until(self, pred: Callable[[Telemetry], bool], timeout_s: float, what: str) -> Telemetry:
+        """Block until pred(telemetry) holds; LinkTimeout naming ``what`` and the vehicle state."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while True:
+                tel = self.telemetry()
+                if pred(tel):
+                    return tel
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise LinkTimeout(f"{self.name}: {what} not reached within {timeout_s:g} s "
+                                      f"(mode {tel.mode}, armed {tel.armed}, landed {tel.landed_state}, "
+                                      f"z_enu {tel.pos_enu[2]:.2f} m{self._last_text()})")
+                self._cv.wait(min(left, 0.1))
+
+    def wait_heartbeat(self, timeout_s: float) -> AutopilotStrategy:
+        """Wait for the first autopilot HEARTBEAT; UnsupportedAutopilot if we cannot fly it."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while self.strategy is None:
+                if self.strategy_error is not None:
+                    raise self.strategy_error
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise LinkTimeout(f"{self.name}: no HEARTBEAT within {timeout_s:g} s on {self.conn.url}")
+                self._cv.wait(min(left, 0.1))
+            return self.strategy
+
+    def _require_strategy(self) -> AutopilotStrategy:
+        if self.strategy is None:
+            if self.strategy_error is not None:
+                raise self.strategy_error
+            raise LinkError(f"{self.name}: no HEARTBEAT heard yet, autopilot unknown")
+        return self.strategy
+
+    def _last_text(self, since: float = -math.inf) -> str:
+        texts = [t for (ts, _, t) in list(self.statustext) if ts >= since]
+        return f"; vehicle said: {texts[-1]!r}" if texts else ""
+
+    # ------------------------------------------------------------------ sending
+    @property
+    def mav(self):
+        """The pymavlink encoder (use its *_encode methods, then send_msg)."""
+        return self.conn.mav
+
+    def send_msg(self, msg) -> None:
+        self.conn.send(msg, self.sysid)
+        self.stats.sent += 1
+
+    def command(self, command: int, params: Sequence[float] = (), *, timeout_s: float | None = None,
+                retries: int | None = None, component: int = 1) -> None:
+        """COMMAND_LONG with ACK; resends with confirmation+1 on silence. CommandError on failure."""
+        name = command_name(command)
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        if len(p) != 7:
+            raise ValueError(f"{name}: at most 7 params, got {len(params)}")
+        timeout_s = self.cfg.command_timeout_s if timeout_s is None else timeout_s
+        retries = self.cfg.command_retries if retries is None else retries
+        with self._cmd_lock:
+            started = time.monotonic()
+            for attempt in range(retries + 1):
+                pending = _Pending()
+                with self._cv:
+                    self._pending[command] = pending
+                if attempt:
+                    self.stats.command_retries += 1
+                self.send_msg(self.mav.command_long_encode(self.sysid, component, command, attempt, *p))
+                deadline = time.monotonic() + timeout_s
+                with self._cv:
+                    while pending.result is None:
+                        left = deadline - time.monotonic()
+                        if left <= 0:
+                            if not pending.progress:
+                                break
+                            deadline = time.monotonic() + timeout_s  # IN_PROGRESS: keep waiting
+                            pending.progress = False
+                            continue
+                        self._cv.wait(left)
+                    self._pending.pop(command, None)
+                if pending.result is None:
+                    continue
+                if pending.result == mavlink.MAV_RESULT_ACCEPTED:
+                    return
+                self.stats.command_failures += 1
+                raise CommandError(self.sysid, name, result_name(pending.result),
+                                   self._last_text(started).removeprefix("; "))
+            self.stats.command_failures += 1
+            raise CommandError(self.sysid, name, "TIMEOUT",
+                               f"no COMMAND_ACK after {retries + 1} attempts of {timeout_s:g} s")
+
+    def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
+        interval_us = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
+        self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, interval_us])
+
+    def request_streams(self, rate_hz: float | None = None) -> list[str]:
+        """Ask for telemetry at rate_hz via the strategy; returns the refusals (not fatal)."""
+        return self._require_strategy().request_streams(self, rate_hz or self.cfg.stream_rate_hz)
+
+    # ------------------------------------------------------------------ params
+    def get_param(self, name: str, timeout_s: float | None = None) -> float:
+        """Read a parameter (decoded with the dialect's encoding)."""
+        strategy = self._require_strategy()
+        pid = self._param_id(name)
+        timeout_s = self.cfg.command_timeout_s if timeout_s is None else timeout_s
+        for _ in range(self.cfg.command_retries + 1):
+            with self._cv:
+                self._params.pop(name, None)
+                self._param_waits.add(name)
+            self.send_msg(self.mav.param_request_read_encode(self.sysid, 1, pid, -1))
+            got = self._wait_param(name, timeout_s)
+            if got is not None:
+                return strategy.decode_param(*got)
+        raise CommandError(self.sysid, f"PARAM_REQUEST_READ {name}", "TIMEOUT", "no PARAM_VALUE")
+
+    def set_param(self, name: str, value: float, param_type: int | None = None,
+                  timeout_s: float | None = None) -> float:
+        """Write a parameter and confirm it from the echoed PARAM_VALUE; returns the new value."""
+        strategy = self._require_strategy()
+        if not math.isfinite(float(value)):
+            raise ValueError(f"{self.name}: parameter {name} value must be finite, got {value!r}")
+        if param_type is None:
+            with self._cv:
+                known = self._params.get(name)
+            if known is None:
+                self.get_param(name, timeout_s)
+                with self._cv:
+                    known = self._params[name]
+            param_type = known[1]
+        pid = self._param_id(name)
+        timeout_s = self.cfg.command_timeout_s if timeout_s is None else timeout_s
+        raw = strategy.encode_param(value, param_type)
+        for _ in range(self.cfg.command_retries + 1):
+            with self._cv:
+                self._params.pop(name, None)
+                self._param_waits.add(name)
+            self.send_msg(self.mav.param_set_encode(self.sysid, 1, pid, raw, param_type))
+            got = self._wait_param(name, timeout_s)
+            if got is None:
+                continue
+            now = strategy.decode_param(*got)
+            if not math.isclose(now, float(value), rel_tol=1e-6, abs_tol=1e-6):
+                raise CommandError(self.sysid, f"PARAM_SET {name}={value}", "REJECTED",
+                                   f"the vehicle kept {now}{self._last_text()}")
+            return now
+        raise CommandError(self.sysid, f"PARAM_SET {name}={value}", "TIMEOUT", "no PARAM_VALUE echo")
+
+    def _param_id(self, name: str) -> bytes:
+        pid = name.encode("ascii", errors="strict") if name.isascii() else b""
+        if not pid or len(pid) > 16:
+            raise ValueError(f"{self.name}: parameter name {name!r} must be 1-16 ASCII characters")
+        return pid
+
+    def _wait_param(self, name: str, timeout_s: float) -> tuple[float, int] | None:
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while name in self._param_waits:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self._param_waits.discard(name)
+                    return None
+                self._cv.wait(left)
+            return self._params.get(name)
+
+    # ------------------------------------------------------------------ actions
+    def set_mode(self, mode: str, timeout_s: float = 5.0) -> None:
+        """DO_SET_MODE by name, confirmed by the HEARTBEAT."""
+        params = self._require_strategy().mode_params(mode)
+        self.command(mavlink.MAV_CMD_DO_SET_MODE, params)
+        self.wait_until(lambda t: t.mode == mode, timeout_s, f"mode {mode}")
+
+    def arm(self, timeout_s: float = 5.0) -> None:
+        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1])
+        self.wait_until(lambda t: t.armed, timeout_s, "armed")
+
+    def disarm(self, force: bool = False, timeout_s: float = 5.0) -> None:
+        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [0, 21196 if force else 0])
+        self.wait_until(lambda t: not t.armed, timeout_s, "disarmed")
+
+    def takeoff(self, alt_m: float) -> None:
+        if not (math.isfinite(alt_m) and alt_m > 0):
+            raise ValueError(f"{self.name}: takeoff altitude must be a positive number, got {alt_m!r}")
+        self._require_strategy().takeoff(self, alt_m)
+
+    def land(self) -> None:
+        self.stop_streaming()
+        self.command(mavlink.MAV_CMD_NAV_LAND, self._require_strategy().land_params)
+
+    def hold(self, timeout_s: float = 5.0) -> None:
+        self.stop_streaming()
+        self.set_mode(self._require_strategy().hold_mode, timeout_s)
+
+    def start_offboard(self, timeout_s: float = 10.0) -> None:
+        """PX4: OFFBOARD (streams the current position first if nothing streams); ArduPilot: GUIDED."""
+        self._require_strategy().start_offboard(self, timeout_s)
+
+    def stop_offboard(self, timeout_s: float = 5.0) -> None:
+        self.hold(timeout_s)
+
+    def engage(self, takeoff_alt_m: float, timeout_s: float = 30.0) -> None:
+        """The dialect's full sequence from the ground to following setpoints (see strategies)."""
+        self._require_strategy().engage(self, takeoff_alt_m, timeout_s)
+
+    # ------------------------------------------------------------------ setpoints
+    def send_setpoint(self, pos_enu=None, vel_enu=None, acc_enu=None, yaw: float | None = None) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED in the vehicle's local frame, given in ENU.
+
+        Any of position / velocity feed-forward / acceleration may be None; yaw (ENU, rad) is
+        optional. The type_mask comes from the strategy (ValueError if it cannot follow that
+        combination). The setpoint is kept and resent at keepalive_hz until stop_streaming().
+        """
+        strategy = self._require_strategy()
+        parts = []
+        for label, v in (("pos_enu", pos_enu), ("vel_enu", vel_enu), ("acc_enu", acc_enu)):
+            if v is None:
+                parts.append(None)
+                continue
+            a = np.asarray(v, dtype=float)
+            if a.shape != (3,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"{self.name}: setpoint {label} must be 3 finite numbers, got {v!r}")
+            parts.append(tuple(float(x) for x in enu_to_ned(a)))
+        if yaw is not None and not math.isfinite(yaw):
+            raise ValueError(f"{self.name}: setpoint yaw must be finite, got {yaw!r}")
+        mask = strategy.type_mask(parts[0] is not None, parts[1] is not None, parts[2] is not None,
+                                  yaw is not None)
+        sp = _Setpoint(mask=mask, pos=parts[0] or _NAN3, vel=parts[1] or _NAN3, acc=parts[2] or _NAN3,
+                       yaw=float(yaw_enu_to_ned(yaw)) if yaw is not None else 0.0)
+        now = time.monotonic()
+        with self._cv:
+            if self._sp is None:
+                self._sp_stream_clock0 = self._clock
+            elif math.isfinite(self._sp_user_wall):
+                self.stats.max_setpoint_gap_s = max(self.stats.max_setpoint_gap_s, now - self._sp_user_wall)
+            self._sp = sp
+            self._sp_user_wall = now
+        self.stats.setpoints += 1
+        self._send_sp(sp)
+
+    def hold_here(self) -> None:
+        """Stream the current local position as the setpoint."""
+        tel = self.wait_until(lambda t: np.all(np.isfinite(t.pos_enu)), 5.0, "a local position")
+        self.send_setpoint(pos_enu=tel.pos_enu)
+
+    def stop_streaming(self) -> None:
+        with self._cv:
+            self._sp = None
+            self._sp_user_wall = math.nan
+
+    def wait_setpoint_stream(self, vehicle_s: float, timeout_s: float) -> None:
+        """Wait until the setpoint stream has run for vehicle_s seconds of the vehicle's clock."""
+        with self._cv:
+            if self._sp is None:
+                raise LinkError(f"{self.name}: no setpoint stream running")
+            if not math.isfinite(self._sp_stream_clock0):
+                self._sp_stream_clock0 = self._clock
+        self.wait_until(lambda t: math.isfinite(self._sp_stream_clock0)
+                        and t.clock_s - self._sp_stream_clock0 >= vehicle_s,
+                        timeout_s, f"{vehicle_s:g} s of setpoint streaming")
+
+    def _send_sp(self, sp: _Setpoint) -> None:
+        ms = int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
+        self.send_msg(self.mav.set_position_target_local_ned_encode(
+            ms, self.sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, sp.mask,
+            *sp.pos, *sp.vel, *sp.acc, sp.yaw, 0.0))
+        self._sp_last_wall = time.monotonic()
+
+    def _keepalive(self, now: float) -> None:
+        sp = self._sp
+        if sp is not None and now - self._sp_last_wall >= 1.0 / self.cfg.keepalive_hz:
+            self.stats.keepalives += 1
+            self._send_sp(sp)
+
+
+_HANDLERS: dict[str, Callable[[VehicleLink, object], None]] = {
+    "HEARTBEAT": VehicleLink._on_heartbeat,
+    "LOCAL_POSITION_NED": VehicleLink._on_local,
+    "ATTITUDE": VehicleLink._on_attitude,
+    "EXTENDED_SYS_STATE": VehicleLink._on_ext_state,
+    "SYS_STATUS": VehicleLink._on_sys_status,
+    "BATTERY_STATUS": VehicleLink._on_battery,
+    "GPS_RAW_INT": VehicleLink._on_gps,
+    "GLOBAL_POSITION_INT": VehicleLink._on_global,
+    "HOME_POSITION": VehicleLink._on_home,
+    "COMMAND_ACK": VehicleLink._on_ack,
+    "PARAM_VALUE": VehicleLink._on_param,
+    "STATUSTEXT": VehicleLink._on_statustext,
+}
+
+
+class MavConnection:
+    """One pymavlink connection, one receive thread, demultiplexed by source system id."""
+
+    def __init__(self, url: str, cfg: LinkConfig = LinkConfig(), tlog: TlogWriter | None = None):
+        self.url = url
+        self.cfg = cfg
+        self.tlog = tlog
+        try:
+            self._conn = mavutil.mavlink_connection(url, source_system=cfg.gcs_sysid,
+                                                    source_component=cfg.gcs_compid,
+                                                    autoreconnect=True)
+        except Exception as e:  # pymavlink raises bare exceptions of many kinds for bad URLs
+            raise LinkError(f"cannot open MAVLink connection {url!r}: {e}") from e
+        self.mav = self._conn.mav
+        self.mav.robust_parsing = True
+        if cfg.signing_key is not None:
+            self._conn.setup_signing(cfg.signing_key, sign_outgoing=True)
+        self._udp = isinstance(self._conn, mavutil.mavudp)
+        self._udp_server = self._udp and self._conn.udp_server
+        self._send_lock = threading.Lock()
+        self._links: dict[int, VehicleLink] = {}
+        self._addr: dict[int, tuple] = {}          # sysid -> UDP address last heard from
+        self._addr_sysid: dict[tuple, int] = {}
+        self.heard: dict[int, int] = {}            # sysid -> HEARTBEAT.autopilot, for discovery
+        self.bad_frames = 0                        # malformed frames not attributable to a vehicle
+        self.foreign_frames = 0                    # frames from sysids without a link
+        self._heard_cv = threading.Condition()
+        self._running = True
+        self._thread = threading.Thread(target=self._run, name=f"mav-rx {url}", daemon=True)
+        self._thread.start()
+
+    # ---- vehicles
+    def vehicle(self, sysid: int) -> VehicleLink:
+        """The link for system id sysid on this connection (created on first use)."""
+        if not 1 <= sysid <= 254:
+            raise ValueError(f"system id must be 1..254, got {sysid}")
+        link = self._links.get(sysid)
+        if link is None:
+            link = self._links[sysid] = VehicleLink(self, sysid)
+        return link
+
+    def discover(self, count: int, timeout_s: float) -> list[int]:
+        """Wait until `count` autopilot system ids were heard; returns them sorted."""
+        deadline = time.monotonic() + timeout_s
+        with self._heard_cv:
+            while len(self.heard) < count:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise LinkTimeout(f"{self.url}: heard {len(self.heard)} of {count} vehicles "
+                                      f"(system ids {sorted(self.heard)}) within {timeout_s:g} s")
+                self._heard_cv.wait(min(left, 0.1))
+            return sorted(self.heard)[:count] if len(self.heard) > count else sorted(self.heard)
+
+    # ---- sending
+    def send(self, msg, sysid: int = 0) -> None:
+        """Pack (and sign) msg and send it to vehicle sysid (0 = every peer)."""
+        with self._send_lock:
+            buf = msg.pack(self.mav)
+            self.mav.seq = (self.mav.seq + 1) % 256
+            self.mav.total_packets_sent += 1
+            if self._udp_server:
+                addrs = [self._addr[sysid]] if sysid in self._addr else list(set(self._addr.values()))
+                for a in addrs:
+                    try:
+                        self._conn.port.sendto(buf, a)
+                    except OSError:
+                        pass  # a peer gone away; the heartbeat timeout will tell
+            else:
+                try:
+                    self._conn.write(buf)
+                except OSError:
+                    pass
+        if self.tlog is not None:
+            self.tlog.write(buf)
+
+    # ---- receiving
+    def _run(self) -> None:
+        next_hb = 0.0
+        next_check = 0.0
+        tick = min(0.05, 0.5 / self.cfg.keepalive_hz)
+        while self._running:
+            try:
+                self._poll(tick)
+            except Exception:  # a broken datagram must never kill the receive thread
+                self.bad_frames += 1
+            now = time.monotonic()
+            for link in list(self._links.values()):
+                link._keepalive(now)
+            if now >= next_check:
+                next_check = now + 0.1
+                for link in list(self._links.values()):
+                    link._check_lost(now)
+            if now >= next_hb:
+                next_hb = now + 1.0 / self.cfg.gcs_heartbeat_hz
+                self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
+                                                    0, 0, mavlink.MAV_STATE_ACTIVE))
+
+    def _poll(self, timeout: float) -> None:
+        if self._udp:
+            sock = self._conn.port
+            r, _, _ = select.select([sock], [], [], timeout)
+            if not r:
+                return
+            for _ in range(256):  # drain what is queued, then let keepalives run
+                try:
+                    data, addr = sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    return
+                except OSError:
+                    return  # e.g. ECONNREFUSED on udpout before the peer is up
+                self._feed(data, addr)
+        else:
+            msg = self._conn.recv_msg()
+            if msg is None:
+                self._conn.select(timeout)
+                return
+            self._dispatch(msg, None)
+            while (msg := self._conn.recv_msg()) is not None:
+                self._dispatch(msg, None)
+
+    def _feed(self, data: bytes, addr) -> None:
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception:
+            msgs = []
+            self._bad(addr)
+        for m in msgs:
+            self._dispatch(m, addr)
+
+    def _bad(self, addr) -> None:
+        sysid = self._addr_sysid.get(addr) if addr is not None else None
+        if sysid is None and len(self._links) == 1:
+            sysid = next(iter(self._links))
+        if sysid is not None and sysid in self._links:
+            self._links[sysid].stats.bad += 1
+        else:
+            self.bad_frames += 1
+
+    def _dispatch(self, msg, addr) -> None:
+        if msg.get_type() == "BAD_DATA":
+            self._bad(addr)
+            return
+        sysid = msg.get_srcSystem()
+        if sysid == self.cfg.gcs_sysid or sysid == 0:
+            return  # our own echo or another GCS sharing our id
+        if addr is not None and self._addr.get(sysid) != addr:
+            self._addr[sysid] = addr
+            self._addr_sysid[addr] = sysid
+        if self.tlog is not None:
+            self.tlog.write(msg.get_msgbuf())
+        if msg.get_type() == "HEARTBEAT" and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID \
+                and sysid not in self.heard:
+            with self._heard_cv:
+                self.heard[sysid] = msg.autopilot
+                self._heard_cv.notify_all()
+        link = self._links.get(sysid)
+        if link is None:
+            self.foreign_frames += 1
+            return
+        link._handle(msg)
+
+    def close(self) -> None:
+        self._running = False
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout=2.0)
+        try:
+            self._conn.close()
+        except OSError:
+            pass
+
+    def __enter__(self) -> "MavConnection":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def connect(url: str, sysid: int, cfg: LinkConfig = LinkConfig(), tlog: TlogWriter | None = None,
+            timeout_s: float = 10.0) -> VehicleLink:
+    """Open url, wait for vehicle sysid's HEARTBEAT, return its link (the connection is link.conn)."""
+    conn = MavConnection(url, cfg, tlog)
+    link = conn.vehicle(sysid)
+    try:
+        link.wait_heartbeat(timeout_s)
+    except Exception:
+        conn.close()
+        raise
+    return link
