@@ -189,6 +189,7 @@ class _Range:
 
 _POS = _Range(0.0, lo_open=True)
 _NONNEG = _Range(0.0)
+_SIZE = _Range(0.0, 1e6, lo_open=True)
 _RANGES = {
     "field.eps": _POS, "field.kp": _NONNEG, "field.m": _Range(1.0, 10.0), "field.k": _Range(1.0, 10.0),
     "field.eta": _NONNEG, "field.ko": _POS, "field.d_l": _POS, "field.k_s": _NONNEG,
@@ -228,10 +229,14 @@ def _show(value) -> str:
     return text if len(text) <= 80 else text[:77] + "..."
 
 
+_SIMPLE_KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_-]{0,59}")
+
+
 def _key_text(key) -> str:
-    if isinstance(key, str) and key.isprintable() and key and len(key) <= 60:
+    """A path element: a plain name as is, anything else quoted in brackets (keeps paths parseable)."""
+    if isinstance(key, str) and _SIMPLE_KEY.fullmatch(key):
         return key
-    return f"<key {_show(key)}>"
+    return f"[{_show(key)[:40]}]"
 
 
 class _Ctx:
@@ -251,7 +256,8 @@ class _Ctx:
 
 
 def _join(path: str, key) -> str:
-    return f"{path}.{_key_text(key)}" if path else _key_text(key)
+    text = _key_text(key)
+    return text if not path else f"{path}{text}" if text.startswith("[") else f"{path}.{text}"
 
 
 def _mapping(ctx: _Ctx, path: str, raw, allowed, required=()) -> dict:
@@ -303,9 +309,10 @@ def _choice(ctx: _Ctx, path: str, raw, choices) -> str:
     return raw
 
 
-def _vec(ctx: _Ctx, path: str, raw, n: int = 3, what: str = "numbers",
-         rng: _Range | None = None) -> tuple[float, ...]:
-    problem = f"must be {n} finite {what}"
+def _vec(ctx: _Ctx, path: str, raw, n: int = 3, what: str = "finite numbers within +-1e6",
+         rng: _Range = _Range(-1e6, 1e6)) -> tuple[float, ...]:
+    """n numbers; the default bound keeps every coordinate (and sums of them) finite."""
+    problem = f"must be {n} {what}"
     if not isinstance(raw, list) or len(raw) != n:
         ctx.fail(path, problem, raw)
     out = []
@@ -316,17 +323,17 @@ def _vec(ctx: _Ctx, path: str, raw, n: int = 3, what: str = "numbers",
             xf = float(x)
         except OverflowError:
             ctx.fail(path, problem, raw)
-        if not np.isfinite(xf) or (rng is not None and not rng.ok(xf)):
+        if not np.isfinite(xf) or not rng.ok(xf):
             ctx.fail(path, problem, raw)
         out.append(xf)
     return tuple(out)
 
 
-def _rows(ctx: _Ctx, path: str, raw, cols: int, what: str = "numbers") -> np.ndarray:
-    """A non-empty list of rows of `cols` finite numbers -> (R, cols) float array."""
+def _rows(ctx: _Ctx, path: str, raw, cols: int) -> np.ndarray:
+    """A non-empty list of rows of `cols` bounded finite numbers -> (R, cols) float array."""
     if not isinstance(raw, list) or not raw:
         ctx.fail(path, f"must be a non-empty list of [{cols} numbers] rows", raw)
-    return np.array([_vec(ctx, f"{path}[{i}]", row, cols, what) for i, row in enumerate(raw)], dtype=float)
+    return np.array([_vec(ctx, f"{path}[{i}]", row, cols) for i, row in enumerate(raw)], dtype=float)
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -373,10 +380,10 @@ def _parse_obstacle(ctx: _Ctx, path: str, raw) -> ObstacleSpec:
     allowed = ("type", "center", *size_keys, "velocity", "waypoints")
     _mapping(ctx, path, raw, allowed, required=size_keys)
     if kind == "ellipsoid":
-        radii = _vec(ctx, f"{path}.radii", raw["radii"], 3, "positive numbers", _POS)
+        radii = _vec(ctx, f"{path}.radii", raw["radii"], 3, "positive numbers <= 1e6", _SIZE)
     else:
-        r = _float(ctx, f"{path}.radius", raw["radius"], _POS)
-        h = _float(ctx, f"{path}.height", raw["height"], _POS) if kind == "cylinder" else r
+        r = _float(ctx, f"{path}.radius", raw["radius"], _SIZE)
+        h = _float(ctx, f"{path}.height", raw["height"], _SIZE) if kind == "cylinder" else r
         radii = (r, r, h)
     velocity = _vec(ctx, f"{path}.velocity", raw["velocity"]) if "velocity" in raw else (0.0, 0.0, 0.0)
     waypoints: tuple[tuple[float, float, float, float], ...] = ()
@@ -647,7 +654,8 @@ def _parse_sim(ctx: _Ctx, raw, n: int) -> SimSpec:
     if "gust_std" in raw:
         kw["gust_std_mps"] = _float(ctx, "sim.gust_std", raw["gust_std"])
     if "home" in raw:
-        lat, lon, alt = _vec(ctx, "sim.home", raw["home"], 3, "numbers [lat deg, lon deg, alt m]")
+        lat, lon, alt = _vec(ctx, "sim.home", raw["home"], 3, "numbers [lat deg, lon deg, alt m]",
+                             _Range(-1e4, 1e4))
         if not (-90.0 < lat < 90.0 and -180.0 <= lon <= 180.0 and -1000.0 <= alt <= 10000.0):
             ctx.fail("sim.home", "must be [lat in (-90, 90), lon in [-180, 180], alt in [-1000, 10000] m]",
                      raw["home"])

@@ -189,12 +189,12 @@ def via(fn):
     (mutate("constraints.enabled", 1), "constraints.enabled: must be true or false (got 1)"),
     (mutate("vehicles.count", 2.5), "vehicles.count: must be an integer (got 2.5)"),
     (mutate("dt", float("nan")), "dt: must be a finite number (got nan)"),
-    (mutate("target", [30, float("inf"), 30]), "target: must be 3 finite numbers (got [30, inf, 30])"),
+    (mutate("target", [30, float("inf"), 30]), "target: must be 3 finite numbers within +-1e6 (got [30, inf, 30])"),
     (mutate("field.eta", -1.0), "field.eta: must be >= 0 (got -1.0)"),
     (mutate("limits.tilt_max", 2.0), "limits.tilt_max: must be > 0 and < 1.5708 (got 2.0)"),
-    (mutate("obstacles.0.radii", [5, -1, 3]), "obstacles[0].radii: must be 3 finite positive numbers (got [5, -1, 3])"),
+    (mutate("obstacles.0.radii", [5, -1, 3]), "obstacles[0].radii: must be 3 positive numbers <= 1e6 (got [5, -1, 3])"),
     (via(lambda t: t["obstacles"].append({"type": "cylinder", "center": [40, 0, 0], "radius": -2, "height": 9})),
-     "obstacles[1].radius: must be > 0 (got -2)"),
+     "obstacles[1].radius: must be > 0 and <= 1e+06 (got -2)"),
     (via(lambda t: t["obstacles"].append({"type": "cone", "center": [40, 0, 0]})),
      "obstacles[1].type: must be one of ellipsoid | cylinder | hemisphere (got 'cone')"),
     (via(lambda t: t["obstacles"].append({"type": "hemisphere", "center": [40, 0, 0]})),
@@ -254,7 +254,7 @@ def test_long_values_are_shortened_to_one_line(tmp_path):
     tree = base()
     tree["target"] = list(range(500))
     msg = error_of(tmp_path, tree)
-    assert msg.startswith("target: must be 3 finite numbers (got [0, 1, 2") and len(msg) < 150
+    assert msg.startswith("target: must be 3 finite numbers within +-1e6 (got [0, 1, 2") and len(msg) < 150
 
 
 def test_parse_scenario_takes_a_tree():
