@@ -39,6 +39,7 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # someone imported mavutil i
     mavutil.set_dialect(mavutil.current_dialect)
 mavlink = mavutil.mavlink
 
+_HISTORY = 256  # samples kept per vehicle (5 s at 50 Hz)
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
 _NAN3 = (math.nan, math.nan, math.nan)
 
@@ -58,6 +59,13 @@ class CommandError(LinkError):
 
 class LinkTimeout(LinkError):
     """A state the caller waited for was not reached in time."""
+
+
+def _tilt(roll: float, pitch: float) -> float:
+    """Angle between the body z axis and the vertical."""
+    if not (math.isfinite(roll) and math.isfinite(pitch)):
+        return math.nan
+    return math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch))))
 
 
 def command_name(command: int) -> str:
@@ -188,6 +196,9 @@ class VehicleLink:
         self._param_waits: set[str] = set()
         self._listeners: list[threading.Condition] = []
         self._last_seq: dict[int, int] = {}
+        # recent samples by vehicle clock, so the fleet can sample every vehicle at one instant
+        self._pos_hist: deque[tuple[float, np.ndarray, np.ndarray]] = deque(maxlen=_HISTORY)
+        self._att_hist: deque[tuple[float, float]] = deque(maxlen=_HISTORY)
         # telemetry cache (written by the receive thread under _cv)
         self._autopilot = "unknown"
         self._base_mode = 0
@@ -289,9 +300,11 @@ class VehicleLink:
         self._pos_ned = np.array([m.x, m.y, m.z], dtype=float)
         self._vel_ned = np.array([m.vx, m.vy, m.vz], dtype=float)
         self._pos_clock = m.time_boot_ms * 1e-3
+        self._pos_hist.append((self._pos_clock, self._pos_ned, self._vel_ned))
 
     def _on_attitude(self, m) -> None:
         self._att = (m.roll, m.pitch, m.yaw)
+        self._att_hist.append((m.time_boot_ms * 1e-3, _tilt(m.roll, m.pitch)))
 
     def _on_ext_state(self, m) -> None:
         landed = _LANDED.get(m.landed_state, "UNDEFINED")
@@ -352,8 +365,7 @@ class VehicleLink:
     def telemetry(self) -> Telemetry:
         with self._cv:
             roll, pitch, yaw = self._att
-            tilt = math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch)))) \
-                if math.isfinite(roll) and math.isfinite(pitch) else math.nan
+            tilt = _tilt(roll, pitch)
             return Telemetry(
                 sysid=self.sysid, autopilot=self._autopilot, mode=self._mode, armed=self._armed,
                 landed_state=self._landed, pos_ned=self._pos_ned.copy(), vel_ned=self._vel_ned.copy(),
@@ -363,6 +375,20 @@ class VehicleLink:
                 global_lla=self._global.copy(), home_lla=self._home.copy(),
                 home_local_ned=self._home_local.copy(), clock_s=self._clock,
                 pos_clock_s=self._pos_clock, last_heard=self._last_heard, lost=self._lost)
+
+    def sample_at(self, clock_s: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """(pos_enu, vel_enu, tilt, sample clock) of the latest samples at or before clock_s.
+
+        The same rule as the tlog replay (1 us slack: clocks are whole milliseconds), so the
+        live coordinator and a replay see identical data. NaNs if nothing that old is kept.
+        """
+        lim = clock_s + 1e-6
+        with self._cv:
+            pos = next((h for h in reversed(self._pos_hist) if h[0] <= lim), None)
+            att = next((h for h in reversed(self._att_hist) if h[0] <= lim), None)
+        if pos is None:
+            return np.full(3, np.nan), np.full(3, np.nan), math.nan, math.nan
+        return ned_to_enu(pos[1]), ned_to_enu(pos[2]), (att[1] if att else math.nan), pos[0]
 
     @property
     def streaming(self) -> bool:

@@ -1,0 +1,329 @@
+"""N vehicle links as one `mission.runner.Fleet`, plus the start/stop sequences of a flight.
+
+Frames: every vehicle reports LOCAL_POSITION_NED about its own origin (its EKF origin; for
+sim-vehicle and PX4 multi-vehicle SITL its spawn point). ``origins_enu[i]`` is vehicle i's local
+origin in the common ENU frame, taken either from the config's spawn offsets or from the
+vehicle's GLOBAL_POSITION_INT paired with its LOCAL_POSITION_NED, relative to a reference
+point (the configured home, else vehicle 0's HOME_POSITION). common = local_enu + origin.
+
+Time: each vehicle has its own clock (time_boot_ms). ``start_clock()`` records every vehicle's
+clock t0_i; mission time for vehicle i is clock_i - t0_i. ``advance_to(t)`` returns once every
+healthy vehicle has reported a position with clock >= t0_i + t, and the state it returns samples
+each vehicle at exactly that instant (latest sample at or before it, the tlog replay's rule).
+No sleep stands in for vehicle time: it blocks on telemetry arriving.
+
+Health: a vehicle is healthy while its heartbeat is not lost, its sample at the requested time
+is at most ``stale_s`` (vehicle seconds) old, and its telemetry is finite.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Protocol
+
+import numpy as np
+
+from bridge.frames import geodetic_to_ned_offset, ned_to_enu
+from bridge.link import LinkConfig, LinkError, LinkTimeout, MavConnection, Telemetry
+from bridge.tlog import TlogWriter
+from mission.runner import FleetSetpoint, FleetState
+
+
+class VehicleLinkLike(Protocol):
+    """What the fleet needs from a link (bridge.link.VehicleLink, bridge.mavsdk_link.MavsdkLink)."""
+    sysid: int
+    name: str
+    events: list
+    stats: object
+
+    def telemetry(self) -> Telemetry: ...
+    def sample_at(self, clock_s: float) -> tuple[np.ndarray, np.ndarray, float, float]: ...
+    def add_listener(self, cv: threading.Condition) -> None: ...
+    def wait_heartbeat(self, timeout_s: float): ...
+    def wait_until(self, pred, timeout_s: float, what: str) -> Telemetry: ...
+    def request_streams(self, rate_hz: float | None = None) -> list[str]: ...
+    def send_setpoint(self, pos_enu=None, vel_enu=None, acc_enu=None, yaw=None) -> None: ...
+    def engage(self, takeoff_alt_m: float, timeout_s: float = 30.0) -> None: ...
+    def arm(self, timeout_s: float = 5.0) -> None: ...
+    def land(self) -> None: ...
+    def hold_here(self) -> None: ...
+    def note(self, name: str, detail: str = "") -> None: ...
+
+
+class FleetError(LinkError):
+    """A fleet-wide step failed for some vehicles; the message lists each one's error."""
+
+    def __init__(self, step: str, failures: dict[int, BaseException]):
+        self.failures = failures
+        lines = "; ".join(f"{e}" for e in failures.values())
+        super().__init__(f"{step} failed for {len(failures)} vehicle(s): {lines}")
+
+
+def open_links(endpoints: Sequence[str], count: int, *, backend: str = "pymavlink",
+               cfg: LinkConfig = LinkConfig(), tlog: TlogWriter | None = None,
+               timeout_s: float = 30.0) -> list:
+    """Connect to `count` vehicles behind the given endpoint URLs; links sorted by system id.
+
+    pymavlink: every endpoint may carry several vehicles (told apart by system id).
+    mavsdk: one vehicle per endpoint (MAVSDK's first autopilot on each).
+    """
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    if not endpoints:
+        raise ValueError("at least one endpoint URL is needed")
+    if backend == "mavsdk":
+        from bridge.mavsdk_link import MavsdkLink
+        if len(endpoints) != count:
+            raise ValueError(f"the mavsdk backend needs one endpoint per vehicle: {count} vehicles, "
+                             f"{len(endpoints)} endpoints")
+        links = []
+        try:
+            for url in endpoints:
+                links.append(MavsdkLink(url, cfg=cfg, timeout_s=timeout_s))
+        except Exception:
+            for link in links:
+                link.close()
+            raise
+        return sorted(links, key=lambda lk: lk.sysid)
+    if backend != "pymavlink":
+        raise ValueError(f"link backend must be 'pymavlink' or 'mavsdk', got {backend!r}")
+    conns = [MavConnection(url, cfg, tlog) for url in endpoints]
+    deadline = time.monotonic() + timeout_s
+    try:
+        while sum(len(c.heard) for c in conns) < count:
+            if time.monotonic() > deadline:
+                heard = {c.url: sorted(c.heard) for c in conns}
+                raise LinkTimeout(f"heard {sum(len(v) for v in heard.values())} of {count} vehicles "
+                                  f"within {timeout_s:g} s: {heard}")
+            with conns[0]._heard_cv:
+                conns[0]._heard_cv.wait(0.05)
+        links = []
+        for c in conns:
+            for sysid in sorted(c.heard):
+                links.append(c.vehicle(sysid))
+        dup = {lk.sysid for lk in links if sum(o.sysid == lk.sysid for o in links) > 1}
+        if dup:
+            raise LinkError(f"system id(s) {sorted(dup)} heard on more than one endpoint")
+        links.sort(key=lambda lk: lk.sysid)
+        for link in links:
+            # the HEARTBEAT that made it "heard" may have preceded the link: wait for the next one
+            link.wait_heartbeat(max(1.0, deadline - time.monotonic()))
+        return links[:count]
+    except Exception:
+        for c in conns:
+            c.close()
+        raise
+
+
+class LinkFleet:
+    """Fleet over vehicle links (see the module doc for frames, time and health)."""
+
+    def __init__(self, links: Sequence[VehicleLinkLike], *, spawn_enu: np.ndarray | None = None,
+                 home_lla: Sequence[float] | None = None, stale_s: float = 1.0,
+                 progress_timeout_s: float = 10.0, use_acc: bool = True):
+        if not links:
+            raise ValueError("LinkFleet needs at least one link")
+        self.links = list(links)
+        self.n = len(self.links)
+        self.sysids = [lk.sysid for lk in self.links]
+        if spawn_enu is not None:
+            spawn_enu = np.asarray(spawn_enu, dtype=float)
+            if spawn_enu.shape != (self.n, 3) or not np.all(np.isfinite(spawn_enu)):
+                raise ValueError(f"spawn_enu must be a finite ({self.n}, 3) array, got shape {spawn_enu.shape}")
+        if home_lla is not None and (len(home_lla) != 3 or not all(math.isfinite(v) for v in home_lla)):
+            raise ValueError(f"home_lla must be (lat_deg, lon_deg, alt_m), got {home_lla!r}")
+        if not (math.isfinite(stale_s) and stale_s > 0):
+            raise ValueError(f"stale_s must be positive, got {stale_s!r}")
+        self.spawn_enu = spawn_enu
+        self.home_lla = tuple(home_lla) if home_lla is not None else None
+        self.stale_s = stale_s
+        self.progress_timeout_s = progress_timeout_s
+        self.use_acc = use_acc
+        self.origins_enu = np.zeros((self.n, 3)) if spawn_enu is None else spawn_enu.copy()
+        self.t0_boot_s = np.full(self.n, np.nan)
+        self._t = 0.0
+        self._lost_marked = np.zeros(self.n, dtype=bool)
+        self._cv = threading.Condition()
+        for link in self.links:
+            link.add_listener(self._cv)
+        self._pool = ThreadPoolExecutor(max_workers=min(16, self.n), thread_name_prefix="fleet")
+
+    # ------------------------------------------------------------------ setup
+    def _each(self, step: str, fn) -> None:
+        """Run fn(link) for every vehicle in parallel; FleetError listing every failure."""
+        futures = {i: self._pool.submit(fn, link) for i, link in enumerate(self.links)}
+        failures = {}
+        for i, fut in futures.items():
+            try:
+                fut.result()
+            except Exception as e:  # collected and reported together, naming each vehicle
+                failures[self.sysids[i]] = e
+        if failures:
+            raise FleetError(step, failures)
+
+    def wait_ready(self, timeout_s: float = 30.0, rate_hz: float | None = None) -> None:
+        """Heartbeat, telemetry streams requested, and a position fix on every vehicle."""
+        def ready(link):
+            strategy = link.wait_heartbeat(timeout_s)
+            link.request_streams(rate_hz)
+            link.wait_until(strategy.is_ready, timeout_s, "a position fix")
+        self._each("wait_ready", ready)
+
+    def align(self, timeout_s: float = 10.0) -> np.ndarray:
+        """Compute origins_enu (spawn offsets if given, else from global positions); returns it."""
+        if self.spawn_enu is not None:
+            self.origins_enu = self.spawn_enu.copy()
+            return self.origins_enu
+        tels = [lk.wait_until(lambda t: np.all(np.isfinite(t.global_lla)) and np.all(np.isfinite(t.pos_ned)),
+                              timeout_s, "a global and local position") for lk in self.links]
+        ref = self.home_lla
+        if ref is None:
+            t0 = self.links[0].wait_until(lambda t: np.all(np.isfinite(t.home_lla)), timeout_s,
+                                          "HOME_POSITION (the reference of the common frame)")
+            ref = tuple(float(v) for v in t0.home_lla)
+        self.origins_enu = np.array([origin_from_global(ref, t.global_lla, t.pos_ned) for t in tels])
+        return self.origins_enu
+
+    def engage(self, takeoff_alt_m: float = 1.0, timeout_s: float = 60.0) -> None:
+        """Every vehicle from the ground to following setpoints (PX4: armed in OFFBOARD on the
+        ground; ArduPilot: GUIDED, armed, NAV_TAKEOFF to takeoff_alt_m)."""
+        self._each("engage", lambda link: link.engage(takeoff_alt_m, timeout_s))
+
+    def arm_all(self) -> None:
+        self._each("arm", lambda link: link.arm())
+
+    def hold_all(self) -> None:
+        """Stream each vehicle's current position as its setpoint."""
+        self._each("hold", lambda link: link.hold_here())
+
+    def land_all(self) -> None:
+        self._each("land", lambda link: link.land())
+
+    def wait_disarmed(self, timeout_s: float = 60.0) -> None:
+        self._each("wait disarmed", lambda link: link.wait_until(lambda t: not t.armed, timeout_s, "disarmed"))
+
+    def start_clock(self) -> None:
+        """Mission time 0 = every vehicle's latest position clock now."""
+        tels = [lk.wait_until(lambda t: math.isfinite(t.pos_clock_s), 5.0, "a local position")
+                for lk in self.links]
+        self.t0_boot_s = np.array([t.pos_clock_s for t in tels])
+        self._t = 0.0
+        for link in self.links:
+            link.note("mission_start")
+
+    # ------------------------------------------------------------------ Fleet protocol
+    def _clock_ok(self):
+        if not np.all(np.isfinite(self.t0_boot_s)):
+            self.start_clock()
+
+    def state(self) -> FleetState:
+        self._clock_ok()
+        return self._sample(self._t)
+
+    def _sample(self, t: float) -> FleetState:
+        pos = np.full((self.n, 3), np.nan)
+        vel = np.full((self.n, 3), np.nan)
+        tilt = np.full(self.n, np.nan)
+        healthy = np.zeros(self.n, dtype=bool)
+        for i, link in enumerate(self.links):
+            target = self.t0_boot_s[i] + t
+            p, v, a, clock = link.sample_at(target)
+            pos[i] = p + self.origins_enu[i]
+            vel[i] = v
+            tilt[i] = a
+            fresh = math.isfinite(clock) and target - clock <= self.stale_s
+            healthy[i] = (fresh and not link.telemetry().lost and bool(np.all(np.isfinite(p)))
+                          and bool(np.all(np.isfinite(v))) and math.isfinite(a))
+        for i in np.flatnonzero(~healthy & ~self._lost_marked):
+            self._lost_marked[i] = True
+            self.links[i].note("unhealthy", f"no fresh finite telemetry at mission t={t:.2f} s")
+        self._lost_marked &= ~healthy  # noted again if it recovers and is lost once more
+        return FleetState(t=t, pos=pos, vel=vel, tilt=tilt, healthy=healthy)
+
+    def send(self, sp: FleetSetpoint) -> None:
+        pos = np.asarray(sp.pos, dtype=float)
+        vel = np.asarray(sp.vel, dtype=float)
+        acc = np.asarray(sp.acc, dtype=float)
+        for name, a in (("pos", pos), ("vel", vel), ("acc", acc)):
+            if a.shape != (self.n, 3):
+                raise ValueError(f"FleetSetpoint.{name} must have shape ({self.n}, 3), got {a.shape}")
+        local = pos - self.origins_enu
+        for i, link in enumerate(self.links):
+            if not np.all(np.isfinite(local[i])):
+                continue  # NaN row: do not command this vehicle
+            v = vel[i] if np.all(np.isfinite(vel[i])) else None
+            a = acc[i] if self.use_acc and v is not None and np.all(np.isfinite(acc[i])) else None
+            try:
+                link.send_setpoint(pos_enu=local[i], vel_enu=v, acc_enu=a)
+            except LinkError as e:  # one vehicle's link trouble must not stop the others
+                link.note("setpoint_error", str(e))
+
+    def advance_to(self, t: float) -> FleetState:
+        """Block until every vehicle that is still alive reported a position at mission time t."""
+        self._clock_ok()
+        last_progress = time.monotonic()
+        best = -math.inf
+        with self._cv:
+            while True:
+                tels = [link.telemetry() for link in self.links]
+                mts = np.array([tel.pos_clock_s for tel in tels]) - self.t0_boot_s
+                mts = np.where(np.isfinite(mts), mts, -np.inf)
+                lead = float(np.max(mts))
+                # not waited for: lost vehicles and those lagging the leader by more than stale_s
+                behind = [(i, float(mts[i])) for i, tel in enumerate(tels)
+                          if not tel.lost and mts[i] < t - 1e-6 and lead - mts[i] <= self.stale_s]
+                if not behind:
+                    break
+                progress = min(mt for _, mt in behind)
+                if progress > best:
+                    best = progress
+                    last_progress = time.monotonic()
+                elif time.monotonic() - last_progress > self.progress_timeout_s:
+                    names = ", ".join(self.links[i].name for i, _ in behind)
+                    raise LinkTimeout(f"vehicle clocks stopped before mission t={t:.3f} s "
+                                      f"({names}: no new position for {self.progress_timeout_s:g} s)")
+                self._cv.wait(0.05)
+        self._t = t
+        return self._sample(t)
+
+    # ------------------------------------------------------------------ reporting
+    def events(self) -> list[dict]:
+        """Every link event with mission time (vehicle clock - t0), vehicle index and sysid."""
+        out = []
+        for i, link in enumerate(self.links):
+            t0 = self.t0_boot_s[i]
+            for ev in list(link.events):
+                t = ev.clock_s - t0 if math.isfinite(t0) and math.isfinite(ev.clock_s) else None
+                out.append({"t": t, "t_wall": ev.t_wall, "vehicle": i, "sysid": ev.sysid,
+                            "event": ev.name, "detail": ev.detail})
+        out.sort(key=lambda e: e["t_wall"])
+        return out
+
+    def link_stats(self) -> dict[str, dict]:
+        return {str(link.sysid): link.stats.as_dict() for link in self.links}
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        closed = set()
+        for link in self.links:
+            conn = getattr(link, "conn", None)
+            target = conn if conn is not None else link
+            if id(target) not in closed:
+                closed.add(id(target))
+                target.close()
+
+    def __enter__(self) -> "LinkFleet":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def origin_from_global(ref_lla: Sequence[float], global_lla: np.ndarray, pos_ned: np.ndarray) -> np.ndarray:
+    """A vehicle's local origin in the common ENU frame (centred on ref_lla), from one paired
+    GLOBAL_POSITION_INT (lat, lon, alt AMSL) and LOCAL_POSITION_NED sample."""
+    global_ned = geodetic_to_ned_offset(ref_lla[0], ref_lla[1], ref_lla[2], np.asarray(global_lla, dtype=float))
+    return ned_to_enu(global_ned - np.asarray(pos_ned, dtype=float))
