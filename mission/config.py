@@ -556,6 +556,11 @@ def parse_scenario(raw, source: str = "<scenario>", overridden: frozenset[str] =
         offsets = slot_offsets(shape, n, spacing, explicit)
     except ValueError as exc:
         ctx.fail("formation.shape", str(exc), shape)
+    d_min, i, j = _min_pair_distance(offsets)
+    if d_min < limits.min_separation_m:
+        key = "offsets" if shape == "explicit" else "spacing"
+        ctx.fail(f"formation.{key}", f"slots {i} and {j} are {d_min:.3g} m apart, closer than "
+                 f"limits.min_separation = {limits.min_separation_m:g} m", form.get(key, spacing))
 
     edge_mode = _choice(ctx, "formation.edges", form.get("edges", "auto-rigid"), EDGE_MODES)
     explicit_edges: tuple[tuple[int, int], ...] = ()

@@ -272,3 +272,11 @@ def test_loading_does_not_mutate_or_depend_on_order():
     b = parse_scenario(dict(reversed(list(tree.items()))))
     np.testing.assert_array_equal(a.vehicles.spawn, b.vehicles.spawn)
     assert a.field == b.field and a.limits == b.limits
+
+
+def test_slots_closer_than_the_separation_are_refused(tmp_path):
+    tree = base()
+    tree["vehicles"] = {"count": 3, "anchor": [0, 0, 0]}
+    tree["formation"]["spacing"] = 0.8
+    assert error_of(tmp_path, tree).startswith(
+        "formation.spacing: slots 0 and 1 are 0.8 m apart, closer than limits.min_separation = 1 m (got 0.8)")
