@@ -1,0 +1,282 @@
+"""Autopilot strategies, frame-alignment math, and the link's command/param/demux logic against a
+scripted MAVLink responder on loopback (no simulator needed)."""
+import math
+import os
+import socket
+import struct
+import threading
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from bridge.autopilots import ArduCopterStrategy, PX4Strategy, UnsupportedAutopilot, strategy_for  # noqa: E402
+from bridge.autopilots.px4 import px4_custom_mode  # noqa: E402
+from bridge.fleet import origin_from_global  # noqa: E402
+from bridge.frames import enu_to_ned, ned_offset_to_geodetic  # noqa: E402
+from bridge.link import CommandError, LinkConfig, MavConnection  # noqa: E402
+
+M = mavlink2
+
+
+# ---------------------------------------------------------------- strategies
+def test_strategy_chosen_from_heartbeat_and_unknown_is_a_clear_error():
+    assert isinstance(strategy_for(M.MAV_AUTOPILOT_PX4, 1), PX4Strategy)
+    assert isinstance(strategy_for(M.MAV_AUTOPILOT_ARDUPILOTMEGA, 1), ArduCopterStrategy)
+    with pytest.raises(UnsupportedAutopilot, match=r"vehicle 3: autopilot MAV_AUTOPILOT_GENERIC is not supported "
+                                                   r"\(PX4 and ArduPilot Copter are\)"):
+        strategy_for(M.MAV_AUTOPILOT_GENERIC, 3)
+    with pytest.raises(UnsupportedAutopilot, match="autopilot id 250"):
+        strategy_for(250, 7)
+
+
+@pytest.mark.parametrize("mode,main,sub", [("OFFBOARD", 6, 0), ("POSCTL", 3, 0), ("AUTO.TAKEOFF", 4, 2),
+                                           ("AUTO.LOITER", 4, 3), ("AUTO.LAND", 4, 6), ("AUTO.RTL", 4, 5)])
+def test_px4_custom_mode_round_trip(mode, main, sub):
+    s = PX4Strategy()
+    p1, p2, p3 = s.mode_params(mode)
+    assert (p1, p2, p3) == (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
+    assert s.decode_mode(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, px4_custom_mode(main, sub)) == mode
+    assert px4_custom_mode(6) == 6 << 16
+
+
+def test_ardupilot_copter_modes():
+    s = ArduCopterStrategy()
+    assert s.mode_params("GUIDED") == (1.0, 4.0, 0.0)
+    assert s.decode_mode(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4) == "GUIDED"
+    assert s.decode_mode(0, 17) == "BRAKE"
+    assert s.decode_mode(0, 99) == "MODE99"
+    with pytest.raises(ValueError, match="no mode 'OFFBOARD'"):
+        s.mode_params("OFFBOARD")
+    with pytest.raises(ValueError, match="PX4 has no mode 'GUIDED'"):
+        PX4Strategy().mode_params("GUIDED")
+
+
+def test_type_masks():
+    ap = ArduCopterStrategy()
+    assert ap.type_mask(True, False, False, False) == 3576
+    assert ap.type_mask(False, True, False, False) == 3527
+    assert ap.type_mask(True, True, False, False) == 3520
+    assert ap.type_mask(True, True, True, False) == 3072
+    with pytest.raises(ValueError, match="ArduPilot Copter does not follow a acceleration setpoint"):
+        ap.type_mask(False, False, True, False)
+    px4 = PX4Strategy()
+    assert px4.type_mask(False, False, True, False) == 3135
+    assert px4.type_mask(True, True, True, True) == 3072 - 1024  # yaw used
+    with pytest.raises(ValueError, match="velocity\\+acceleration"):
+        px4.type_mask(False, True, True, False)
+
+
+def test_param_encodings():
+    px4, ap = PX4Strategy(), ArduCopterStrategy()
+    i32 = M.MAV_PARAM_TYPE_INT32
+    raw = px4.encode_param(3, i32)
+    assert struct.pack("<f", raw) == struct.pack("<i", 3)  # PX4: bytewise
+    assert px4.decode_param(raw, i32) == 3
+    assert px4.encode_param(2.5, M.MAV_PARAM_TYPE_REAL32) == 2.5
+    assert ap.encode_param(3, i32) == 3.0  # ArduPilot: cast
+    assert ap.decode_param(2.9999, i32) == 3.0
+
+
+# ---------------------------------------------------------------- alignment math
+def test_origin_from_global_recovers_spawn_offsets():
+    home = (47.397742, 8.545594, 488.0)
+    spawns = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 0.0], [2.0, -3.5, 0.5], [-250.0, 1200.0, 3.0]])
+    local_enu = np.array([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0], [-1.0, 0.5, 10.0], [3.0, 3.0, 3.0]])
+    lla = ned_offset_to_geodetic(*home, enu_to_ned(spawns + local_enu))
+    lla[:, :2] = np.round(lla[:, :2] * 1e7) / 1e7   # GLOBAL_POSITION_INT quantisation
+    lla[:, 2] = np.round(lla[:, 2] * 1e3) / 1e3
+    for i in range(len(spawns)):
+        origin = origin_from_global(home, lla[i], enu_to_ned(local_enu[i]))
+        assert np.allclose(origin, spawns[i], atol=0.02)
+
+
+# ---------------------------------------------------------------- link against a scripted responder
+class FakeAutopilot:
+    """Answers on a UDP socket as system `sysid`: heartbeats on request, scripted COMMAND_ACKs."""
+
+    def __init__(self, port, sysids=(1,), autopilot=M.MAV_AUTOPILOT_PX4, ack=None):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.dest = ("127.0.0.1", port)
+        self.mavs = {s: M.MAVLink(None, srcSystem=s, srcComponent=1) for s in sysids}
+        self.parser = M.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.autopilot = autopilot
+        self.ack = ack or (lambda sysid, m: M.MAV_RESULT_ACCEPTED)
+        self.received = []
+        self.params = {"MIS_TAKEOFF_ALT": (2.5, M.MAV_PARAM_TYPE_REAL32), "COM_OBL_RC_ACT": (0, M.MAV_PARAM_TYPE_INT32)}
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def send(self, sysid, msg):
+        self.sock.sendto(msg.pack(self.mavs[sysid]), self.dest)
+        self.mavs[sysid].seq = (self.mavs[sysid].seq + 1) % 256
+
+    def heartbeat(self, sysid=None):
+        for s in ([sysid] if sysid else self.mavs):
+            self.send(s, M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, self.autopilot,
+                                                     M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, px4_custom_mode(3), 3, 3))
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                data, _ = self.sock.recvfrom(4096)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            for m in self.parser.parse_buffer(data) or []:
+                self.received.append(m)
+                tgt = getattr(m, "target_system", 0)
+                if tgt not in self.mavs:
+                    continue
+                if m.get_type() == "COMMAND_LONG":
+                    res = self.ack(tgt, m)
+                    if res is not None:
+                        self.send(tgt, M.MAVLink_command_ack_message(m.command, res, 0, 0, 255, 190))
+                elif m.get_type() == "PARAM_REQUEST_READ":
+                    name = m.param_id
+                    v, t = self.params[name]
+                    raw = PX4Strategy().encode_param(v, t)
+                    self.send(tgt, M.MAVLink_param_value_message(name.encode(), raw, t, len(self.params), 0))
+                elif m.get_type() == "PARAM_SET":
+                    v = PX4Strategy().decode_param(m.param_value, m.param_type)
+                    self.params[m.param_id] = (v, m.param_type)
+                    self.send(tgt, M.MAVLink_param_value_message(m.param_id.encode(), m.param_value,
+                                                                 m.param_type, len(self.params), 0))
+
+    def close(self):
+        self._stop.set()
+        self.thread.join(1)
+        self.sock.close()
+
+
+def _free_port():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+@pytest.fixture
+def rig():
+    made = []
+
+    def make(**kw):
+        port = _free_port()
+        conn = MavConnection(f"udpin:127.0.0.1:{port}", LinkConfig(command_timeout_s=0.2, command_retries=2))
+        fake = FakeAutopilot(port, **kw)
+        made.append((conn, fake))
+        return conn, fake
+    yield make
+    for conn, fake in made:
+        fake.close()
+        conn.close()
+
+
+def _linked(conn, fake, sysid=1):
+    link = conn.vehicle(sysid)
+    for _ in range(50):
+        fake.heartbeat(sysid)
+        try:
+            link.wait_heartbeat(0.05)
+            return link
+        except Exception:
+            continue
+    raise AssertionError("no heartbeat")
+
+
+def test_command_denied_names_vehicle_command_and_result(rig):
+    conn, fake = rig(ack=lambda s, m: M.MAV_RESULT_DENIED)
+    link = _linked(conn, fake)
+    with pytest.raises(CommandError, match=r"vehicle 1: MAV_CMD_COMPONENT_ARM_DISARM failed: DENIED") as ei:
+        link.command(M.MAV_CMD_COMPONENT_ARM_DISARM, [1])
+    assert (ei.value.sysid, ei.value.result) == (1, "DENIED")
+    assert link.stats.command_failures == 1
+
+
+def test_command_timeout_retries_with_confirmation(rig):
+    conn, fake = rig(ack=lambda s, m: None)   # never answers
+    link = _linked(conn, fake)
+    with pytest.raises(CommandError, match=r"vehicle 1: MAV_CMD_NAV_LAND failed: TIMEOUT \(no COMMAND_ACK after 3"):
+        link.command(M.MAV_CMD_NAV_LAND)
+    sent = [m for m in fake.received if m.get_type() == "COMMAND_LONG"]
+    assert [m.confirmation for m in sent] == [0, 1, 2]
+    assert link.stats.command_retries == 2
+
+
+def test_command_acked_after_a_lost_first_attempt(rig):
+    conn, fake = rig(ack=lambda s, m: None if m.confirmation == 0 else M.MAV_RESULT_ACCEPTED)
+    link = _linked(conn, fake)
+    link.command(M.MAV_CMD_DO_SET_MODE, [1, 6, 0])
+    assert link.stats.command_retries == 1 and link.stats.command_failures == 0
+
+
+def test_params_px4_bytewise(rig):
+    conn, fake = rig()
+    link = _linked(conn, fake)
+    assert link.get_param("MIS_TAKEOFF_ALT") == pytest.approx(2.5)
+    assert link.get_param("COM_OBL_RC_ACT") == 0
+    assert link.set_param("COM_OBL_RC_ACT", 2) == 2
+    assert fake.params["COM_OBL_RC_ACT"] == (2, M.MAV_PARAM_TYPE_INT32)
+    with pytest.raises(ValueError, match="1-16 ASCII"):
+        link.get_param("A_NAME_THAT_IS_TOO_LONG")
+
+
+def test_demux_by_sysid_and_bad_frames_counted(rig):
+    conn, fake = rig(sysids=(3, 4))
+    l3, l4 = _linked(conn, fake, 3), _linked(conn, fake, 4)
+    fake.send(4, M.MAVLink_local_position_ned_message(1500, 1.0, 2.0, -3.0, 0, 0, 0))
+    l4.wait_until(lambda t: t.clock_s == 1.5, 2.0, "position")
+    assert np.allclose(l4.telemetry().pos_enu, [2.0, 1.0, 3.0])
+    assert math.isnan(l3.telemetry().pos_ned[0])
+    # garbage and a frame with a broken CRC from vehicle 3's address
+    good = M.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(fake.mavs[3])
+    bad = good[:-2] + bytes([good[-2] ^ 0xFF, good[-1]])
+    fake.sock.sendto(bad, fake.dest)
+    fake.sock.sendto(os.urandom(40), fake.dest)
+    fake.heartbeat(3)
+    before = l3.stats.received
+    l3.wait_until(lambda t: l3.stats.received > before, 2.0, "the next heartbeat")
+    assert l3.stats.bad + l4.stats.bad + conn.bad_frames >= 1
+    # commands reach only the addressed vehicle
+    l4.command(M.MAV_CMD_NAV_LAND)
+    assert [m.target_system for m in fake.received if m.get_type() == "COMMAND_LONG"] == [4]
+
+
+def test_unsupported_autopilot_on_the_link(rig):
+    conn, fake = rig(autopilot=M.MAV_AUTOPILOT_GENERIC)
+    link = conn.vehicle(1)
+    fake.heartbeat(1)
+    with pytest.raises(UnsupportedAutopilot, match="vehicle 1: autopilot MAV_AUTOPILOT_GENERIC"):
+        for _ in range(50):
+            fake.heartbeat(1)
+            try:
+                link.wait_heartbeat(0.05)
+            except UnsupportedAutopilot:
+                raise
+            except Exception:
+                continue
+
+
+def test_setpoint_frames_ned_and_masks(rig):
+    conn, fake = rig()
+    link = _linked(conn, fake)
+    link.send_setpoint(pos_enu=[1.0, 2.0, 3.0], vel_enu=[0.5, 0.0, -1.0])
+    with pytest.raises(ValueError, match="setpoint vel_enu must be 3 finite numbers"):
+        link.send_setpoint(pos_enu=[1, 2, 3], vel_enu=[0, math.nan, 0])
+    for _ in range(100):
+        sps = [m for m in fake.received if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+        if sps:
+            break
+        threading.Event().wait(0.01)
+    m = sps[0]
+    assert (m.x, m.y, m.z, m.vx, m.vy, m.vz) == (2.0, 1.0, -3.0, 0.0, 0.5, 1.0)
+    assert m.type_mask == 3520 and m.coordinate_frame == M.MAV_FRAME_LOCAL_NED and m.target_system == 1
+    link.stop_streaming()
