@@ -2,7 +2,7 @@
 
 position P -> velocity PID (+ velocity and acceleration feed-forward) -> acceleration
 -> thrust vector with tilt limit and vertical priority -> attitude (quaternion-free,
-rotation-matrix error) -> body-rate PID -> mixer with saturation -> motor commands.
+PX4's tilt-priority quaternion error) -> body-rate PID -> mixer with saturation -> motor commands.
 
 The hover thrust (MPC_THR_HOVER) is taken from the airframe, as a tuned PX4 has it.
 """
@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim_vehicle.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
-from sim_vehicle.physics import QuadFleet
+from sim_vehicle.physics import QuadFleet, quat_conj, quat_mul, rotmat_to_quat
 
 _E3 = np.array([0.0, 0.0, 1.0])
 
@@ -21,19 +21,22 @@ _E3 = np.array([0.0, 0.0, 1.0])
 @dataclass(frozen=True)
 class ControllerGains:
     """Loop gains. Velocity-loop gains are in acceleration units (PX4's *_ACC params)."""
-    pos_p_xy: float = 1.8  # MPC_XY_P, 1/s
-    pos_p_z: float = 1.8  # MPC_Z_P, 1/s
-    vel_p_xy: float = 6.0  # MPC_XY_VEL_P_ACC, 1/s
+    pos_p_xy: float = 2.0  # MPC_XY_P, 1/s
+    pos_p_z: float = 2.5  # MPC_Z_P, 1/s
+    vel_p_xy: float = 9.0  # MPC_XY_VEL_P_ACC, 1/s
     vel_i_xy: float = 0.4  # MPC_XY_VEL_I_ACC, 1/s^2
     vel_d_xy: float = 0.1  # MPC_XY_VEL_D_ACC, s
     vel_p_z: float = 6.0  # MPC_Z_VEL_P_ACC, 1/s
     vel_i_z: float = 1.0  # MPC_Z_VEL_I_ACC, 1/s^2
     vel_d_z: float = 0.0  # MPC_Z_VEL_D_ACC, s
     vel_i_max: float = 3.0  # cap on each velocity integrator, m/s^2
-    att_p: tuple[float, float, float] = (8.0, 8.0, 3.0)  # MC_ROLL_P, MC_PITCH_P, MC_YAW_P, 1/s
+    # Fraction of the airframe's known linear drag fed forward from the velocity setpoint
+    # (0 = stock PX4, which leaves drag to the integrator and lags a moving reference).
+    drag_ff: float = 1.0
+    att_p: tuple[float, float, float] = (10.0, 10.0, 3.0)  # MC_ROLL_P, MC_PITCH_P, MC_YAW_P, 1/s
     # Body-rate PID in angular-acceleration units (torque = inertia * output), so the
     # same gains fit any airframe; PX4's MC_*RATE_* are in normalised torque instead.
-    rate_p: tuple[float, float, float] = (25.0, 25.0, 10.0)  # 1/s
+    rate_p: tuple[float, float, float] = (30.0, 30.0, 10.0)  # 1/s
     rate_i: tuple[float, float, float] = (10.0, 10.0, 5.0)  # 1/s^2
     rate_d: tuple[float, float, float] = (0.3, 0.3, 0.0)  # dimensionless (on measured rate)
     rate_i_max: float = 5.0  # cap on each rate integrator, rad/s^2
@@ -139,7 +142,10 @@ class CascadedController:
         self._kp_vel = np.array([g.vel_p_xy, g.vel_p_xy, g.vel_p_z])
         self._ki_vel = np.array([g.vel_i_xy, g.vel_i_xy, g.vel_i_z])
         self._kd_vel = np.array([g.vel_d_xy, g.vel_d_xy, g.vel_d_z])
-        self._att_p = np.asarray(g.att_p, dtype=float)
+        self._drag_ff = g.drag_ff * np.asarray(airframe.drag_coeff_n_s_per_m, dtype=float) / airframe.mass_kg
+        # Yaw is weighted down inside the error, so its gain is scaled back up (as PX4 does).
+        self._yaw_weight = min(1.0, g.att_p[2] / max(g.att_p[0], g.att_p[1], 1e-9))
+        self._att_gain = np.array([g.att_p[0], g.att_p[1], g.att_p[2] / max(self._yaw_weight, 1e-9)])
         self._rate_p = np.asarray(g.rate_p, dtype=float)
         self._rate_i = np.asarray(g.rate_i, dtype=float)
         self._rate_d = np.asarray(g.rate_d, dtype=float)
@@ -149,6 +155,7 @@ class CascadedController:
         self._mix = np.linalg.inv(airframe.allocation)  # [T, tau] -> rotor thrusts
         self.vel_int = np.zeros((n, 3))  # velocity-loop integrator, m/s^2
         self.rate_int = np.zeros((n, 3))  # rate-loop integrator, rad/s^2
+        self._prev_omega = np.zeros((n, 3))  # last gyro reading, for the rate D term
         self._last_t: float | None = None
         # Outputs of the last update, for telemetry and tests.
         self.acc_sp = np.zeros((n, 3))
@@ -186,8 +193,8 @@ class CascadedController:
         # Velocity PID; an axis with only acceleration given skips it.
         vel_ctrl = pos_given | vel_given | ~acc_given
         vel_err = vel_sp - fleet.vel
-        acc_sp = np.where(vel_ctrl, self._kp_vel * vel_err + self.vel_int - self._kd_vel * fleet.acc, 0.0) \
-            + np.where(acc_given, sp.acc, 0.0)
+        acc_sp = np.where(vel_ctrl, self._kp_vel * vel_err + self.vel_int - self._kd_vel * fleet.acc
+                          + self._drag_ff * vel_sp, 0.0) + np.where(acc_given, sp.acc, 0.0)
 
         thrust_vec, saturated = self._thrust_vector(acc_sp, lim.tilt_max)
         # Anti-windup: integrate only where the thrust vector was not limited.
@@ -206,19 +213,16 @@ class CascadedController:
         x_c = np.stack([np.cos(yaw_sp), np.sin(yaw_sp), np.zeros(self.n)], axis=1)
         body_y_sp = _normalize(np.cross(body_z_sp, x_c))
         body_x_sp = np.cross(body_y_sp, body_z_sp)
-        rot_sp = np.stack([body_x_sp, body_y_sp, body_z_sp], axis=2)
-        # e_R = 0.5 vee(R_sp^T R - R^T R_sp), the SO(3) attitude error in body axes.
-        err_m = np.einsum("nji,njk->nik", rot_sp, rot)
-        err_m = err_m - np.transpose(err_m, (0, 2, 1))
-        att_err = 0.5 * np.stack([err_m[:, 2, 1], err_m[:, 0, 2], err_m[:, 1, 0]], axis=1)
-        # Yaw-rate feed-forward is about world down; express it in body axes.
-        rate_sp = -self._att_p * att_err + yaw_rate_ff[:, None] * rot[:, 2, :]
+        q_sp = rotmat_to_quat(np.stack([body_x_sp, body_y_sp, body_z_sp], axis=2))
+        rate_sp = self._attitude_rates(fleet.quat, rot[:, :, 2], body_z_sp, q_sp) \
+            + yaw_rate_ff[:, None] * rot[:, 2, :]  # yaw-rate feed-forward is about world down, in body axes
         rate_sp = np.clip(rate_sp, -self._rate_max, self._rate_max)
         self.rate_sp = rate_sp
 
         # Body-rate PID (D on measured angular acceleration) plus gyroscopic compensation.
         rate_err = rate_sp - fleet.omega
-        omega_dot = (self._last_omega_dot(fleet))
+        omega_dot = (fleet.omega - self._prev_omega) / dt
+        self._prev_omega = fleet.omega.copy()
         ang_acc = self._rate_p * rate_err + self.rate_int - self._rate_d * omega_dot
         self.rate_int = np.clip(self.rate_int + np.where(airborne, self._rate_i * rate_err * dt, 0.0),
                                 -self.gains.rate_i_max, self.gains.rate_i_max)
@@ -228,13 +232,28 @@ class CascadedController:
         collective = np.maximum(np.einsum("ni,ni->n", thrust_vec, -rot[:, :, 2]), 0.0)
         return self._mix_motors(collective, torque)
 
-    def _last_omega_dot(self, fleet: QuadFleet) -> np.ndarray:
-        """Angular acceleration estimate from successive gyro readings."""
-        prev = getattr(self, "_prev_omega", None)
-        self._prev_omega = fleet.omega.copy()
-        if prev is None:
-            return np.zeros_like(fleet.omega)
-        return (fleet.omega - prev) / fleet.dt
+    def _attitude_rates(self, q: np.ndarray, body_z: np.ndarray, body_z_sp: np.ndarray,
+                        q_sp: np.ndarray) -> np.ndarray:
+        """PX4 AttitudeControl: tilt first, yaw with reduced weight, error from the canonical quaternion.
+
+        Correcting the tilt (reduced attitude) first keeps a large yaw error from disturbing the
+        thrust direction, and the canonical error has no dead point at 180 deg yaw.
+        """
+        # Shortest rotation taking the current body z to the desired one (world frame).
+        cos_a = np.einsum("ni,ni->n", body_z, body_z_sp)
+        q_red = np.column_stack([1.0 + cos_a, np.cross(body_z, body_z_sp)])
+        flipped = 1.0 + cos_a < 1e-6  # upside down: no unique shortest rotation, use the full setpoint
+        q_red = _normalize(np.where(flipped[:, None], 1.0, q_red))
+        qd_red = np.where(flipped[:, None], q_sp, quat_mul(q_red, q))
+        q_mix = quat_mul(quat_conj(qd_red), q_sp)
+        q_mix *= np.where(q_mix[:, :1] < 0, -1.0, 1.0)
+        w = self._yaw_weight
+        yaw_part = np.column_stack([np.cos(w * np.arccos(np.clip(q_mix[:, 0], -1, 1))), np.zeros((self.n, 2)),
+                                    np.sin(w * np.arcsin(np.clip(q_mix[:, 3], -1, 1)))])
+        qd = quat_mul(qd_red, yaw_part)
+        qe = quat_mul(quat_conj(q), qd)
+        qe *= np.where(qe[:, :1] < 0, -1.0, 1.0)
+        return self._att_gain * 2.0 * qe[:, 1:]
 
     def _thrust_vector(self, acc_sp: np.ndarray, tilt_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Desired thrust force (n, 3) NED in N, and an (n, 3) mask of axes that hit a limit.

@@ -96,7 +96,32 @@ def quat_to_euler(q: np.ndarray) -> np.ndarray:
     return np.stack([roll, pitch, yaw], axis=-1)
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def rotmat_to_quat(r: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) rotation matrices -> (n, 4) unit quaternions [w, x, y, z] with w >= 0.
+
+    Each row picks the numerically best of the four standard formulas (Shepperd).
+    """
+    r00, r11, r22 = r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]
+    trace = r00 + r11 + r22
+    cand = np.stack([
+        np.stack([1 + trace, r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], axis=1),
+        np.stack([r[:, 2, 1] - r[:, 1, 2], 1 + r00 - r11 - r22, r[:, 0, 1] + r[:, 1, 0], r[:, 0, 2] + r[:, 2, 0]], axis=1),
+        np.stack([r[:, 0, 2] - r[:, 2, 0], r[:, 0, 1] + r[:, 1, 0], 1 - r00 + r11 - r22, r[:, 1, 2] + r[:, 2, 1]], axis=1),
+        np.stack([r[:, 1, 0] - r[:, 0, 1], r[:, 0, 2] + r[:, 2, 0], r[:, 1, 2] + r[:, 2, 1], 1 - r00 - r11 + r22], axis=1),
+    ], axis=1)  # (n, 4 candidates, 4)
+    best = np.argmax(np.stack([trace, r00, r11, r22], axis=1), axis=1)
+    q = cand[np.arange(r.shape[0]), best]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return q * np.where(q[:, :1] < 0, -1.0, 1.0)
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    """Inverse of unit quaternions (n, 4)."""
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of (n, 4) quaternions [w, x, y, z]."""
     aw, ax, ay, az = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
     bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
     return np.stack([aw * bw - ax * bx - ay * by - az * bz,
@@ -205,7 +230,7 @@ class QuadFleet:
         half = 0.5 * self.omega * dt  # exponential map of the body-rate increment
         angle = np.linalg.norm(half, axis=1, keepdims=True)
         dq = np.concatenate([np.cos(angle), half * np.sinc(angle / np.pi)], axis=1)
-        q = _quat_mul(self.quat, dq)
+        q = quat_mul(self.quat, dq)
         self.quat = q / np.linalg.norm(q, axis=1, keepdims=True)
 
         # Touchdown or resting: no sinking, no sliding, no tipping over on the ground.
