@@ -1,0 +1,765 @@
+"""The simulated autopilot for N vehicles: modes, commands, setpoints, failsafes, land detector,
+battery, parameters and telemetry streams.
+
+State is one array row per vehicle and the periodic logic (`tick`, `setpoints`) is vectorised;
+Python runs per vehicle only for incoming messages and for state-machine events (a takeoff that
+completes, a failsafe that triggers), which are rare. Everything is in each vehicle's local NED
+frame (origin at its spawn point on the ground, z = 0 is the ground). Time is sim time.
+
+Internal modes fly through one "moving target" per vehicle: `tgt` moves towards `goal` at
+`speed`, and the controller tracks `tgt` with the motion as velocity feed-forward. Takeoff, land
+(goal below the ground), RTL legs and holds (goal = tgt) are all this one mechanism; external
+setpoints (OFFBOARD / GUIDED) bypass it.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mav
+
+from bridge.frames import ned_offset_to_geodetic
+from sim_vehicle.controller import FlightLimits, SetpointBatch
+from sim_vehicle.params import ParamStore, decode_value, encode_value
+from sim_vehicle.personas import HOLDING_MODES, Action, Mode, Persona, SetpointError
+
+FORCE_MAGIC = 21196          # COMPONENT_ARM_DISARM param2: force (skip checks)
+IDLE_THROTTLE = 0.05         # motor command of an armed vehicle waiting on the ground
+MAX_POS_M = 10_000.0         # setpoints beyond these are absurd and rejected
+MAX_VEL_MPS = 100.0
+MAX_ACC_MPS2 = 100.0
+MAX_YAW_RATE = 20.0
+MAX_TAKEOFF_M = 1000.0
+STREAM_FRESH_S = 0.5         # offboard entry: setpoints at >= 2 Hz, the last one at most this old
+LAND_ALT_M = 0.3             # land detector thresholds
+LAND_VZ_MPS = 0.3
+LAND_HOLD_S = 0.5
+TAKEOFF_ACCEPT_M = 0.3
+LOW_BATTERY = 0.15           # arming refused / warned below this remaining fraction
+CELLS = 4                    # 4S LiPo: 3.5..4.2 V per cell, internal resistance in ohm
+R_INTERNAL = 0.02
+CURRENT_IDLE_A = 0.4
+CURRENT_K_A = 45.0           # current = idle + K * mean(motor^2): ~12 A in hover
+STATUSTEXT_MIN_GAP_S = 1.0   # per vehicle and reason, so floods of bad input do not flood back
+
+SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+           | mav.MAV_SYS_STATUS_SENSOR_3D_MAG | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+           | mav.MAV_SYS_STATUS_SENSOR_GPS | mav.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+           | mav.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | mav.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+           | mav.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | mav.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+           | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mav.MAV_SYS_STATUS_AHRS
+           | mav.MAV_SYS_STATUS_SENSOR_BATTERY)
+
+# Streams a client can schedule, with default rates in Hz (close to PX4 SITL's onboard link).
+DEFAULT_RATES_HZ = {
+    "HEARTBEAT": 1.0, "SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 2.0, "LOCAL_POSITION_NED": 30.0,
+    "ATTITUDE": 50.0, "ATTITUDE_QUATERNION": 10.0, "GLOBAL_POSITION_INT": 10.0, "GPS_RAW_INT": 2.0,
+    "BATTERY_STATUS": 1.0, "HOME_POSITION": 0.5, "VFR_HUD": 4.0,
+}
+STREAM_NAMES = tuple(DEFAULT_RATES_HZ)
+STREAM_IDS = {name: getattr(mav, "MAVLINK_MSG_ID_" + name) for name in STREAM_NAMES}
+_ID_TO_STREAM = {v: k for k, v in STREAM_IDS.items()}
+# ArduPilot's REQUEST_DATA_STREAM groups (GCS_Mavlink stream ids).
+AP_STREAM_GROUPS = {
+    mav.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE"),
+    mav.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),
+    mav.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
+    mav.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
+    mav.MAV_DATA_STREAM_EXTRA3: ("BATTERY_STATUS",),
+}
+AP_STREAM_GROUPS[mav.MAV_DATA_STREAM_ALL] = tuple(s for g in AP_STREAM_GROUPS.values() for s in g)
+
+ACCEPTED, DENIED, UNSUPPORTED, FAILED = (mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED,
+                                         mav.MAV_RESULT_UNSUPPORTED, mav.MAV_RESULT_FAILED)
+Sender = Callable[[int, object], None]   # (vehicle index, pymavlink message) -> sent on its link
+
+
+class CommandRejected(Exception):
+    """A command that is refused; the message goes out as a STATUSTEXT with the ACK."""
+
+    def __init__(self, text: str, result: int = DENIED):
+        super().__init__(text)
+        self.result = result
+
+
+def _yaw_rotate(vec: np.ndarray, yaw: float) -> np.ndarray:
+    """Heading frame (x forward, y right, z down) -> NED."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([c * vec[0] - s * vec[1], s * vec[0] + c * vec[1], vec[2]])
+
+
+class Autopilot:
+    """Autopilot logic for a fleet; `send(i, msg)` puts a message on vehicle i's link."""
+
+    def __init__(self, persona: Persona, fleet, limits: FlightLimits, sysids: np.ndarray,
+                 home_lla: tuple[float, float, float], spawn_ned: np.ndarray, send: Sender,
+                 gcs_sysid: int | None = None, rates_hz: dict[str, float] | None = None,
+                 gps_noise_m: float = 0.0, seed: int = 0):
+        n = fleet.n
+        self.n, self.persona, self.fleet, self.limits, self.send = n, persona, fleet, limits, send
+        self.sysids = np.asarray(sysids, dtype=int)
+        self.gcs_sysid = gcs_sysid
+        self.home_lla = tuple(float(v) for v in home_lla)
+        self.spawn_ned = np.asarray(spawn_ned, dtype=float).reshape(n, 3)
+        self.vehicle_home_lla = ned_offset_to_geodetic(*self.home_lla, self.spawn_ned)   # (n, 3)
+        self.hover = fleet.airframe.hover_command
+        self.gps_noise_m = float(gps_noise_m)
+        self._rng = np.random.default_rng(seed)
+        self.t = 0.0
+
+        self.params = ParamStore(n, persona.params)
+        sysid_param = {"px4": "MAV_SYS_ID", "ardupilot": "SYSID_THISMAV"}[persona.name]
+        self.params.values[:, self.params.index[sysid_param]] = self.sysids
+        self._apply_limits()
+
+        self.armed = np.zeros(n, bool)
+        self.mode = np.full(n, int(persona.default_mode))
+        self.landed = np.ones(n, bool)
+        self.cand_since = np.zeros(n)            # land-detector candidate since
+        self.landed_since = np.zeros(n)
+        self.armed_at = np.zeros(n)
+        self.flying = np.zeros(n, bool)          # has left the ground since arming
+        self.taking_off = np.zeros(n, bool)
+        self.takeoff_started = np.full(n, -np.inf)
+        self.rtl_phase = np.zeros(n, int)        # 0 climb, 1 return, then LAND
+        self.tgt = np.zeros((n, 3))
+        self.goal = np.zeros((n, 3))
+        self.speed = np.zeros(n)
+        self.hold_yaw = np.zeros(n)
+        self._ff = np.zeros((n, 3))
+
+        self.ext_pos = np.full((n, 3), np.nan)
+        self.ext_vel = np.full((n, 3), np.nan)
+        self.ext_acc = np.full((n, 3), np.nan)
+        self.ext_yaw = np.full(n, np.nan)
+        self.ext_yaw_rate = np.full(n, np.nan)
+        self.ext_t = np.full(n, -np.inf)
+        self.ext_prev_t = np.full(n, -np.inf)
+        self.ext_no_pos = np.zeros(n, bool)       # velocity/acceleration only (GUIDED timeout applies)
+        self.ext_active = np.zeros(n, bool)       # GUIDED follows the external target
+
+        self.consumed_mah = np.zeros(n)
+        self.current_a = np.zeros(n)
+        self.remaining = np.ones(n)
+        self.voltage = np.full(n, CELLS * 4.2)
+        self.low_batt_warned = np.zeros(n, bool)
+        self.fence_breached = np.zeros(n, bool)
+        self.last_gcs_hb = np.full(n, -np.inf)
+        self.gcs_lost = np.zeros(n, bool)
+
+        self.setpoints_rejected = np.zeros(n, int)
+        self.commands_rejected = np.zeros(n, int)
+        self._text_t: dict[tuple[int, str], float] = {}
+
+        base = dict(DEFAULT_RATES_HZ, **(rates_hz or {}))
+        self._default_interval = np.array([1.0 / base[s] if base[s] > 0 else np.inf for s in STREAM_NAMES])
+        self.interval = np.tile(self._default_interval, (n, 1))
+        # stagger vehicles so a big fleet does not burst all its streams in the same step
+        self.next_due = self._rng.uniform(0.0, 0.02, (n, 1)) + np.zeros((n, len(STREAM_NAMES)))
+        self._builders = {name: getattr(self, "_msg_" + name.lower()) for name in STREAM_NAMES}
+        self._on_demand = dict(self._builders, AUTOPILOT_VERSION=self._msg_autopilot_version)
+        self._snap_t = -1.0
+        for i in range(n):
+            self._enter_mode(i, persona.default_mode)
+
+    # ------------------------------------------------------------ params --
+    def _apply_limits(self):
+        """Push the flight-limit parameters into the controller's limits (they change behaviour)."""
+        p, s = self.persona, self.params
+        self.limits.xy_vel_max[:] = p.si(s, "xy_vel_max")
+        self.limits.z_vel_max_up[:] = p.si(s, "z_vel_max_up")
+        self.limits.z_vel_max_dn[:] = p.si(s, "z_vel_max_dn")
+        self.limits.tilt_max[:] = p.si(s, "tilt_max")
+
+    def _si(self, key: str) -> np.ndarray:
+        return self.persona.si(self.params, key)
+
+    # -------------------------------------------------------------- modes --
+    def mode_name(self, i: int) -> str:
+        return self.persona.mode_name(Mode(self.mode[i]))
+
+    def _hold_here(self, i: int):
+        pos = self.fleet.pos[i]
+        self.tgt[i] = pos if not self.landed[i] else (pos[0], pos[1], 0.0)
+        self.goal[i] = self.tgt[i]
+        self.speed[i] = 0.0
+        self.hold_yaw[i] = self.fleet.euler()[i, 2]
+
+    def _enter_mode(self, i: int, mode: Mode):
+        self.mode[i] = int(mode)
+        self.taking_off[i] = False
+        self.ext_active[i] = mode == Mode.OFFBOARD
+        self._hold_here(i)
+        if mode == Mode.LAND:
+            self.goal[i, 2] = 0.5      # below the ground: keeps pushing down until touchdown
+            self.speed[i] = self._si("land_speed")[i]
+        elif mode == Mode.RTL:
+            self.rtl_phase[i] = 0
+            self.goal[i, 2] = min(self.tgt[i, 2], -self._si("rtl_alt")[i])
+            self.speed[i] = self._si("z_vel_max_up")[i]
+        elif mode == Mode.TAKEOFF:
+            self._start_takeoff(i, self._si("takeoff_alt")[i])
+
+    def _start_takeoff(self, i: int, alt: float):
+        self.taking_off[i] = True
+        self.takeoff_started[i] = self.t
+        self.goal[i, 2] = -alt
+        self.speed[i] = self._si("takeoff_speed")[i]
+
+    def _offboard_stream_ok(self, i: int) -> bool:
+        return (self.t - self.ext_t[i] <= STREAM_FRESH_S) and (self.ext_t[i] - self.ext_prev_t[i] <= STREAM_FRESH_S)
+
+    def set_mode(self, i: int, mode: Mode):
+        """A mode change requested over MAVLink (raises CommandRejected)."""
+        if mode == Mode.OFFBOARD and not self._offboard_stream_ok(i):
+            raise CommandRejected("Offboard denied: no setpoint stream (>= 2 Hz needed)")
+        if mode == Mode(self.mode[i]):
+            return
+        self._enter_mode(i, mode)
+        self.text(i, f"Mode {self.mode_name(i)}", mav.MAV_SEVERITY_INFO)
+
+    # ----------------------------------------------------------- arming ----
+    def arm(self, i: int, force: bool = False):
+        if self.armed[i]:
+            return
+        if not force:
+            if not self.landed[i]:
+                raise CommandRejected("Arming denied: not landed")
+            if Mode(self.mode[i]) not in self.persona.armable_modes:
+                raise CommandRejected(f"Arming denied: mode {self.mode_name(i)} not armable")
+            if self.remaining[i] < LOW_BATTERY:
+                raise CommandRejected("Arming denied: battery low")
+        self.armed[i] = True
+        self.armed_at[i] = self.t
+        self.flying[i] = False
+        self._enter_mode(i, Mode(self.mode[i]))
+        self.text(i, "Armed", mav.MAV_SEVERITY_INFO)
+
+    def disarm(self, i: int, force: bool = False, reason: str = ""):
+        if not self.armed[i]:
+            return
+        if not force and not self.landed[i]:
+            raise CommandRejected("Disarming denied: not landed")
+        self.armed[i] = False
+        self.flying[i] = False
+        self.taking_off[i] = False
+        self.ext_active[i] = self.mode[i] == Mode.OFFBOARD
+        self.text(i, "Disarmed" + (f" ({reason})" if reason else ""), mav.MAV_SEVERITY_INFO)
+
+    def prearm_ok(self) -> np.ndarray:
+        armable = np.isin(self.mode, [int(m) for m in self.persona.armable_modes])
+        return self.landed & armable & (self.remaining >= LOW_BATTERY)
+
+    # ---------------------------------------------------------- failsafe ---
+    def _do_action(self, i: int, action: Action, why: str):
+        if action == Action.NONE:
+            return
+        if action == Action.TERMINATE:
+            self.text(i, f"{why}: terminating", mav.MAV_SEVERITY_CRITICAL)
+            self.disarm(i, force=True, reason="terminated")
+            return
+        mode = self.persona.action_mode(action)
+        if mode is None:
+            self.text(i, why, mav.MAV_SEVERITY_WARNING)
+            return
+        self._enter_mode(i, mode)
+        self.text(i, f"{why}: {self.mode_name(i)}", mav.MAV_SEVERITY_CRITICAL)
+
+    # ------------------------------------------------------- periodic ------
+    def tick(self, t: float, dt: float):
+        """Vectorised state machine step: land detector, auto-disarm, targets, failsafes, battery."""
+        self.t = t
+        f = self.fleet
+        pos, vel = f.pos, f.vel
+        alt = -pos[:, 2]
+
+        # Land detector: low, not moving vertically, and either touching or not producing thrust.
+        thrust = f.motor.mean(axis=1)
+        cand = (alt < LAND_ALT_M) & (np.abs(vel[:, 2]) < LAND_VZ_MPS) & (f.on_ground | (thrust < 0.8 * self.hover) | ~self.armed)
+        self.cand_since = np.where(cand, self.cand_since, t)
+        landed_now = cand & (self.landed | (t - self.cand_since >= LAND_HOLD_S))
+        touched = landed_now & ~self.landed
+        lifted = ~landed_now & self.landed
+        self.landed = landed_now
+        self.landed_since[touched] = t
+        self.flying |= lifted & self.armed
+        for i in np.flatnonzero(touched & self.armed & self.flying):
+            self.text(i, "Landing detected", mav.MAV_SEVERITY_INFO)
+
+        # Auto-disarm: after landing (flew) or when it never took off after arming.
+        land_delay, preflight_delay = self._disarm_delays()
+        since = np.where(self.flying, t - self.landed_since, t - np.maximum(self.armed_at, self.landed_since))
+        due = self.armed & self.landed & ~self.taking_off & (since >= np.where(self.flying, land_delay, preflight_delay))
+        for i in np.flatnonzero(due):
+            self.disarm(i, force=True, reason="auto-disarm")
+
+        # Moving target towards goal (disarmed vehicles just track where they are).
+        self.tgt[~self.armed] = pos[~self.armed]
+        self.goal[~self.armed] = pos[~self.armed]
+        delta = self.goal - self.tgt
+        dist = np.linalg.norm(delta, axis=1)
+        step = np.minimum(dist, self.speed * dt)
+        unit = delta / np.maximum(dist, 1e-9)[:, None]
+        self.tgt += unit * step[:, None]
+        self._ff = np.where((dist > self.speed * dt)[:, None], unit * self.speed[:, None], 0.0)
+        arrived = dist <= self.speed * dt
+
+        # Takeoff complete.
+        done = self.taking_off & arrived & (np.abs(pos[:, 2] - self.goal[:, 2]) < TAKEOFF_ACCEPT_M)
+        for i in np.flatnonzero(done):
+            self.taking_off[i] = False
+            self.text(i, "Takeoff complete", mav.MAV_SEVERITY_INFO)
+            if self.mode[i] == Mode.TAKEOFF:
+                self._enter_mode(i, Mode.LOITER)
+            elif self.ext_t[i] > self.takeoff_started[i]:
+                self.ext_active[i] = True   # GUIDED: a target sent during the climb takes over now
+
+        # RTL legs: climb, return over home (the local origin), then land.
+        rtl = (self.mode == Mode.RTL) & self.armed & arrived
+        for i in np.flatnonzero(rtl):
+            if self.rtl_phase[i] == 0:
+                self.rtl_phase[i] = 1
+                self.goal[i, :2] = 0.0
+                self.speed[i] = min(5.0, self.limits.xy_vel_max[i])
+            else:
+                self._enter_mode(i, Mode.LAND)
+
+        # Offboard setpoint loss (PX4) and GUIDED velocity/acceleration timeout (ArduPilot).
+        age = t - self.ext_t
+        lost = self.armed & (self.mode == Mode.OFFBOARD) & (age > self._si("offboard_loss_t"))
+        if lost.any():
+            actions = self.persona.offboard_loss_actions(self.params)
+            for i in np.flatnonzero(lost):
+                self._do_action(i, Action(actions[i]), "Failsafe: offboard setpoints lost")
+        stale = self.ext_active & (self.mode == Mode.GUIDED) & self.ext_no_pos & (age > self._si("guided_timeout"))
+        for i in np.flatnonzero(stale):
+            self.ext_active[i] = False
+            self._hold_here(i)
+
+        # Geofence: max altitude and max distance from home (breach latched until back inside).
+        max_alt, max_rad, fence_act = self.persona.fence(self.params)
+        outside = (alt > max_alt) | (np.hypot(pos[:, 0], pos[:, 1]) > max_rad)
+        self.fence_breached &= outside
+        for i in np.flatnonzero(outside & ~self.fence_breached & self.armed & self.flying):
+            self.fence_breached[i] = True
+            self._do_action(i, Action(fence_act[i]), "Geofence breached")
+
+        # GCS heartbeat loss (ArduPilot FS_GCS_ENABLE), only once a GCS has been heard.
+        gcs_t, gcs_act = self.persona.gcs_loss(self.params)
+        gone = np.isfinite(self.last_gcs_hb) & (t - self.last_gcs_hb > gcs_t) & self.armed & self.flying
+        for i in np.flatnonzero(gone & ~self.gcs_lost):
+            self.gcs_lost[i] = True
+            self._do_action(i, Action(gcs_act[i]), "GCS lost")
+
+        # Battery drains with thrust.
+        self.current_a = np.where(self.armed, CURRENT_IDLE_A + CURRENT_K_A * np.mean(f.motor ** 2, axis=1), 0.1)
+        self.consumed_mah += self.current_a * dt / 3.6
+        self.remaining = np.clip(1.0 - self.consumed_mah / self._si("battery_mah"), 0.0, 1.0)
+        self.voltage = CELLS * (3.5 + 0.7 * self.remaining) - R_INTERNAL * self.current_a
+        for i in np.flatnonzero((self.remaining < LOW_BATTERY) & ~self.low_batt_warned):
+            self.low_batt_warned[i] = True
+            self.text(i, f"Low battery: {100 * self.remaining[i]:.0f}% remaining", mav.MAV_SEVERITY_WARNING)
+
+    def _disarm_delays(self) -> tuple[np.ndarray, np.ndarray]:
+        land = self._si("disarm_land")
+        pre = self._si("disarm_preflight")
+        if self.persona.name == "ardupilot":
+            # ArduPilot disarms as soon as LAND touches down; DISARM_DELAY 0 means never otherwise
+            land = np.where(self.mode == Mode.LAND, 0.0, np.where(land > 0, land, np.inf))
+            pre = np.where(pre > 0, pre, np.inf)
+        else:
+            land = np.where(land >= 0, land, np.inf)
+            pre = np.where(pre >= 0, pre, np.inf)
+        return land, pre
+
+    def setpoints(self) -> tuple[SetpointBatch, np.ndarray]:
+        """Controller setpoints and (n,) motor override (NaN = use the controller's output)."""
+        ext = (self.armed & self.ext_active & ~self.taking_off
+               & ((self.mode == Mode.OFFBOARD) | (self.mode == Mode.GUIDED)))
+        e3 = ext[:, None]
+        pos = np.where(e3, self.ext_pos, self.tgt)
+        vel = np.where(e3, self.ext_vel, self._ff)
+        acc = np.where(e3, self.ext_acc, np.nan)
+        yaw = np.where(ext, self.ext_yaw, self.hold_yaw)
+        yaw_rate = np.where(ext, self.ext_yaw_rate, np.nan)
+        with np.errstate(invalid="ignore"):
+            climb = np.where(ext, (pos[:, 2] < -LAND_ALT_M) | (vel[:, 2] < -0.1) | (acc[:, 2] < -0.5),
+                             self.goal[:, 2] < -LAND_ALT_M)
+        idle = self.landed & ~climb
+        spin = np.where(~self.armed, 0.0, np.where(idle, IDLE_THROTTLE, np.nan))
+        return SetpointBatch(pos=pos, vel=vel, acc=acc, yaw=yaw, yaw_rate=yaw_rate), spin
+
+    # ------------------------------------------------------------ input ----
+    def text(self, i: int, text: str, severity: int = mav.MAV_SEVERITY_WARNING, key: str | None = None):
+        """STATUSTEXT on vehicle i's link; with a key, at most one per STATUSTEXT_MIN_GAP_S."""
+        if key is not None:
+            last = self._text_t.get((i, key), -np.inf)
+            if self.t - last < STATUSTEXT_MIN_GAP_S:
+                return
+            self._text_t[(i, key)] = self.t
+        self.send(i, mav.MAVLink_statustext_message(severity, text[:50].encode()))
+
+    def _from_controller(self, i: int, src_sys: int) -> bool:
+        return self.gcs_sysid is None or src_sys == self.gcs_sysid
+
+    def _for_me(self, i: int, target_system: int) -> bool:
+        return target_system in (0, self.sysids[i])
+
+    def handle(self, i: int, msg) -> None:
+        """One decoded, signature-checked message for vehicle i."""
+        kind = msg.get_type()
+        src = msg.get_srcSystem()
+        if kind == "HEARTBEAT":
+            if msg.type == mav.MAV_TYPE_GCS:
+                self.last_gcs_hb[i] = self.t
+                self.gcs_lost[i] = False
+        elif kind in ("COMMAND_LONG", "COMMAND_INT"):
+            if self._for_me(i, msg.target_system) and msg.target_component in (0, 1):
+                self._on_command(i, msg, src)
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            if self._for_me(i, msg.target_system):
+                if not self._from_controller(i, src):
+                    self._reject_setpoint(i, f"setpoint from sysid {src} ignored (gcs {self.gcs_sysid})")
+                else:
+                    self._on_setpoint(i, msg)
+        elif kind == "SET_MODE":
+            if self._for_me(i, msg.target_system):
+                self._on_set_mode_msg(i, msg, src)
+        elif kind in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+            if self._for_me(i, msg.target_system):
+                self._on_param(i, msg, kind, src)
+        elif kind == "TIMESYNC" and msg.tc1 == 0:
+            self.send(i, mav.MAVLink_timesync_message(int(self.t * 1e9), msg.ts1))
+        elif kind == "REQUEST_DATA_STREAM" and self.persona.name == "ardupilot":
+            if self._for_me(i, msg.target_system):
+                self._on_request_data_stream(i, msg)
+
+    def _reject_setpoint(self, i: int, why: str):
+        self.setpoints_rejected[i] += 1
+        self.text(i, "Setpoint rejected: " + why, key="setpoint")
+
+    def _on_setpoint(self, i: int, m):
+        try:
+            use = self.persona.decode_type_mask(m.type_mask)
+            rule = self.persona.frame_rule(m.coordinate_frame)
+        except SetpointError as e:
+            self._reject_setpoint(i, str(e))
+            return
+        if self.persona.external_mode == Mode.GUIDED and self.mode[i] != Mode.GUIDED:
+            self._reject_setpoint(i, "not in GUIDED")
+            return
+        p = np.array([m.x, m.y, m.z]) if use.pos else np.full(3, np.nan)
+        v = np.array([m.vx, m.vy, m.vz]) if use.vel else np.full(3, np.nan)
+        a = np.array([m.afx, m.afy, m.afz]) if use.acc else np.full(3, np.nan)
+        yaw = m.yaw if use.yaw else math.nan
+        yaw_rate = m.yaw_rate if use.yaw_rate else math.nan
+        for name, value, lim, given in (("position", p, MAX_POS_M, use.pos), ("velocity", v, MAX_VEL_MPS, use.vel),
+                                        ("acceleration", a, MAX_ACC_MPS2, use.acc)):
+            if given and not (np.all(np.isfinite(value)) and np.linalg.norm(value) <= lim):
+                self._reject_setpoint(i, f"{name} {value.round(1).tolist()} not finite or > {lim:g}")
+                return
+        if (use.yaw and not (math.isfinite(yaw) and abs(yaw) <= 4 * math.pi)) or \
+                (use.yaw_rate and not (math.isfinite(yaw_rate) and abs(yaw_rate) <= MAX_YAW_RATE)):
+            self._reject_setpoint(i, f"yaw {yaw} / yaw_rate {yaw_rate} invalid")
+            return
+        heading = float(self.fleet.euler()[i, 2])
+        if rule.rotate:
+            v, a = _yaw_rotate(v, heading), _yaw_rotate(a, heading)
+            if use.pos and rule.pos_offset:
+                p = _yaw_rotate(p, heading)
+        if use.pos and rule.pos_offset:
+            p = p + self.fleet.pos[i]
+        self.ext_pos[i], self.ext_vel[i], self.ext_acc[i] = p, v, a
+        if not (use.yaw or use.yaw_rate):
+            # no heading given: keep the one it had (PX4/ArduPilot keep the current yaw)
+            yaw = self.ext_yaw[i] if math.isfinite(self.ext_yaw[i]) else heading
+        self.ext_yaw[i], self.ext_yaw_rate[i] = yaw, yaw_rate
+        self.ext_prev_t[i], self.ext_t[i] = self.ext_t[i], self.t
+        self.ext_no_pos[i] = not use.pos
+        if self.mode[i] == Mode.GUIDED and self.armed[i] and not self.taking_off[i] \
+                and (self.flying[i] or not self.persona.setpoints_need_takeoff):
+            self.ext_active[i] = True
+
+    def _on_set_mode_msg(self, i: int, m, src: int):
+        mode = self.persona.decode_custom_mode(m.custom_mode) if m.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED else None
+        try:
+            if not self._from_controller(i, src):
+                raise CommandRejected(f"SET_MODE from sysid {src} ignored")
+            if mode is None:
+                raise CommandRejected(f"unsupported mode base={m.base_mode} custom={m.custom_mode}")
+            self.set_mode(i, mode)
+            result = ACCEPTED
+        except CommandRejected as e:
+            self.commands_rejected[i] += 1
+            self.text(i, str(e), key="cmd")
+            result = e.result
+        self.send(i, mav.MAVLink_command_ack_message(mav.MAV_CMD_DO_SET_MODE, result, 0, 0, src, m.get_srcComponent()))
+
+    # --------------------------------------------------------- commands ----
+    def _on_command(self, i: int, m, src: int):
+        cmd = m.command
+        if m.get_type() == "COMMAND_INT":
+            # x/y carry degE7 (or local metres *1e4); only NAV_* use them here and we ignore lat/lon
+            params = [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z]
+        else:
+            params = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+        follow_up = None
+        try:
+            if not self._from_controller(i, src):
+                raise CommandRejected(f"command from sysid {src} ignored (gcs {self.gcs_sysid})")
+            result, follow_up = self._command(i, cmd, params)
+        except CommandRejected as e:
+            result = e.result
+            self.commands_rejected[i] += 1
+            self.text(i, str(e), key=f"cmd{cmd}")
+        self.send(i, mav.MAVLink_command_ack_message(cmd, result, 0, 0, src, m.get_srcComponent()))
+        if follow_up is not None:
+            self.send(i, follow_up)
+
+    def _command(self, i: int, cmd: int, p: list[float]):
+        """Returns (MAV_RESULT, message to send after the ACK or None); raises CommandRejected."""
+        if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] not in (0.0, 1.0):
+                raise CommandRejected(f"ARM_DISARM param1 must be 0 or 1, got {p[0]}")
+            force = p[1] == FORCE_MAGIC
+            (self.arm if p[0] == 1.0 else self.disarm)(i, force=force)
+            return ACCEPTED, None
+        if cmd == mav.MAV_CMD_NAV_TAKEOFF:
+            return self._cmd_takeoff(i, p[6]), None
+        if cmd == mav.MAV_CMD_NAV_LAND:
+            if not self.armed[i]:
+                raise CommandRejected("Land denied: not armed")
+            self.set_mode(i, Mode.LAND)
+            return ACCEPTED, None
+        if cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            if not self.armed[i]:
+                raise CommandRejected("RTL denied: not armed")
+            self.set_mode(i, Mode.RTL)
+            return ACCEPTED, None
+        if cmd == mav.MAV_CMD_NAV_LOITER_UNLIM:
+            self.set_mode(i, Mode.LOITER)
+            return ACCEPTED, None
+        if cmd == mav.MAV_CMD_DO_SET_MODE:
+            mode = self.persona.decode_set_mode_command(p[0], p[1], p[2])
+            if mode is None:
+                raise CommandRejected(f"unsupported mode {p[0]:g}/{p[1]:g}/{p[2]:g}")
+            self.set_mode(i, mode)
+            return ACCEPTED, None
+        if cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return self._cmd_interval(i, p[0], p[1]), None
+        if cmd == mav.MAV_CMD_REQUEST_MESSAGE:
+            msg_id = int(p[0]) if math.isfinite(p[0]) else -1
+            name = _ID_TO_STREAM.get(msg_id) or ("AUTOPILOT_VERSION" if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION else None)
+            if name is None:
+                raise CommandRejected(f"REQUEST_MESSAGE {p[0]:g} not available", UNSUPPORTED)
+            return ACCEPTED, self._build(i, name)
+        if cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return ACCEPTED, self._msg_autopilot_version(i)
+        if cmd == mav.MAV_CMD_GET_HOME_POSITION:
+            return ACCEPTED, self._build(i, "HOME_POSITION")
+        return UNSUPPORTED, None
+
+    def _cmd_takeoff(self, i: int, param7: float) -> int:
+        if not self.armed[i]:
+            raise CommandRejected("Takeoff denied: not armed")
+        if self.persona.name == "ardupilot":
+            if self.mode[i] != Mode.GUIDED:
+                raise CommandRejected("Takeoff denied: not in GUIDED")
+            if not self.landed[i]:
+                raise CommandRejected("Takeoff denied: already flying", FAILED)
+        alt = self.persona.takeoff_altitude(param7, float(self.vehicle_home_lla[i, 2]), float(self._si("takeoff_alt")[i]))
+        if not (math.isfinite(alt) and 0.0 < alt <= MAX_TAKEOFF_M):
+            raise CommandRejected(f"Takeoff denied: altitude {alt:g} m not in (0, {MAX_TAKEOFF_M:g}]")
+        if self.persona.name == "ardupilot":
+            self._hold_here(i)
+            self.ext_active[i] = False
+            self._start_takeoff(i, alt)
+        else:
+            self._enter_mode(i, Mode.LOITER)   # reset targets, then climb in AUTO.TAKEOFF
+            self.mode[i] = int(Mode.TAKEOFF)
+            self._start_takeoff(i, alt)
+            self.text(i, f"Takeoff to {alt:.1f} m", mav.MAV_SEVERITY_INFO)
+        return ACCEPTED
+
+    def _cmd_interval(self, i: int, msg_id: float, interval_us: float) -> int:
+        name = _ID_TO_STREAM.get(int(msg_id)) if math.isfinite(msg_id) else None
+        if name is None:
+            raise CommandRejected(f"SET_MESSAGE_INTERVAL: message {msg_id:g} not streamable", UNSUPPORTED)
+        if not math.isfinite(interval_us) or (interval_us < 0 and interval_us != -1):
+            raise CommandRejected(f"SET_MESSAGE_INTERVAL: interval {interval_us:g} us invalid")
+        self.set_rate(i, name, None if interval_us == 0 else (0.0 if interval_us == -1 else 1e6 / max(interval_us, 1000.0)))
+        return ACCEPTED
+
+    def set_rate(self, i: int, name: str, hz: float | None):
+        """Stream rate in Hz of sim time (None: default, 0: off)."""
+        k = STREAM_NAMES.index(name)
+        self.interval[i, k] = self._default_interval[k] if hz is None else (1.0 / hz if hz > 0 else np.inf)
+        self.next_due[i, k] = self.t
+
+    def _on_request_data_stream(self, i: int, m):
+        names = AP_STREAM_GROUPS.get(m.req_stream_id)
+        if names is None:
+            return
+        hz = float(m.req_message_rate) if m.start_stop else 0.0
+        for name in names:
+            self.set_rate(i, name, hz)
+
+    # ----------------------------------------------------------- params ----
+    def _param_value(self, i: int, k: int):
+        pdef = self.params.defs[k]
+        wire = encode_value(self.params.values[i, k], pdef, self.persona.bytewise)
+        return mav.MAVLink_param_value_message(pdef.name.encode(), wire, pdef.mav_type, len(self.params), k)
+
+    def _on_param(self, i: int, m, kind: str, src: int):
+        if kind == "PARAM_REQUEST_LIST":
+            for k in range(len(self.params)):
+                self.send(i, self._param_value(i, k))
+            return
+        name = m.param_id.decode(errors="replace") if isinstance(m.param_id, bytes) else str(m.param_id)
+        if kind == "PARAM_REQUEST_READ" and m.param_index >= 0:
+            if m.param_index < len(self.params):
+                self.send(i, self._param_value(i, m.param_index))
+            else:
+                self.text(i, f"param index {m.param_index} unknown", key="param")
+            return
+        k = self.params.index.get(name)
+        if k is None:
+            self.commands_rejected[i] += int(kind == "PARAM_SET")
+            self.text(i, f"param {name} unknown", key="param")
+            return
+        if kind == "PARAM_SET":
+            try:
+                if not self._from_controller(i, src):
+                    raise ValueError(f"PARAM_SET from sysid {src} ignored")
+                if name in ("MAV_SYS_ID", "SYSID_THISMAV"):
+                    raise ValueError(f"{name} is read only here")
+                value = decode_value(m.param_value, self.params.defs[k], self.persona.bytewise)
+                self.params.set(i, name, value)
+                self._apply_limits()
+            except ValueError as e:
+                self.commands_rejected[i] += 1
+                self.text(i, f"Param rejected: {e}", key="param")
+        self.send(i, self._param_value(i, k))
+
+    # -------------------------------------------------------- telemetry ----
+    def pump_streams(self, t: float):
+        """Send every stream that is due at sim time t."""
+        due = self.next_due <= t
+        if not due.any():
+            return
+        rows, cols = np.nonzero(due)
+        nxt = self.next_due[rows, cols] + self.interval[rows, cols]
+        self.next_due[rows, cols] = np.where(nxt > t, nxt, t + self.interval[rows, cols])   # no catch-up bursts
+        for i, k in zip(rows.tolist(), cols.tolist()):
+            self.send(i, self._build(i, STREAM_NAMES[k]))
+
+    def _build(self, i: int, name: str):
+        if self._snap_t != self.t:
+            self._snapshot()
+        return self._on_demand[name](i)
+
+    def _snapshot(self):
+        """Telemetry values for the whole fleet, computed once per sim time and turned into lists."""
+        f = self.fleet
+        self._snap_t = self.t
+        pos = f.pos
+        if self.gps_noise_m > 0:
+            pos = pos + self._rng.normal(0.0, self.gps_noise_m, pos.shape)
+        lla = ned_offset_to_geodetic(*self.home_lla, self.spawn_ned + pos)
+        eul = f.euler()
+        s = {}
+        s["pos"] = pos.tolist()
+        s["vel"] = f.vel.tolist()
+        s["eul"] = eul.tolist()
+        s["omega"] = f.omega.tolist()
+        s["quat"] = f.quat.tolist()
+        s["lat"] = np.round(lla[:, 0] * 1e7).astype(np.int64).tolist()
+        s["lon"] = np.round(lla[:, 1] * 1e7).astype(np.int64).tolist()
+        s["alt_mm"] = np.clip(np.round(lla[:, 2] * 1000), -2**31, 2**31 - 1).astype(np.int64).tolist()
+        s["rel_mm"] = np.clip(np.round(-pos[:, 2] * 1000), -2**31, 2**31 - 1).astype(np.int64).tolist()
+        s["vcm"] = np.clip(np.round(f.vel * 100), -32767, 32767).astype(int).tolist()
+        gs = np.hypot(f.vel[:, 0], f.vel[:, 1])
+        s["gs"] = gs.tolist()
+        s["gs_cm"] = np.clip(np.round(gs * 100), 0, 65534).astype(int).tolist()
+        s["hdg_cdeg"] = (np.round(np.degrees(eul[:, 2]) * 100).astype(int) % 36000).tolist()
+        cog = np.degrees(np.arctan2(f.vel[:, 1], f.vel[:, 0]))
+        s["cog_cdeg"] = (np.round(cog * 100).astype(int) % 36000).tolist()
+        s["thr"] = np.clip(np.round(f.motor.mean(axis=1) * 100), 0, 100).astype(int).tolist()
+        self._s = s
+
+    def _time_ms(self) -> int:
+        return int(self.t * 1000) & 0xFFFFFFFF
+
+    def _msg_heartbeat(self, i):
+        mode = Mode(self.mode[i])
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | self.persona.base_mode_flags(mode)
+        if self.armed[i]:
+            base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+        status = mav.MAV_STATE_ACTIVE if self.armed[i] else mav.MAV_STATE_STANDBY
+        return mav.MAVLink_heartbeat_message(mav.MAV_TYPE_QUADROTOR, self.persona.autopilot, base,
+                                             self.persona.encode_mode(mode), status, 3)
+
+    def _msg_sys_status(self, i):
+        health = SENSORS | (mav.MAV_SYS_STATUS_PREARM_CHECK if self.prearm_ok()[i] else 0)
+        present = SENSORS | mav.MAV_SYS_STATUS_PREARM_CHECK
+        if self.fence_breached[i]:
+            health &= ~mav.MAV_SYS_STATUS_GEOFENCE
+        return mav.MAVLink_sys_status_message(present, present, health, 200, int(self.voltage[i] * 1000),
+                                              int(self.current_a[i] * 100), int(self.remaining[i] * 100),
+                                              0, 0, 0, 0, 0, 0)
+
+    def _msg_extended_sys_state(self, i):
+        if self.landed[i]:
+            state = mav.MAV_LANDED_STATE_ON_GROUND
+        elif self.taking_off[i]:
+            state = mav.MAV_LANDED_STATE_TAKEOFF
+        elif self.mode[i] == Mode.LAND:
+            state = mav.MAV_LANDED_STATE_LANDING
+        else:
+            state = mav.MAV_LANDED_STATE_IN_AIR
+        return mav.MAVLink_extended_sys_state_message(mav.MAV_VTOL_STATE_MC, state)
+
+    def _msg_local_position_ned(self, i):
+        p, v = self._s["pos"][i], self._s["vel"][i]
+        return mav.MAVLink_local_position_ned_message(self._time_ms(), p[0], p[1], p[2], v[0], v[1], v[2])
+
+    def _msg_attitude(self, i):
+        e, w = self._s["eul"][i], self._s["omega"][i]
+        return mav.MAVLink_attitude_message(self._time_ms(), e[0], e[1], e[2], w[0], w[1], w[2])
+
+    def _msg_attitude_quaternion(self, i):
+        q, w = self._s["quat"][i], self._s["omega"][i]
+        return mav.MAVLink_attitude_quaternion_message(self._time_ms(), q[0], q[1], q[2], q[3], w[0], w[1], w[2])
+
+    def _msg_global_position_int(self, i):
+        s, v = self._s, self._s["vcm"][i]
+        return mav.MAVLink_global_position_int_message(self._time_ms(), s["lat"][i], s["lon"][i], s["alt_mm"][i],
+                                                       s["rel_mm"][i], v[0], v[1], v[2], s["hdg_cdeg"][i])
+
+    def _msg_gps_raw_int(self, i):
+        s = self._s
+        return mav.MAVLink_gps_raw_int_message(int(self.t * 1e6), mav.GPS_FIX_TYPE_3D_FIX, s["lat"][i], s["lon"][i],
+                                               s["alt_mm"][i], 80, 120, s["gs_cm"][i], s["cog_cdeg"][i], 12)
+
+    def _msg_battery_status(self, i):
+        cell_mv = int(self.voltage[i] * 1000 / CELLS)
+        cells = [cell_mv] * CELLS + [65535] * (10 - CELLS)
+        return mav.MAVLink_battery_status_message(0, mav.MAV_BATTERY_FUNCTION_ALL, mav.MAV_BATTERY_TYPE_LIPO, 32767,
+                                                  cells, int(self.current_a[i] * 100), int(self.consumed_mah[i]), -1,
+                                                  int(self.remaining[i] * 100))
+
+    def _msg_home_position(self, i):
+        h = self.vehicle_home_lla[i]
+        return mav.MAVLink_home_position_message(int(round(h[0] * 1e7)), int(round(h[1] * 1e7)), int(round(h[2] * 1000)),
+                                                 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self.t * 1e6))
+
+    def _msg_vfr_hud(self, i):
+        s = self._s
+        return mav.MAVLink_vfr_hud_message(s["gs"][i], s["gs"][i], s["hdg_cdeg"][i] // 100, s["thr"][i],
+                                           s["alt_mm"][i] / 1000.0, -s["vel"][i][2])
+
+    def _msg_autopilot_version(self, i):
+        uid = 0x5155_0000_0000 + int(self.sysids[i])
+        return mav.MAVLink_autopilot_version_message(self.persona.capabilities, self.persona.flight_sw_version, 0, 0, 0,
+                                                     [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x0011, uid)

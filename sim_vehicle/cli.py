@@ -1,0 +1,146 @@
+"""`sim-vehicle`: run N simulated PX4/ArduPilot quadrotors on MAVLink 2 over UDP.
+
+Example: sim-vehicle --count 3 --speedup 5
+  vehicle i: sysid i+1, sends to 127.0.0.1:14540+i, listens on 127.0.0.1:14580+i
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+
+from sim_vehicle.personas import PERSONAS
+from sim_vehicle.server import PX4_SITL_HOME, SimConfig, SimServer
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):   # one line, naming the argument
+        self.exit(2, f"sim-vehicle: error: {message}\n")
+
+
+def _floats(n: int, what: str):
+    def conv(text: str):
+        parts = text.split(",")
+        try:
+            vals = tuple(float(p) for p in parts)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if len(vals) != n or not all(math.isfinite(v) for v in vals):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}")
+        return vals
+    return conv
+
+
+def _int_range(lo: int, hi: int):
+    def conv(text: str):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{v} not in {lo}..{hi}")
+        return v
+    return conv
+
+
+def _speedup(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be > 0 (inf: as fast as possible)")
+    return v
+
+
+def _nonneg(hi: float):
+    def conv(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not 0 <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{v:g} not in [0, {hi:g}]")
+        return v
+    return conv
+
+
+def _key(text: str) -> bytes:
+    t = text.strip()
+    if len(t) != 64:
+        raise argparse.ArgumentTypeError(f"must be 64 hex characters (32 bytes), got {len(t)}")
+    try:
+        return bytes.fromhex(t)
+    except ValueError:
+        raise argparse.ArgumentTypeError("is not hexadecimal") from None
+
+
+def _rate(text: str) -> tuple[str, float]:
+    name, _, hz = text.partition("=")
+    try:
+        return name.strip().upper(), float(hz)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=HZ") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="sim-vehicle", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--count", type=_int_range(1, 1000), default=1, help="number of vehicles (default 1)")
+    p.add_argument("--persona", choices=sorted(PERSONAS), default="px4", help="autopilot to emulate (default px4)")
+    p.add_argument("--base-port", type=_int_range(1, 65535), default=14540,
+                   help="vehicle i sends to BASE+K+i and listens on BASE+40+K+i (default 14540)")
+    p.add_argument("--instance", type=_int_range(0, 249), default=0, help="first instance number K (sysid K+1)")
+    p.add_argument("--speedup", type=_speedup, default=1.0, help="sim time / wall time (default 1; inf = max)")
+    p.add_argument("--home", type=_floats(3, "LAT,LON,ALT"), default=PX4_SITL_HOME, help="shared home LAT,LON,ALT")
+    p.add_argument("--spawn", type=_floats(3, "X,Y,Z (ENU metres)"), action="append", default=[],
+                   help="spawn X,Y,Z in ENU metres from home, once per vehicle (default: 2 m apart along east)")
+    p.add_argument("--signing-key", type=_key, help="MAVLink 2 signing secret, 64 hex characters")
+    p.add_argument("--gcs-sysid", type=_int_range(1, 255), help="accept commands/setpoints only from this system id")
+    p.add_argument("--listen-addr", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for all)")
+    p.add_argument("--target-addr", default="127.0.0.1", help="address telemetry is sent to (default 127.0.0.1)")
+    p.add_argument("--listen-port", type=_int_range(1, 65535), help="first listen port (default BASE+40)")
+    p.add_argument("--target-port", type=_int_range(1, 65535), help="first send port (default BASE)")
+    p.add_argument("--wind", type=_floats(3, "E,N,U (m/s)"), default=(0.0, 0.0, 0.0), help="constant wind E,N,U m/s")
+    p.add_argument("--gust", type=_nonneg(10.0), default=0.0, help="gust standard deviation, m/s")
+    p.add_argument("--gps-noise", type=_nonneg(50.0), default=0.0, help="telemetry position noise std, m")
+    p.add_argument("--rate", type=_rate, action="append", default=[], help="stream rate NAME=HZ (e.g. ATTITUDE=50)")
+    p.add_argument("--seed", type=_int_range(0, 2**31 - 1), default=0, help="random seed (gusts, noise)")
+    return p
+
+
+def config_from_args(argv=None) -> SimConfig:
+    p = build_parser()
+    a = p.parse_args(argv)
+    if a.spawn and len(a.spawn) != a.count:
+        p.error(f"argument --spawn: given {len(a.spawn)} times, --count is {a.count}")
+    try:
+        return SimConfig(count=a.count, persona=a.persona, base_port=a.base_port, instance=a.instance,
+                         speedup=a.speedup, home=a.home, spawns_enu=tuple(a.spawn), signing_key=a.signing_key,
+                         gcs_sysid=a.gcs_sysid, listen_addr=a.listen_addr, target_addr=a.target_addr,
+                         listen_base=a.listen_port, target_base=a.target_port, wind_enu=a.wind, gust_std=a.gust,
+                         gps_noise=a.gps_noise, rates_hz=tuple(a.rate), seed=a.seed)
+    except ValueError as e:
+        p.error(str(e))
+
+
+def main(argv=None) -> int:
+    config = config_from_args(argv)
+    try:
+        server = SimServer(config)
+    except OSError as e:
+        print(f"sim-vehicle: error: {e}", file=sys.stderr)
+        return 1
+    signal.signal(signal.SIGINT, lambda *_: server.stop())
+    signal.signal(signal.SIGTERM, lambda *_: server.stop())
+    for i in range(config.count):
+        la, lp = config.listen(i)
+        ta, tp = config.target(i)
+        print(f"vehicle {config.instance + i}: sysid {config.sysid(i)} {config.persona} "
+              f"sends to {ta}:{tp} listens on {la}:{lp}")
+    print(f"sim-vehicle ready: {config.count} vehicle(s), speedup {config.speedup:g}", flush=True)
+    try:
+        server.run()
+    finally:
+        server.close()
+    return 0

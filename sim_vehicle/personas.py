@@ -1,0 +1,365 @@
+"""Per-autopilot strategies: what makes the simulated autopilot look like PX4 or ArduPilot Copter.
+
+The autopilot state machine (autopilot.py) works with persona-independent internal modes and
+failsafe actions; a persona maps them to and from the wire (HEARTBEAT custom_mode, DO_SET_MODE
+params, SET_MODE), declares its parameter table (real names and units) with the mapping of each
+behaviour-relevant parameter to SI, decides which SET_POSITION_TARGET_LOCAL_NED type_masks and
+frames it accepts, and how NAV_TAKEOFF's altitude is given.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mav
+
+from sim_vehicle.params import ParamDef, ParamStore
+
+
+class Mode(IntEnum):
+    """Internal flight modes. MANUAL/ALTCTL/POSCTL have no stick input here, so they hold."""
+    MANUAL = 0
+    ALTCTL = 1
+    POSCTL = 2
+    TAKEOFF = 3
+    LOITER = 4
+    RTL = 5
+    LAND = 6
+    OFFBOARD = 7
+    GUIDED = 8
+    BRAKE = 9
+
+
+HOLDING_MODES = (Mode.MANUAL, Mode.ALTCTL, Mode.POSCTL, Mode.LOITER, Mode.BRAKE)
+
+
+class Action(IntEnum):
+    """What a failsafe or a fence breach does."""
+    NONE = 0
+    WARN = 1
+    HOLD = 2
+    RTL = 3
+    LAND = 4
+    TERMINATE = 5
+
+
+class SetpointError(ValueError):
+    """A SET_POSITION_TARGET_LOCAL_NED the persona does not support (message says why)."""
+
+
+@dataclass(frozen=True)
+class SetpointUse:
+    """Which fields of a SET_POSITION_TARGET_LOCAL_NED are used."""
+    pos: bool
+    vel: bool
+    acc: bool
+    yaw: bool
+    yaw_rate: bool
+
+
+@dataclass(frozen=True)
+class FrameRule:
+    """How a MAV_FRAME is read: position relative to the vehicle, vectors rotated by heading."""
+    pos_offset: bool
+    rotate: bool
+
+
+_POS_BITS = 0b111
+_VEL_BITS = 0b111 << 3
+_ACC_BITS = 0b111 << 6
+_FORCE = mav.POSITION_TARGET_TYPEMASK_FORCE_SET
+_YAW_IGNORE = mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+_YAW_RATE_IGNORE = mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+
+
+def decode_type_mask(mask: int) -> SetpointUse:
+    """Whole-group rule shared by both personas: x/y/z of a group are used together or not at all;
+    accepted groups: position, velocity, acceleration, pos+vel, vel+acc, pos+vel+acc."""
+    if not 0 <= mask <= 0xFFFF:
+        raise SetpointError(f"type_mask {mask} out of range")
+    if mask & _FORCE:
+        raise SetpointError(f"type_mask {mask}: force setpoints not supported")
+    groups = []
+    for bits, name in ((_POS_BITS, "position"), (_VEL_BITS, "velocity"), (_ACC_BITS, "acceleration")):
+        ignored = mask & bits
+        if ignored not in (0, bits):
+            raise SetpointError(f"type_mask {mask}: partial {name} (per-axis) not supported")
+        groups.append(ignored == 0)
+    pos, vel, acc = groups
+    if not (pos or vel or acc):
+        raise SetpointError(f"type_mask {mask}: no position, velocity or acceleration given")
+    if pos and acc and not vel:
+        raise SetpointError(f"type_mask {mask}: position+acceleration without velocity not supported")
+    return SetpointUse(pos, vel, acc, not mask & _YAW_IGNORE, not mask & _YAW_RATE_IGNORE)
+
+
+def _p(name, kind, default, lo, hi, unit, doc):
+    return ParamDef(name, kind, float(default), float(lo), float(hi), unit, doc)
+
+
+class Persona:
+    """Common interface; subclasses fill the tables."""
+    name: str
+    autopilot: int
+    bytewise: bool
+    capabilities: int
+    flight_sw_version: int
+    params: tuple[ParamDef, ...]
+    # semantic key -> (parameter name, factor to SI); None: the persona has no such behaviour (inf)
+    si_map: dict[str, tuple[str, float] | None]
+    external_mode: Mode
+    default_mode: Mode
+    hold_mode: Mode
+    armable_modes: frozenset
+    frames: dict[int, FrameRule]
+    setpoints_need_takeoff: bool   # ArduPilot flies GUIDED setpoints only after NAV_TAKEOFF
+
+    def si(self, store: ParamStore, key: str) -> np.ndarray:
+        entry = self.si_map[key]
+        if entry is None:
+            return np.full(store.values.shape[0], np.inf)
+        name, factor = entry
+        return store.col(name) * factor
+
+    def decode_type_mask(self, mask: int) -> SetpointUse:
+        return decode_type_mask(mask)
+
+    def frame_rule(self, frame: int) -> FrameRule:
+        try:
+            return self.frames[frame]
+        except KeyError:
+            raise SetpointError(f"coordinate_frame {frame} not supported "
+                                f"(use {', '.join(str(f) for f in sorted(self.frames))})") from None
+
+    def action_mode(self, action: Action) -> Mode | None:
+        return {Action.HOLD: self.hold_mode, Action.RTL: Mode.RTL, Action.LAND: Mode.LAND}.get(action)
+
+    # -- overridden per persona --
+    def encode_mode(self, mode: Mode) -> int: raise NotImplementedError
+    def base_mode_flags(self, mode: Mode) -> int: raise NotImplementedError
+    def decode_custom_mode(self, custom_mode: int) -> Mode | None: raise NotImplementedError
+    def decode_set_mode_command(self, p1: float, p2: float, p3: float) -> Mode | None: raise NotImplementedError
+    def mode_name(self, mode: Mode) -> str: raise NotImplementedError
+    def takeoff_altitude(self, param7: float, home_alt_amsl: float, default_rel: float) -> float: raise NotImplementedError
+    def offboard_loss_actions(self, store: ParamStore) -> np.ndarray: raise NotImplementedError
+    def fence(self, store: ParamStore) -> tuple[np.ndarray, np.ndarray, np.ndarray]: raise NotImplementedError
+    def gcs_loss(self, store: ParamStore) -> tuple[np.ndarray, np.ndarray]: raise NotImplementedError
+
+
+def _lookup(table: tuple[Action, ...], values: np.ndarray) -> np.ndarray:
+    return np.asarray(table)[np.clip(values.astype(int), 0, len(table) - 1)]
+
+
+# ---------------------------------------------------------------- PX4 ----
+PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "OFFBOARD": 6}
+PX4_SUB_AUTO = {"TAKEOFF": 2, "LOITER": 3, "RTL": 5, "LAND": 6}
+_PX4_ENC = {
+    Mode.MANUAL: (1, 0), Mode.ALTCTL: (2, 0), Mode.POSCTL: (3, 0), Mode.TAKEOFF: (4, 2),
+    Mode.LOITER: (4, 3), Mode.RTL: (4, 5), Mode.LAND: (4, 6), Mode.OFFBOARD: (6, 0),
+}
+_PX4_DEC = {v: k for k, v in _PX4_ENC.items()}
+_PX4_NAMES = {Mode.MANUAL: "MANUAL", Mode.ALTCTL: "ALTCTL", Mode.POSCTL: "POSCTL",
+              Mode.TAKEOFF: "AUTO.TAKEOFF", Mode.LOITER: "AUTO.LOITER", Mode.RTL: "AUTO.RTL",
+              Mode.LAND: "AUTO.LAND", Mode.OFFBOARD: "OFFBOARD"}
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    return (main << 16) | (sub << 24)
+
+
+def px4_split_custom_mode(custom_mode: int) -> tuple[int, int]:
+    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+class PX4(Persona):
+    name = "px4"
+    autopilot = mav.MAV_AUTOPILOT_PX4
+    bytewise = True
+    capabilities = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                    | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                    | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+    flight_sw_version = (1 << 24) | (14 << 16) | (0 << 8) | 255   # v1.14.0 official
+    params = (
+        _p("MIS_TAKEOFF_ALT", "f", 2.5, 0.0, 1000.0, "m", "takeoff altitude above home"),
+        _p("MPC_TKO_SPEED", "f", 1.5, 0.5, 5.0, "m/s", "takeoff climb rate"),
+        _p("MPC_LAND_SPEED", "f", 0.7, 0.2, 3.0, "m/s", "landing descent rate"),
+        _p("MPC_XY_VEL_MAX", "f", 12.0, 0.5, 20.0, "m/s", "max horizontal speed"),
+        _p("MPC_Z_VEL_MAX_UP", "f", 3.0, 0.5, 8.0, "m/s", "max climb rate"),
+        _p("MPC_Z_VEL_MAX_DN", "f", 1.5, 0.5, 4.0, "m/s", "max descent rate"),
+        _p("MPC_TILTMAX_AIR", "f", 20.0, 5.0, 89.0, "deg", "max tilt in air (~0.35 rad)"),
+        _p("COM_OF_LOSS_T", "f", 1.0, 0.0, 60.0, "s", "offboard setpoint loss timeout"),
+        _p("COM_OBL_RC_ACT", "i", 0, 0, 5, "", "offboard loss action: 0-2,5 hold, 3 return, 4 land"),
+        _p("COM_DISARM_LAND", "f", 2.0, -1.0, 20.0, "s", "auto-disarm delay after landing (<0 off)"),
+        _p("COM_DISARM_PRFLT", "f", 10.0, -1.0, 60.0, "s", "auto-disarm if no takeoff after arming (<0 off)"),
+        _p("RTL_RETURN_ALT", "f", 30.0, 0.0, 150.0, "m", "return altitude above home"),
+        _p("GF_MAX_HOR_DIST", "f", 0.0, 0.0, 10000.0, "m", "max horizontal distance from home (0 off)"),
+        _p("GF_MAX_VER_DIST", "f", 0.0, 0.0, 1000.0, "m", "max altitude above home (0 off)"),
+        _p("GF_ACTION", "i", 2, 0, 5, "", "fence action: 0 none, 1 warn, 2 hold, 3 return, 4 terminate, 5 land"),
+        _p("BAT1_CAPACITY", "f", 5000.0, 100.0, 100000.0, "mAh", "battery capacity"),
+        _p("MAV_SYS_ID", "i", 1, 1, 250, "", "system id (read only here)"),
+    )
+    si_map = {
+        "takeoff_alt": ("MIS_TAKEOFF_ALT", 1.0), "takeoff_speed": ("MPC_TKO_SPEED", 1.0),
+        "land_speed": ("MPC_LAND_SPEED", 1.0), "xy_vel_max": ("MPC_XY_VEL_MAX", 1.0),
+        "z_vel_max_up": ("MPC_Z_VEL_MAX_UP", 1.0), "z_vel_max_dn": ("MPC_Z_VEL_MAX_DN", 1.0),
+        "tilt_max": ("MPC_TILTMAX_AIR", math.pi / 180.0), "offboard_loss_t": ("COM_OF_LOSS_T", 1.0),
+        "guided_timeout": None, "disarm_land": ("COM_DISARM_LAND", 1.0),
+        "disarm_preflight": ("COM_DISARM_PRFLT", 1.0), "rtl_alt": ("RTL_RETURN_ALT", 1.0),
+        "battery_mah": ("BAT1_CAPACITY", 1.0),
+    }
+    external_mode = Mode.OFFBOARD
+    default_mode = Mode.POSCTL
+    hold_mode = Mode.LOITER
+    armable_modes = frozenset(Mode) - {Mode.RTL, Mode.LAND}
+    frames = {mav.MAV_FRAME_LOCAL_NED: FrameRule(False, False), mav.MAV_FRAME_BODY_NED: FrameRule(False, True)}
+    setpoints_need_takeoff = False
+
+    def encode_mode(self, mode):
+        return px4_custom_mode(*_PX4_ENC[mode])
+
+    def base_mode_flags(self, mode):
+        if mode in (Mode.MANUAL, Mode.ALTCTL):
+            return mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if mode == Mode.POSCTL:
+            return (mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+                    | mav.MAV_MODE_FLAG_GUIDED_ENABLED)
+        return mav.MAV_MODE_FLAG_AUTO_ENABLED | mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+
+    def decode_custom_mode(self, custom_mode):
+        return _PX4_DEC.get(px4_split_custom_mode(int(custom_mode)))
+
+    def decode_set_mode_command(self, p1, p2, p3):
+        if not all(math.isfinite(p) for p in (p1, p2, p3)) or not int(p1) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return None
+        main, sub = int(p2), int(p3)
+        return _PX4_DEC.get((main, sub if main == 4 else 0))
+
+    def mode_name(self, mode):
+        return _PX4_NAMES.get(mode, mode.name)
+
+    def takeoff_altitude(self, param7, home_alt_amsl, default_rel):
+        # PX4 reads NAV_TAKEOFF param7 as an AMSL altitude; NaN means MIS_TAKEOFF_ALT above home
+        return default_rel if math.isnan(param7) else param7 - home_alt_amsl
+
+    def offboard_loss_actions(self, store):
+        # no RC in the simulator: position/altitude/manual fall back to hold
+        return _lookup((Action.HOLD, Action.HOLD, Action.HOLD, Action.RTL, Action.LAND, Action.HOLD),
+                       store.col("COM_OBL_RC_ACT"))
+
+    def fence(self, store):
+        alt = store.col("GF_MAX_VER_DIST")
+        rad = store.col("GF_MAX_HOR_DIST")
+        act = _lookup((Action.NONE, Action.WARN, Action.HOLD, Action.RTL, Action.TERMINATE, Action.LAND),
+                      store.col("GF_ACTION"))
+        return np.where(alt > 0, alt, np.inf), np.where(rad > 0, rad, np.inf), act
+
+    def gcs_loss(self, store):
+        n = store.values.shape[0]
+        return np.full(n, np.inf), np.full(n, int(Action.NONE))
+
+
+# ---------------------------------------------------------- ArduPilot ----
+AP_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9,
+            "POSHOLD": 16, "BRAKE": 17}
+_AP_ENC = {Mode.MANUAL: 0, Mode.ALTCTL: 2, Mode.GUIDED: 4, Mode.LOITER: 5, Mode.RTL: 6,
+           Mode.LAND: 9, Mode.POSCTL: 16, Mode.BRAKE: 17}
+_AP_DEC = {v: k for k, v in _AP_ENC.items()}
+_AP_NAMES = {v: k for k, v in AP_MODES.items()}
+
+
+class ArduPilot(Persona):
+    name = "ardupilot"
+    autopilot = mav.MAV_AUTOPILOT_ARDUPILOTMEGA
+    bytewise = False
+    capabilities = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                    | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+                    | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+    flight_sw_version = (4 << 24) | (5 << 16) | (0 << 8) | 255   # Copter 4.5.0 official
+    params = (
+        _p("PILOT_TKOFF_ALT", "f", 250.0, 0.0, 100000.0, "cm", "takeoff altitude when NAV_TAKEOFF gives none"),
+        _p("WPNAV_SPEED", "f", 1000.0, 20.0, 2000.0, "cm/s", "max horizontal speed"),
+        _p("WPNAV_SPEED_UP", "f", 250.0, 10.0, 1000.0, "cm/s", "max climb rate"),
+        _p("WPNAV_SPEED_DN", "f", 150.0, 10.0, 500.0, "cm/s", "max descent rate"),
+        _p("LAND_SPEED", "f", 50.0, 30.0, 200.0, "cm/s", "final landing descent rate"),
+        _p("ANGLE_MAX", "i", 2000, 1000, 8000, "cdeg", "max lean angle (~0.35 rad)"),
+        _p("GUID_TIMEOUT", "f", 3.0, 0.1, 5.0, "s", "GUIDED velocity/acceleration target timeout"),
+        _p("RTL_ALT", "f", 1500.0, 0.0, 30000.0, "cm", "return altitude"),
+        _p("DISARM_DELAY", "i", 10, 0, 127, "s", "auto-disarm delay when landed (0 off)"),
+        _p("FENCE_ENABLE", "i", 0, 0, 1, "", "fence on/off"),
+        _p("FENCE_ALT_MAX", "f", 100.0, 10.0, 1000.0, "m", "fence max altitude"),
+        _p("FENCE_RADIUS", "f", 300.0, 30.0, 10000.0, "m", "fence radius around home"),
+        _p("FENCE_ACTION", "i", 1, 0, 5, "", "0 report, 1 RTL, 2 land, 3 RTL, 4 brake, 5 RTL"),
+        _p("FS_GCS_ENABLE", "i", 0, 0, 5, "", "GCS heartbeat loss: 0 off, 1-4 RTL, 5 land"),
+        _p("FS_GCS_TIMEOUT", "f", 5.0, 2.0, 120.0, "s", "GCS heartbeat loss timeout"),
+        _p("BATT_CAPACITY", "i", 5000, 100, 100000, "mAh", "battery capacity"),
+        _p("SYSID_THISMAV", "i", 1, 1, 255, "", "system id (read only here)"),
+    )
+    si_map = {
+        "takeoff_alt": ("PILOT_TKOFF_ALT", 0.01), "takeoff_speed": ("WPNAV_SPEED_UP", 0.01),
+        "land_speed": ("LAND_SPEED", 0.01), "xy_vel_max": ("WPNAV_SPEED", 0.01),
+        "z_vel_max_up": ("WPNAV_SPEED_UP", 0.01), "z_vel_max_dn": ("WPNAV_SPEED_DN", 0.01),
+        "tilt_max": ("ANGLE_MAX", math.pi / 18000.0), "offboard_loss_t": None,
+        "guided_timeout": ("GUID_TIMEOUT", 1.0), "disarm_land": ("DISARM_DELAY", 1.0),
+        "disarm_preflight": ("DISARM_DELAY", 1.0), "rtl_alt": ("RTL_ALT", 0.01),
+        "battery_mah": ("BATT_CAPACITY", 1.0),
+    }
+    external_mode = Mode.GUIDED
+    default_mode = Mode.MANUAL
+    hold_mode = Mode.BRAKE
+    armable_modes = frozenset({Mode.MANUAL, Mode.ALTCTL, Mode.POSCTL, Mode.LOITER, Mode.GUIDED})
+    frames = {mav.MAV_FRAME_LOCAL_NED: FrameRule(False, False), mav.MAV_FRAME_LOCAL_OFFSET_NED: FrameRule(True, False),
+              mav.MAV_FRAME_BODY_NED: FrameRule(True, True), mav.MAV_FRAME_BODY_OFFSET_NED: FrameRule(True, True)}
+    setpoints_need_takeoff = True
+
+    def encode_mode(self, mode):
+        return _AP_ENC[Mode.GUIDED if mode == Mode.TAKEOFF else mode]
+
+    def base_mode_flags(self, mode):
+        flags = mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if mode in (Mode.GUIDED, Mode.TAKEOFF):
+            flags |= mav.MAV_MODE_FLAG_GUIDED_ENABLED
+        if mode in (Mode.RTL, Mode.LAND):
+            flags |= mav.MAV_MODE_FLAG_AUTO_ENABLED
+        return flags
+
+    def decode_custom_mode(self, custom_mode):
+        return _AP_DEC.get(int(custom_mode))
+
+    def decode_set_mode_command(self, p1, p2, p3):
+        if not (math.isfinite(p1) and math.isfinite(p2)) or not int(p1) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return None
+        return _AP_DEC.get(int(p2))
+
+    def mode_name(self, mode):
+        return _AP_NAMES[self.encode_mode(mode)]
+
+    def takeoff_altitude(self, param7, home_alt_amsl, default_rel):
+        # ArduPilot reads NAV_TAKEOFF param7 as metres above home
+        return default_rel if math.isnan(param7) else param7
+
+    def offboard_loss_actions(self, store):
+        return np.full(store.values.shape[0], int(Action.NONE))
+
+    def fence(self, store):
+        on = store.col("FENCE_ENABLE") > 0
+        act = _lookup((Action.WARN, Action.RTL, Action.LAND, Action.RTL, Action.HOLD, Action.RTL),
+                      store.col("FENCE_ACTION"))
+        return (np.where(on, store.col("FENCE_ALT_MAX"), np.inf),
+                np.where(on, store.col("FENCE_RADIUS"), np.inf), act)
+
+    def gcs_loss(self, store):
+        en = store.col("FS_GCS_ENABLE")
+        act = _lookup((Action.NONE, Action.RTL, Action.RTL, Action.RTL, Action.RTL, Action.LAND), en)
+        return np.where(en > 0, store.col("FS_GCS_TIMEOUT"), np.inf), act
+
+
+PERSONAS: dict[str, type[Persona]] = {"px4": PX4, "ardupilot": ArduPilot}
+
+
+def make_persona(name: str) -> Persona:
+    try:
+        return PERSONAS[name]()
+    except KeyError:
+        raise ValueError(f"persona must be one of {', '.join(PERSONAS)}, got {name!r}") from None

@@ -1,0 +1,242 @@
+"""The fixed-step loop hosting N simulated vehicles in one process.
+
+Physics and controller run for the whole fleet as arrays at `physics_hz` (250 Hz); the autopilot
+state machine ticks at `autopilot_hz`; telemetry is scheduled by sim time. Sim time follows
+`speedup` x wall time (inf: as fast as the CPU allows). If the CPU cannot keep up, the loop runs
+slower than asked rather than bursting (it re-bases the clock), so rates stay right in sim time.
+"""
+from __future__ import annotations
+
+import math
+import selectors
+import sys
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bridge.frames import enu_to_ned
+from sim_vehicle.airframe import DEFAULT_AIRFRAME, Airframe
+from sim_vehicle.autopilot import STREAM_NAMES, Autopilot
+from sim_vehicle.controller import CascadedController, ControllerGains, FlightLimits
+from sim_vehicle.endpoint import Endpoint
+from sim_vehicle.personas import PERSONAS, make_persona
+from sim_vehicle.physics import QuadFleet, Wind
+
+PX4_SITL_HOME = (47.397742, 8.545594, 488.0)   # PX4 SITL's default home (lat, lon deg, alt m AMSL)
+LISTEN_OFFSET = 40
+MAX_LAG_S = 0.25          # wall seconds behind schedule before the clock is re-based
+
+
+def _port_ok(p: int) -> bool:
+    return 1 <= p <= 65535
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything `sim-vehicle` takes on its command line. Positions ENU metres from home."""
+    count: int = 1
+    persona: str = "px4"
+    base_port: int = 14540
+    instance: int = 0
+    speedup: float = 1.0
+    home: tuple[float, float, float] = PX4_SITL_HOME
+    spawns_enu: tuple[tuple[float, float, float], ...] = ()   # empty: a row 2 m apart along east
+    signing_key: bytes | None = None
+    gcs_sysid: int | None = None
+    listen_addr: str = "127.0.0.1"
+    target_addr: str = "127.0.0.1"
+    listen_base: int | None = None     # default base_port + 40
+    target_base: int | None = None     # default base_port
+    wind_enu: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_std: float = 0.0
+    gps_noise: float = 0.0
+    rates_hz: tuple[tuple[str, float], ...] = ()
+    physics_hz: float = 250.0
+    autopilot_hz: float = 50.0
+    seed: int = 0
+
+    def __post_init__(self):
+        def bad(name, value, why):
+            raise ValueError(f"{name}: {value!r} {why}")
+        if isinstance(self.count, bool) or not isinstance(self.count, int) or not 1 <= self.count <= 1000:
+            bad("count", self.count, "must be an integer in 1..1000")
+        if self.persona not in PERSONAS:
+            bad("persona", self.persona, f"must be one of {', '.join(PERSONAS)}")
+        if not isinstance(self.instance, int) or not 0 <= self.instance or self.instance + self.count > 250:
+            bad("instance", self.instance, "must be >= 0 with instance + count <= 250 (system ids 1..250)")
+        lb = self.listen_base if self.listen_base is not None else self.base_port + LISTEN_OFFSET
+        tb = self.target_base if self.target_base is not None else self.base_port
+        for name, port in (("base_port", self.base_port), ("listen_base", lb), ("target_base", tb)):
+            if not isinstance(port, int) or not (_port_ok(port + self.instance) and _port_ok(port + self.instance + self.count - 1)):
+                bad(name, port, f"gives ports outside 1..65535 for instance {self.instance}, count {self.count}")
+        if lb + self.instance < tb + self.instance + self.count and tb + self.instance < lb + self.instance + self.count \
+                and self.listen_addr == self.target_addr:
+            bad("listen_base", lb, f"overlaps the send ports {tb + self.instance}..{tb + self.instance + self.count - 1}")
+        if not (self.speedup > 0 and not math.isnan(self.speedup)):
+            bad("speedup", self.speedup, "must be > 0 (inf: as fast as possible)")
+        lat, lon, alt = self.home if len(self.home) == 3 else bad("home", self.home, "must be LAT,LON,ALT")
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180 and -500 <= alt <= 10000):
+            bad("home", self.home, "must be lat in [-90, 90], lon in [-180, 180], alt in [-500, 10000] m")
+        if self.spawns_enu:
+            if len(self.spawns_enu) != self.count:
+                bad("spawns_enu", len(self.spawns_enu), f"spawn positions given, need one per vehicle ({self.count})")
+            arr = np.asarray(self.spawns_enu, dtype=float)
+            if arr.shape != (self.count, 3) or not np.all(np.isfinite(arr)) or np.any(np.abs(arr) > 10_000):
+                bad("spawns_enu", self.spawns_enu, "must be finite X,Y,Z triples within 10 km")
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            bad("signing_key", self.signing_key, "must be 32 bytes")
+        if self.gcs_sysid is not None and not 1 <= self.gcs_sysid <= 255:
+            bad("gcs_sysid", self.gcs_sysid, "must be in 1..255")
+        wind = np.asarray(self.wind_enu, dtype=float)
+        if wind.shape != (3,) or not np.all(np.isfinite(wind)) or np.linalg.norm(wind) > 30:
+            bad("wind_enu", self.wind_enu, "must be three finite numbers, at most 30 m/s")
+        if not 0 <= self.gust_std <= 10:
+            bad("gust_std", self.gust_std, "must be in [0, 10] m/s")
+        if not 0 <= self.gps_noise <= 50:
+            bad("gps_noise", self.gps_noise, "must be in [0, 50] m")
+        for name, hz in self.rates_hz:
+            if name not in STREAM_NAMES:
+                bad("rates_hz", name, f"is not a stream ({', '.join(STREAM_NAMES)})")
+            if not 0 <= hz <= self.physics_hz:
+                bad("rates_hz", (name, hz), f"rate must be in [0, {self.physics_hz:g}] Hz")
+        if not 50 <= self.physics_hz <= 2000:
+            bad("physics_hz", self.physics_hz, "must be in [50, 2000]")
+        if not (1 <= self.autopilot_hz <= self.physics_hz):
+            bad("autopilot_hz", self.autopilot_hz, "must be in [1, physics_hz]")
+
+    def sysid(self, i: int) -> int:
+        return self.instance + i + 1
+
+    def listen(self, i: int) -> tuple[str, int]:
+        base = self.listen_base if self.listen_base is not None else self.base_port + LISTEN_OFFSET
+        return self.listen_addr, base + self.instance + i
+
+    def target(self, i: int) -> tuple[str, int]:
+        base = self.target_base if self.target_base is not None else self.base_port
+        return self.target_addr, base + self.instance + i
+
+    def spawn_enu_array(self) -> np.ndarray:
+        if self.spawns_enu:
+            return np.asarray(self.spawns_enu, dtype=float)
+        east = 2.0 * (self.instance + np.arange(self.count))
+        return np.column_stack([east, np.zeros(self.count), np.zeros(self.count)])
+
+
+@dataclass
+class LoopStats:
+    steps: int = 0
+    wall_s: float = 0.0
+    sim_s: float = 0.0
+    rebases: int = 0
+    handler_errors: int = 0
+    started: float = field(default_factory=time.monotonic)
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else 0.0
+
+
+class SimServer:
+    """N vehicles: physics + controller + autopilot + one UDP endpoint each."""
+
+    def __init__(self, config: SimConfig, airframe: Airframe = DEFAULT_AIRFRAME):
+        self.config = c = config
+        n = c.count
+        spawn_ned = enu_to_ned(c.spawn_enu_array())
+        wind = Wind(mean_ned_mps=tuple(enu_to_ned(np.asarray(c.wind_enu, dtype=float)).tolist()), gust_std_mps=c.gust_std)
+        self.fleet = QuadFleet(n, airframe, dt=1.0 / c.physics_hz, wind=wind, seed=c.seed)
+        self.limits = FlightLimits.default(n)
+        self.controller = CascadedController(n, airframe, ControllerGains(), self.limits)
+        self.endpoints: list[Endpoint] = []
+        try:
+            for i in range(n):
+                self.endpoints.append(Endpoint(c.sysid(i), c.listen(i), c.target(i), c.signing_key, link_id=0))
+        except OSError:
+            self.close()
+            raise
+        self.autopilot = Autopilot(make_persona(c.persona), self.fleet, self.limits,
+                                   np.array([c.sysid(i) for i in range(n)]), c.home, spawn_ned,
+                                   self._send, gcs_sysid=c.gcs_sysid, rates_hz=dict(c.rates_hz),
+                                   gps_noise_m=c.gps_noise, seed=c.seed)
+        self._ap_every = max(1, round(c.physics_hz / c.autopilot_hz))
+        self._sp, self._spin = self.autopilot.setpoints()
+        self._stop = threading.Event()
+        self._selector = selectors.DefaultSelector()
+        for i, ep in enumerate(self.endpoints):
+            self._selector.register(ep.sock, selectors.EVENT_READ, i)
+        self.stats = LoopStats()
+
+    # -------------------------------------------------------------------
+    def _send(self, i: int, msg) -> None:
+        self.endpoints[i].send(msg)
+
+    def counters(self, i: int) -> dict[str, int]:
+        """Link and rejection counters of vehicle i."""
+        d = vars(self.endpoints[i].counters).copy()
+        d["setpoints_rejected"] = int(self.autopilot.setpoints_rejected[i])
+        d["commands_rejected"] = int(self.autopilot.commands_rejected[i])
+        return d
+
+    def step(self, steps: int = 1) -> None:
+        """Advance the whole fleet by `steps` physics steps (no I/O)."""
+        f, ap = self.fleet, self.autopilot
+        for _ in range(steps):
+            if f.step_count % self._ap_every == 0:
+                ap.tick(f.t, f.dt * self._ap_every)
+                self._sp, self._spin = ap.setpoints()
+                self.controller.reset(~np.isnan(self._spin))
+            cmd = self.controller.update(f.t, f, self._sp)
+            cmd = np.where(np.isnan(self._spin)[:, None], cmd, self._spin[:, None])
+            f.step(cmd)
+            ap.t = f.t
+        self.stats.steps += steps
+
+    def poll(self, timeout: float = 0.0) -> int:
+        """Handle pending datagrams (waiting up to timeout wall seconds for the first one)."""
+        handled = 0
+        events = self._selector.select(timeout)
+        for key, _ in events:
+            i = key.data
+            for msg in self.endpoints[i].receive():
+                try:
+                    self.autopilot.handle(i, msg)
+                except Exception:   # one bad message must not stop N vehicles
+                    self.stats.handler_errors += 1
+                    if self.stats.handler_errors <= 5:
+                        traceback.print_exc(file=sys.stderr)
+                handled += 1
+        return handled
+
+    def run(self) -> None:
+        """Blocking loop until stop()."""
+        c, f = self.config, self.fleet
+        dt = f.dt
+        wall0, sim0 = time.monotonic(), f.t
+        max_burst = max(1, int(0.05 / dt))   # at most 50 ms of sim per iteration between I/O
+        start = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            target = sim0 + c.speedup * (now - wall0) if math.isfinite(c.speedup) else f.t + max_burst * dt
+            due = min(max_burst, int((target - f.t) / dt + 1e-9))
+            if due > 0:
+                self.step(due)
+                self.autopilot.pump_streams(f.t)
+            if math.isfinite(c.speedup) and (target - f.t) / c.speedup > MAX_LAG_S:
+                wall0, sim0 = time.monotonic(), f.t   # cannot keep up: run slower instead of bursting
+                self.stats.rebases += 1
+            wait = 0.0 if not math.isfinite(c.speedup) else max(0.0, (f.t + dt - target) / c.speedup)
+            self.poll(wait)
+            self.stats.wall_s = time.monotonic() - start
+            self.stats.sim_s = f.t
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self) -> None:
+        for ep in self.endpoints:
+            ep.close()
+        if hasattr(self, "_selector"):
+            self._selector.close()
