@@ -15,6 +15,7 @@ import select
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -61,6 +62,34 @@ def free_base_port(count: int = 1) -> int:
     raise RuntimeError("no free UDP base port in 20000-40000")
 
 
+def _wait_ready(proc: subprocess.Popen, output: list[str]) -> bool:
+    """Read startup lines (raw fd reads: select and buffered readline do not mix) until ready."""
+    fd = proc.stdout.fileno()
+    buf = b""
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    while time.monotonic() < deadline:
+        r, _, _ = select.select([fd], [], [], 0.2)
+        if not r:
+            if proc.poll() is not None:
+                return False
+            continue
+        chunk = os.read(fd, 4096)
+        if not chunk:
+            return False
+        buf += chunk
+        *lines, buf = buf.split(b"\n")
+        for line in lines:
+            output.append(line.decode(errors="replace"))
+            if line.startswith(b"sim-vehicle ready"):
+                return True
+    return False
+
+
+def _drain(proc: subprocess.Popen, output: list[str]) -> None:
+    for line in iter(proc.stdout.readline, b""):
+        output.append(line.decode(errors="replace").rstrip("\n"))
+
+
 @contextlib.contextmanager
 def start_sim(count: int = 1, persona: str = "px4", speedup: float = 5.0, extra=()):
     """Run sim-vehicle until the with-block ends (killed on exit, also on failure)."""
@@ -68,28 +97,20 @@ def start_sim(count: int = 1, persona: str = "px4", speedup: float = 5.0, extra=
         base = free_base_port(count)
         cmd = [sys.executable, "-m", "sim_vehicle", "--count", str(count), "--persona", persona,
                "--speedup", str(speedup), "--base-port", str(base), *map(str, extra)]
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                 env=dict(os.environ, PYTHONUNBUFFERED="1"))
         output: list[str] = []
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        ready = False
-        while time.monotonic() < deadline and proc.poll() is None:
-            r, _, _ = select.select([proc.stdout], [], [], 0.2)
-            if r:
-                line = proc.stdout.readline()
-                output.append(line.rstrip("\n"))
-                if line.startswith("sim-vehicle ready"):
-                    ready = True
-                    break
+        ready = _wait_ready(proc, output)
         if ready:
             break
-        rest = proc.communicate(timeout=5)[0] if proc.poll() is not None else ""
         if proc.poll() is None:
             proc.kill()
-            proc.wait()
-        text = "\n".join(output) + (rest or "")
+        rest = proc.communicate(timeout=5)[0].decode(errors="replace")
+        text = "\n".join(output) + "\n" + rest
         if "cannot listen" not in text or attempt == 2:
             raise RuntimeError(f"sim-vehicle did not start: {' '.join(cmd)}\n{text}")
+    # keep draining its output so a chatty process never blocks on a full pipe
+    threading.Thread(target=_drain, args=(proc, output), daemon=True).start()
     sim = SimProcess(base, count, proc, output)
     try:
         yield sim
@@ -101,5 +122,3 @@ def start_sim(count: int = 1, persona: str = "px4", speedup: float = 5.0, extra=
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-        if proc.stdout:
-            proc.stdout.close()
