@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim_vehicle.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
-from sim_vehicle.physics import QuadFleet, quat_conj, quat_mul, rotmat_to_quat
+from sim_vehicle.physics import QuadFleet, cross3, quat_conj, quat_mul, rotmat_to_quat
 
 _E3 = np.array([0.0, 0.0, 1.0])
 
@@ -67,16 +67,26 @@ class FlightLimits:
         return cls(xy_vel_max=np.full(n, 12.0), z_vel_max_up=np.full(n, 3.0),
                    z_vel_max_dn=np.full(n, 1.5), tilt_max=np.full(n, 0.35))
 
+    _FIELDS = ("xy_vel_max", "z_vel_max_up", "z_vel_max_dn", "tilt_max")
+
     def validate(self, n: int) -> None:
         """Raise ValueError naming the field if a limit has the wrong shape or value."""
-        for name in ("xy_vel_max", "z_vel_max_up", "z_vel_max_dn", "tilt_max"):
-            value = np.asarray(getattr(self, name), dtype=float)
+        try:  # fast path, run every control step
+            arr = np.array([getattr(self, name) for name in self._FIELDS], dtype=float)
+            if arr.shape == (4, n) and np.all(arr > 0) and np.all(arr[:3] < np.inf) and np.all(arr[3] < np.pi / 2):
+                return
+        except (ValueError, TypeError):
+            pass
+        for name in self._FIELDS:
+            try:
+                value = np.asarray(getattr(self, name), dtype=float)
+            except (ValueError, TypeError):
+                raise ValueError(f"FlightLimits.{name} must be a numeric array, got {getattr(self, name)!r}") from None
             if value.shape != (n,):
                 raise ValueError(f"FlightLimits.{name} must have shape ({n},), got {value.shape}")
             if not np.all(np.isfinite(value)) or np.any(value <= 0):
                 raise ValueError(f"FlightLimits.{name} must be finite and > 0, got {value!r}")
-        if np.any(np.asarray(self.tilt_max) >= np.pi / 2):
-            raise ValueError(f"FlightLimits.tilt_max must be below pi/2 rad, got {self.tilt_max!r}")
+        raise ValueError(f"FlightLimits.tilt_max must be below pi/2 rad, got {self.tilt_max!r}")
 
 
 @dataclass(frozen=True)
@@ -122,7 +132,7 @@ class SetpointBatch:
 
 
 def _normalize(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    return v / np.maximum(np.sqrt(np.einsum("ni,ni->n", v, v)), 1e-12)[:, None]
 
 
 class CascadedController:
@@ -210,9 +220,10 @@ class CascadedController:
         yaw_rate_ff = np.nan_to_num(sp.yaw_rate, nan=0.0)
         collective_n = np.linalg.norm(thrust_vec, axis=1)
         body_z_sp = -thrust_vec / np.maximum(collective_n, 1e-12)[:, None]
-        x_c = np.stack([np.cos(yaw_sp), np.sin(yaw_sp), np.zeros(self.n)], axis=1)
-        body_y_sp = _normalize(np.cross(body_z_sp, x_c))
-        body_x_sp = np.cross(body_y_sp, body_z_sp)
+        x_c = np.zeros((self.n, 3))
+        x_c[:, 0], x_c[:, 1] = np.cos(yaw_sp), np.sin(yaw_sp)
+        body_y_sp = _normalize(cross3(body_z_sp, x_c))
+        body_x_sp = cross3(body_y_sp, body_z_sp)
         q_sp = rotmat_to_quat(np.stack([body_x_sp, body_y_sp, body_z_sp], axis=2))
         rate_sp = self._attitude_rates(fleet.quat, rot[:, :, 2], body_z_sp, q_sp) \
             + yaw_rate_ff[:, None] * rot[:, 2, :]  # yaw-rate feed-forward is about world down, in body axes
@@ -226,7 +237,7 @@ class CascadedController:
         ang_acc = self._rate_p * rate_err + self.rate_int - self._rate_d * omega_dot
         self.rate_int = np.clip(self.rate_int + np.where(airborne, self._rate_i * rate_err * dt, 0.0),
                                 -self.gains.rate_i_max, self.gains.rate_i_max)
-        torque = self._inertia * ang_acc + np.cross(fleet.omega, self._inertia * fleet.omega)
+        torque = self._inertia * ang_acc + cross3(fleet.omega, self._inertia * fleet.omega)
 
         # Collective along the current body z (the part of the thrust vector we can produce now).
         collective = np.maximum(np.einsum("ni,ni->n", thrust_vec, -rot[:, :, 2]), 0.0)
@@ -241,7 +252,7 @@ class CascadedController:
         """
         # Shortest rotation taking the current body z to the desired one (world frame).
         cos_a = np.einsum("ni,ni->n", body_z, body_z_sp)
-        q_red = np.column_stack([1.0 + cos_a, np.cross(body_z, body_z_sp)])
+        q_red = np.column_stack([1.0 + cos_a, cross3(body_z, body_z_sp)])
         flipped = 1.0 + cos_a < 1e-6  # upside down: no unique shortest rotation, use the full setpoint
         q_red = _normalize(np.where(flipped[:, None], 1.0, q_red))
         qd_red = np.where(flipped[:, None], q_sp, quat_mul(q_red, q))

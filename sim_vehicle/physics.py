@@ -101,17 +101,19 @@ def rotmat_to_quat(r: np.ndarray) -> np.ndarray:
 
     Each row picks the numerically best of the four standard formulas (Shepperd).
     """
+    n = r.shape[0]
     r00, r11, r22 = r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]
-    trace = r00 + r11 + r22
-    cand = np.stack([
-        np.stack([1 + trace, r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], axis=1),
-        np.stack([r[:, 2, 1] - r[:, 1, 2], 1 + r00 - r11 - r22, r[:, 0, 1] + r[:, 1, 0], r[:, 0, 2] + r[:, 2, 0]], axis=1),
-        np.stack([r[:, 0, 2] - r[:, 2, 0], r[:, 0, 1] + r[:, 1, 0], 1 - r00 + r11 - r22, r[:, 1, 2] + r[:, 2, 1]], axis=1),
-        np.stack([r[:, 1, 0] - r[:, 0, 1], r[:, 0, 2] + r[:, 2, 0], r[:, 1, 2] + r[:, 2, 1], 1 - r00 - r11 + r22], axis=1),
-    ], axis=1)  # (n, 4 candidates, 4)
-    best = np.argmax(np.stack([trace, r00, r11, r22], axis=1), axis=1)
-    q = cand[np.arange(r.shape[0]), best]
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    d21, s21 = r[:, 2, 1] - r[:, 1, 2], r[:, 2, 1] + r[:, 1, 2]
+    d02, s02 = r[:, 0, 2] - r[:, 2, 0], r[:, 0, 2] + r[:, 2, 0]
+    d10, s10 = r[:, 1, 0] - r[:, 0, 1], r[:, 1, 0] + r[:, 0, 1]
+    cand = np.empty((4, n, 4))  # candidate k is exact when component k is the largest
+    cand[0] = np.column_stack([1 + r00 + r11 + r22, d21, d02, d10])
+    cand[1] = np.column_stack([d21, 1 + r00 - r11 - r22, s10, s02])
+    cand[2] = np.column_stack([d02, s10, 1 - r00 + r11 - r22, s21])
+    cand[3] = np.column_stack([d10, s02, s21, 1 - r00 - r11 + r22])
+    best = np.argmax(np.column_stack([r00 + r11 + r22, r00, r11, r22]), axis=1)
+    q = cand[best, np.arange(n)]
+    q /= np.sqrt(np.einsum("ni,ni->n", q, q))[:, None]
     return q * np.where(q[:, :1] < 0, -1.0, 1.0)
 
 
@@ -124,10 +126,21 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b of (n, 4) quaternions [w, x, y, z]."""
     aw, ax, ay, az = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
     bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+    out = np.empty((a.shape[0], 4))
+    out[:, 0] = aw * bw - ax * bx - ay * by - az * bz
+    out[:, 1] = aw * bx + ax * bw + ay * bz - az * by
+    out[:, 2] = aw * by - ax * bz + ay * bw + az * bx
+    out[:, 3] = aw * bz + ax * by - ay * bx + az * bw
+    return out
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (n, 3) arrays (np.cross costs ~10x more for small n)."""
+    out = np.empty((a.shape[0], 3))
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
 
 
 class QuadFleet:
@@ -222,16 +235,18 @@ class QuadFleet:
 
         torque = wrench[:, 1:]
         j_omega = self._inertia * self.omega
-        omega_dot = (torque - np.cross(self.omega, j_omega)) / self._inertia
+        omega_dot = (torque - cross3(self.omega, j_omega)) / self._inertia
         self.omega += omega_dot * dt
         self.vel += acc * dt
         self.pos += self.vel * dt
 
         half = 0.5 * self.omega * dt  # exponential map of the body-rate increment
-        angle = np.linalg.norm(half, axis=1, keepdims=True)
-        dq = np.concatenate([np.cos(angle), half * np.sinc(angle / np.pi)], axis=1)
+        angle = np.sqrt(np.einsum("ni,ni->n", half, half))
+        dq = np.empty((self.n, 4))
+        dq[:, 0] = np.cos(angle)
+        dq[:, 1:] = half * np.sinc(angle / np.pi)[:, None]
         q = quat_mul(self.quat, dq)
-        self.quat = q / np.linalg.norm(q, axis=1, keepdims=True)
+        self.quat = q / np.sqrt(np.einsum("ni,ni->n", q, q))[:, None]
 
         # Touchdown or resting: no sinking, no sliding, no tipping over on the ground.
         ground = self.pos[:, 2] >= 0.0

@@ -1,0 +1,63 @@
+"""Physics + controller throughput of sim_vehicle for N = 1, 10, 100, 1000 (run by hand).
+
+Prints steps per second and the real-time factor at the fleet's step rate (250 Hz):
+RTF = (sim seconds advanced) / (wall seconds spent), so RTF >= 1 means N vehicles
+can be hosted in real time by one process (before MAVLink is added on top).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from sim_vehicle.controller import CascadedController, SetpointBatch
+from sim_vehicle.physics import QuadFleet
+
+
+def bench(n: int, min_wall_s: float) -> tuple[float, float, float]:
+    """(steps per second, ms per step, real-time factor) for n vehicles tracking a moving setpoint."""
+    fleet = QuadFleet(n)
+    ctrl = CascadedController(n)
+    fleet.pos[:, 2] = -5.0  # start airborne so every code path (not the ground clamp) is timed
+    fleet.on_ground[:] = False
+    fleet.motor[:] = fleet.airframe.hover_command
+    nan3 = np.full((n, 3), np.nan)
+    offsets = np.column_stack([np.arange(n) * 0.1, np.zeros(n), np.full(n, -5.0)])
+    steps = 0
+    t0 = time.perf_counter()
+    while True:
+        for _ in range(50):
+            # A 3 m/s north ramp with velocity feed-forward, as the coordinator streams it.
+            sp = SetpointBatch(pos=offsets + [3.0 * fleet.t, 0.0, 0.0], vel=np.tile([3.0, 0.0, 0.0], (n, 1)),
+                               acc=nan3, yaw=np.zeros(n), yaw_rate=np.full(n, np.nan))
+            fleet.step(ctrl.update(fleet.t, fleet, sp))
+        steps += 50
+        wall = time.perf_counter() - t0
+        if wall >= min_wall_s:
+            break
+    if not np.all(np.isfinite(fleet.pos)):
+        raise RuntimeError(f"N={n}: state went non-finite during the benchmark")
+    rate = steps / wall
+    return rate, 1e3 / rate, rate * fleet.dt
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=2.0, help="wall time per fleet size (default 2)")
+    parser.add_argument("--sizes", type=str, default="1,10,100,1000", help="comma-separated fleet sizes")
+    args = parser.parse_args()
+    try:
+        sizes = [int(s) for s in args.sizes.split(",")]
+    except ValueError:
+        parser.error(f"--sizes must be comma-separated integers, got {args.sizes!r}")
+    if any(s < 1 for s in sizes) or not args.seconds > 0:
+        parser.error("--sizes must be positive and --seconds > 0")
+    print(f"{'N':>6} {'steps/s':>10} {'ms/step':>9} {'RTF@250Hz':>10} {'vehicle-steps/s':>16}")
+    for n in sizes:
+        rate, ms, rtf = bench(n, args.seconds)
+        print(f"{n:>6} {rate:>10.0f} {ms:>9.3f} {rtf:>10.2f} {rate * n:>16.0f}")
+
+
+if __name__ == "__main__":
+    main()
