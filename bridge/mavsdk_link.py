@@ -32,6 +32,7 @@ from collections.abc import Callable
 import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
+from mavsdk import LogLevel, log_subscribe  # noqa: E402
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError  # noqa: E402
 from mavsdk.asyncio.plugins.offboard import (AccelerationNed, OffboardAsync, OffboardError,  # noqa: E402
@@ -44,6 +45,10 @@ from bridge.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
 from bridge.link import (_HISTORY, CommandError, Event, LinkConfig, LinkError, LinkStats,  # noqa: E402
                          LinkTimeout, Telemetry, _tilt)
 from bridge.tlog import TlogWriter  # noqa: E402
+
+# MAVSDK logs every STATUSTEXT and discovery at debug/info level to stdout; keep warnings and errors
+# except its note that we subscribe to raw bytes before adding the raw connection (on purpose).
+log_subscribe(lambda level, message, file, line: level < LogLevel.WARN or "No raw connection" in (message or ""))
 
 # MAVSDK result names -> the MAV_RESULT-style names the pymavlink link reports
 _RESULTS = {"COMMAND_DENIED": "DENIED", "COMMAND_DENIED_NOT_LANDED": "DENIED",
@@ -148,8 +153,8 @@ class MavsdkLink:
         config.system_id = self.cfg.gcs_sysid
         config.component_id = self.cfg.gcs_compid
         drone = Mavsdk(config)
+        drone._mavsdk.subscribe_raw_bytes_to_be_sent(self._tx)  # before the first heartbeat goes out
         await drone.add_any_connection("raw://")
-        drone._mavsdk.subscribe_raw_bytes_to_be_sent(self._tx)
         return drone
 
     async def _subscribe(self):
@@ -253,6 +258,8 @@ class MavsdkLink:
             self._pos_clock = tb * 1e-3
         elif mtype == "HEARTBEAT" and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
             self._last_hb = time.monotonic()
+            if not self.sysid:
+                self.sysid = m.get_srcSystem()  # before MAVSDK reports it, so events name the vehicle
             if self._lost:
                 self._lost = False
                 self._event("regained")
