@@ -9,6 +9,7 @@ frames it accepts, and how NAV_TAKEOFF's altitude is given.
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from enum import IntEnum
 
@@ -99,7 +100,7 @@ def _p(name, kind, default, lo, hi, unit, doc):
     return ParamDef(name, kind, float(default), float(lo), float(hi), unit, doc)
 
 
-class Persona:
+class Persona(ABC):
     """Common interface; subclasses fill the tables."""
     name: str
     autopilot: int
@@ -136,16 +137,41 @@ class Persona:
     def action_mode(self, action: Action) -> Mode | None:
         return {Action.HOLD: self.hold_mode, Action.RTL: Mode.RTL, Action.LAND: Mode.LAND}.get(action)
 
-    # -- overridden per persona --
-    def encode_mode(self, mode: Mode) -> int: raise NotImplementedError
-    def base_mode_flags(self, mode: Mode) -> int: raise NotImplementedError
-    def decode_custom_mode(self, custom_mode: int) -> Mode | None: raise NotImplementedError
-    def decode_set_mode_command(self, p1: float, p2: float, p3: float) -> Mode | None: raise NotImplementedError
-    def mode_name(self, mode: Mode) -> str: raise NotImplementedError
-    def takeoff_altitude(self, param7: float, home_alt_amsl: float, default_rel: float) -> float: raise NotImplementedError
-    def offboard_loss_actions(self, store: ParamStore) -> np.ndarray: raise NotImplementedError
-    def fence(self, store: ParamStore) -> tuple[np.ndarray, np.ndarray, np.ndarray]: raise NotImplementedError
-    def gcs_loss(self, store: ParamStore) -> tuple[np.ndarray, np.ndarray]: raise NotImplementedError
+    @abstractmethod
+    def encode_mode(self, mode: Mode) -> int:
+        """HEARTBEAT custom_mode of an internal mode."""
+
+    @abstractmethod
+    def base_mode_flags(self, mode: Mode) -> int:
+        """MAV_MODE_FLAG bits (besides CUSTOM_MODE_ENABLED and SAFETY_ARMED) for a mode."""
+
+    @abstractmethod
+    def decode_custom_mode(self, custom_mode: int) -> Mode | None:
+        """SET_MODE.custom_mode -> internal mode (None: unsupported)."""
+
+    @abstractmethod
+    def decode_set_mode_command(self, p1: float, p2: float, p3: float) -> Mode | None:
+        """MAV_CMD_DO_SET_MODE params 1-3 -> internal mode (None: unsupported)."""
+
+    @abstractmethod
+    def mode_name(self, mode: Mode) -> str:
+        """The name the real autopilot uses."""
+
+    @abstractmethod
+    def takeoff_altitude(self, param7: float, home_alt_amsl: float, default_rel: float) -> float:
+        """NAV_TAKEOFF param7 -> altitude above home (m)."""
+
+    @abstractmethod
+    def offboard_loss_actions(self, store: ParamStore) -> np.ndarray:
+        """(n,) Action when offboard setpoints stop."""
+
+    @abstractmethod
+    def fence(self, store: ParamStore) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(n,) max altitude (m, inf = off), max horizontal distance from home (m), Action."""
+
+    @abstractmethod
+    def gcs_loss(self, store: ParamStore) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) GCS heartbeat timeout (s, inf = off) and Action."""
 
 
 def _lookup(table: tuple[Action, ...], values: np.ndarray) -> np.ndarray:

@@ -3,6 +3,8 @@
     with start_sim(count=2, persona="px4", speedup=5.0) as sim:
         sim.base_port   # vehicle i sends to base_port+i, listens on base_port+40+i
 
+`MavClient` is a minimal pymavlink ground station for tests that wait in vehicle time.
+
 Base ports are picked at random in 20000-40000 (steps of 100, never PX4's 14540, so tests can run
 next to each other and next to a real SITL) and checked free by binding all 2 x count ports.
 """
@@ -18,6 +20,8 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+
+from pymavlink import mavutil
 
 READY_TIMEOUT_S = 15.0
 
@@ -122,3 +126,99 @@ def start_sim(count: int = 1, persona: str = "px4", speedup: float = 5.0, extra=
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+# ---------------------------------------------------------------------------------------------
+# A small synchronous pymavlink ground station: keeps the latest of each message, the vehicle's
+# clock (time_boot_ms, sim time) and every STATUSTEXT / COMMAND_ACK, so tests wait in vehicle time.
+WALL_TIMEOUT_S = 60.0
+
+
+class MavClient:
+    def __init__(self, url: str, source_system: int = 255, signing_key: bytes | None = None):
+        self.conn = mavutil.mavlink_connection(url, source_system=source_system, source_component=190,
+                                               dialect="common", autoreconnect=False)
+        if signing_key is not None:
+            self.conn.setup_signing(signing_key, sign_outgoing=True)
+        self.latest: dict[str, object] = {}
+        self.texts: list[str] = []
+        self.acks: list[object] = []
+        self.boot_ms = 0
+        self.heartbeat_times: list[float] = []   # vehicle time (s) of each HEARTBEAT received
+        self.target_system = 1
+
+    @property
+    def mav(self):
+        return self.conn.mav
+
+    @property
+    def t(self) -> float:
+        """Vehicle sim time in seconds, from the latest time_boot_ms."""
+        return self.boot_ms / 1000.0
+
+    def _take(self, m) -> None:
+        kind = m.get_type()
+        self.latest[kind] = m
+        if hasattr(m, "time_boot_ms"):
+            self.boot_ms = max(self.boot_ms, m.time_boot_ms)
+        if kind == "HEARTBEAT" and m.get_srcComponent() == 1:
+            self.heartbeat_times.append(self.t)
+        elif kind == "STATUSTEXT":
+            self.texts.append(m.text)
+        elif kind == "COMMAND_ACK":
+            self.acks.append(m)
+
+    def pump(self, wall_s: float = 0.05) -> None:
+        end = time.monotonic() + wall_s
+        while True:
+            m = self.conn.recv_match(blocking=True, timeout=max(0.0, end - time.monotonic()))
+            if m is None:
+                return
+            self._take(m)
+            if time.monotonic() >= end:
+                return
+
+    def wait(self, pred, what: str, wall_timeout: float = WALL_TIMEOUT_S):
+        end = time.monotonic() + wall_timeout
+        while time.monotonic() < end:
+            self.pump(0.02)
+            value = pred()
+            if value:
+                return value
+        raise AssertionError(f"timed out waiting for {what}; last texts {self.texts[-5:]}")
+
+    def wait_sim(self, seconds: float) -> None:
+        """Let `seconds` of vehicle time pass (by telemetry, not by sleeping)."""
+        self.wait(lambda: self.latest.get("LOCAL_POSITION_NED"), "telemetry")
+        t_end = self.t + seconds
+        self.wait(lambda: self.t >= t_end, f"{seconds} s of vehicle time")
+
+    def pos(self):
+        m = self.latest["LOCAL_POSITION_NED"]
+        return m.x, m.y, m.z
+
+    def vel(self):
+        m = self.latest["LOCAL_POSITION_NED"]
+        return m.vx, m.vy, m.vz
+
+    def armed(self) -> bool:
+        hb = self.latest.get("HEARTBEAT")
+        return bool(hb and hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    def command(self, cmd: int, *params: float, expect=None) -> int:
+        """COMMAND_LONG, wait for its ACK; returns MAV_RESULT (asserts `expect` if given)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        n_before = len(self.acks)
+        self.mav.command_long_send(self.target_system, 1, cmd, 0, *p)
+        ack = self.wait(lambda: next((a for a in self.acks[n_before:] if a.command == cmd), None), f"ACK of {cmd}")
+        if expect is not None:
+            assert ack.result == expect, f"command {cmd}: result {ack.result}, expected {expect}; {self.texts[-3:]}"
+        return ack.result
+
+    def set_target(self, type_mask: int, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0),
+                   yaw: float = 0.0, yaw_rate: float = 0.0, frame: int = mavutil.mavlink.MAV_FRAME_LOCAL_NED):
+        self.mav.set_position_target_local_ned_send(self.boot_ms, self.target_system, 1, frame, type_mask,
+                                                    *pos, *vel, *acc, yaw, yaw_rate)
+
+    def close(self) -> None:
+        self.conn.close()
