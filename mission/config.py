@@ -69,6 +69,7 @@ class LimitParams:
     accel_z_max_mps2: float = 5.0
     min_separation_m: float = 1.0
     drag_per_s: float = 1.5        # linear drag of the reference model (f / m), 1/s
+    jerk_max_mps3: float = 8.0     # reference external-acceleration rate limit (vehicles lag a step)
 
 
 @dataclass(frozen=True)
