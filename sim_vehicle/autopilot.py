@@ -595,7 +595,7 @@ class Autopilot:
         """Stream rate in Hz of sim time (None: default, 0: off)."""
         k = STREAM_NAMES.index(name)
         self.interval[i, k] = self._default_interval[k] if hz is None else (1.0 / hz if hz > 0 else np.inf)
-        self.next_due[i, k] = self.t
+        self.next_due[i, k] = self.t + (0.0 if np.isfinite(self.interval[i, k]) else np.inf)
 
     def _on_request_data_stream(self, i: int, m):
         names = AP_STREAM_GROUPS.get(m.req_stream_id)

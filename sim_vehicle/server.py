@@ -13,6 +13,7 @@ import sys
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -142,7 +143,10 @@ class LoopStats:
 class SimServer:
     """N vehicles: physics + controller + autopilot + one UDP endpoint each."""
 
-    def __init__(self, config: SimConfig, airframe: Airframe = DEFAULT_AIRFRAME):
+    def __init__(self, config: SimConfig, airframe: Airframe = DEFAULT_AIRFRAME,
+                 send: Callable[[int, object], None] | None = None):
+        """With `send` given, no sockets are opened: vehicle i's messages go to send(i, msg) and
+        input is fed with `autopilot.handle(i, msg)` (in-process use and tests)."""
         self.config = c = config
         n = c.count
         spawn_ned = enu_to_ned(c.spawn_enu_array())
@@ -151,22 +155,24 @@ class SimServer:
         self.limits = FlightLimits.default(n)
         self.controller = CascadedController(n, airframe, ControllerGains(), self.limits)
         self.endpoints: list[Endpoint] = []
-        try:
-            for i in range(n):
-                self.endpoints.append(Endpoint(c.sysid(i), c.listen(i), c.target(i), c.signing_key, link_id=0))
-        except OSError:
-            self.close()
-            raise
+        self._selector = selectors.DefaultSelector()
+        if send is None:
+            try:
+                for i in range(n):
+                    self.endpoints.append(Endpoint(c.sysid(i), c.listen(i), c.target(i), c.signing_key, link_id=0))
+            except OSError:
+                self.close()
+                raise
+            send = self._send
+            for i, ep in enumerate(self.endpoints):
+                self._selector.register(ep.sock, selectors.EVENT_READ, i)
         self.autopilot = Autopilot(make_persona(c.persona), self.fleet, self.limits,
                                    np.array([c.sysid(i) for i in range(n)]), c.home, spawn_ned,
-                                   self._send, gcs_sysid=c.gcs_sysid, rates_hz=dict(c.rates_hz),
+                                   send, gcs_sysid=c.gcs_sysid, rates_hz=dict(c.rates_hz),
                                    gps_noise_m=c.gps_noise, seed=c.seed)
         self._ap_every = max(1, round(c.physics_hz / c.autopilot_hz))
         self._sp, self._spin = self.autopilot.setpoints()
         self._stop = threading.Event()
-        self._selector = selectors.DefaultSelector()
-        for i, ep in enumerate(self.endpoints):
-            self._selector.register(ep.sock, selectors.EVENT_READ, i)
         self.stats = LoopStats()
 
     # -------------------------------------------------------------------
@@ -175,7 +181,7 @@ class SimServer:
 
     def counters(self, i: int) -> dict[str, int]:
         """Link and rejection counters of vehicle i."""
-        d = vars(self.endpoints[i].counters).copy()
+        d = vars(self.endpoints[i].counters).copy() if self.endpoints else {}
         d["setpoints_rejected"] = int(self.autopilot.setpoints_rejected[i])
         d["commands_rejected"] = int(self.autopilot.commands_rejected[i])
         return d
@@ -238,5 +244,4 @@ class SimServer:
     def close(self) -> None:
         for ep in self.endpoints:
             ep.close()
-        if hasattr(self, "_selector"):
-            self._selector.close()
+        self._selector.close()

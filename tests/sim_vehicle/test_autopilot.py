@@ -1,0 +1,344 @@
+"""The autopilot state machine, personas and parameter encoding, in process (no sockets).
+
+Messages are packed and parsed by pymavlink so they carry a real header (source system).
+"""
+import math
+import struct
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mav
+
+from sim_vehicle.params import ParamDef, ParamStore, decode_value, encode_value
+from sim_vehicle.personas import (ArduPilot, Mode, PX4, SetpointError, decode_type_mask, make_persona,
+                                  px4_custom_mode, px4_split_custom_mode)
+from sim_vehicle.server import SimConfig, SimServer
+
+NAN = math.nan
+LOCAL_NED = mav.MAV_FRAME_LOCAL_NED
+
+
+class Rig:
+    """A socketless SimServer with a ground station that packs real MAVLink frames."""
+
+    def __init__(self, persona="px4", count=1, **cfg):
+        self.out = []
+        self.sim = SimServer(SimConfig(count=count, persona=persona, **cfg), send=lambda i, m: self.out.append((i, m)))
+        self.ap = self.sim.autopilot
+        self._enc = {}
+
+    def feed(self, msg, i=0, src=255):
+        enc = self._enc.setdefault(src, mav.MAVLink(None, srcSystem=src, srcComponent=190))
+        parsed = mav.MAVLink(None).parse_buffer(msg.pack(enc))
+        self.ap.handle(i, parsed[0])
+
+    def cmd(self, command, *params, i=0, src=255):
+        p = list(params) + [0.0] * (7 - len(params))
+        self.out.clear()
+        self.feed(mav.MAVLink_command_long_message(i + 1, 1, command, 0, *p), i, src)
+        acks = [m for _, m in self.out if m.get_type() == "COMMAND_ACK" and m.command == command]
+        assert len(acks) == 1, "exactly one COMMAND_ACK per command"
+        return acks[0].result
+
+    def texts(self):
+        return [m.text for _, m in self.out if m.get_type() == "STATUSTEXT"]
+
+    def setpoint(self, mask=3576, pos=(0, 0, 0), vel=(0, 0, 0), acc=(0, 0, 0), yaw=0.0, i=0, src=255, frame=LOCAL_NED):
+        self.feed(mav.MAVLink_set_position_target_local_ned_message(0, i + 1, 1, frame, mask, *pos, *vel, *acc,
+                                                                     yaw, 0.0), i, src)
+
+    def run(self, seconds, stream=None):
+        """Advance sim time; `stream(rig)` is called every 0.1 s (a 10 Hz setpoint stream)."""
+        steps = int(round(seconds * 250))
+        for k in range(0, steps, 25):
+            if stream is not None:
+                stream(self)
+            self.sim.step(min(25, steps - k))
+
+    @property
+    def pos(self):
+        return self.sim.fleet.pos[0]
+
+    def takeoff(self, alt):
+        """PX4: arm + NAV_TAKEOFF (param7 is AMSL), then climb."""
+        assert self.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+        amsl = self.ap.vehicle_home_lla[0, 2] + alt
+        assert self.cmd(mav.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6, amsl) == mav.MAV_RESULT_ACCEPTED
+        self.run(8.0)
+
+
+# ---------------------------------------------------------------- personas --
+def test_px4_custom_mode_encoding_round_trip():
+    px4 = PX4()
+    assert px4.encode_mode(Mode.OFFBOARD) == 6 << 16
+    assert px4.encode_mode(Mode.LOITER) == (4 << 16) | (3 << 24)
+    assert px4_split_custom_mode(px4_custom_mode(4, 6)) == (4, 6)
+    for mode in (Mode.MANUAL, Mode.ALTCTL, Mode.POSCTL, Mode.TAKEOFF, Mode.LOITER, Mode.RTL, Mode.LAND, Mode.OFFBOARD):
+        cm = px4.encode_mode(mode)
+        assert px4.decode_custom_mode(cm) == mode
+        main, sub = px4_split_custom_mode(cm)
+        assert px4.decode_set_mode_command(1.0, main, sub) == mode
+    assert px4.decode_set_mode_command(0.0, 6, 0) is None     # custom-mode flag missing
+    assert px4.decode_set_mode_command(1.0, 4, 9) is None     # no such AUTO sub mode
+
+
+def test_ardupilot_mode_numbers():
+    ap = ArduPilot()
+    for name, number in (("STABILIZE", 0), ("GUIDED", 4), ("LOITER", 5), ("RTL", 6), ("LAND", 9), ("BRAKE", 17)):
+        mode = ap.decode_custom_mode(number)
+        assert ap.mode_name(mode) == name and ap.encode_mode(mode) == number
+    assert ap.decode_set_mode_command(1.0, 4, 0) == Mode.GUIDED
+    assert ap.decode_custom_mode(3) is None    # AUTO is not emulated
+    with pytest.raises(ValueError, match="persona"):
+        make_persona("inav")
+
+
+@pytest.mark.parametrize("mask, use", [
+    (3576, (True, False, False)), (3527, (False, True, False)), (3520, (True, True, False)),
+    (3072, (True, True, True)), (3135, (False, False, True)), (3079, (False, True, True)),
+])
+def test_type_mask_groups(mask, use):
+    u = decode_type_mask(mask)
+    assert (u.pos, u.vel, u.acc) == use and not u.yaw and not u.yaw_rate
+
+
+def test_type_mask_yaw_bits_and_rejections():
+    assert decode_type_mask(3576 - 1024).yaw and not decode_type_mask(3576 - 1024).yaw_rate
+    assert decode_type_mask(3576 - 2048).yaw_rate
+    for bad, why in ((3128, "position\\+acceleration"), (3576 | 512, "force"), (3576 | 1, "partial position"),
+                     (4095, "no position")):
+        with pytest.raises(SetpointError, match=why):
+            decode_type_mask(bad)
+
+
+# ------------------------------------------------------------------ params --
+def test_px4_bytewise_and_ardupilot_cast_encoding():
+    pdef = ParamDef("COM_OBL_RC_ACT", "i", 0, 0, 5, "", "")
+    wire = encode_value(4, pdef, bytewise=True)
+    assert struct.pack("<f", wire) == struct.pack("<i", 4)      # the int's bits, not 4.0
+    assert decode_value(wire, pdef, bytewise=True) == 4
+    assert encode_value(4, pdef, bytewise=False) == 4.0
+    assert decode_value(4.0, pdef, bytewise=False) == 4
+    fdef = ParamDef("MIS_TAKEOFF_ALT", "f", 2.5, 0, 1000, "m", "")
+    assert encode_value(7.5, fdef, bytewise=True) == 7.5
+
+
+def test_param_store_rejects_bad_values_by_name():
+    store = ParamStore(2, PX4.params)
+    with pytest.raises(ValueError, match="MPC_XY_VEL_MAX"):
+        store.set(0, "MPC_XY_VEL_MAX", 500.0)
+    with pytest.raises(ValueError, match="not finite"):
+        store.set(0, "MIS_TAKEOFF_ALT", NAN)
+    store.set(1, "MIS_TAKEOFF_ALT", 7.0)
+    assert store.col("MIS_TAKEOFF_ALT").tolist() == [2.5, 7.0]
+
+
+def test_param_set_over_mavlink_changes_limits_and_uses_bytewise_ints():
+    rig = Rig("px4")
+    rig.feed(mav.MAVLink_param_set_message(1, 1, b"MPC_TILTMAX_AIR", 30.0, mav.MAV_PARAM_TYPE_REAL32))
+    assert rig.sim.limits.tilt_max[0] == pytest.approx(math.radians(30.0))
+    wire = struct.unpack("<f", struct.pack("<i", 4))[0]
+    rig.out.clear()
+    rig.feed(mav.MAVLink_param_set_message(1, 1, b"COM_OBL_RC_ACT", wire, mav.MAV_PARAM_TYPE_INT32))
+    echo = [m for _, m in rig.out if m.get_type() == "PARAM_VALUE"][0]
+    assert echo.param_type == mav.MAV_PARAM_TYPE_INT32 and struct.pack("<f", echo.param_value) == struct.pack("<i", 4)
+    assert rig.ap.params.get(0, "COM_OBL_RC_ACT") == 4
+    rig.out.clear()
+    rig.feed(mav.MAVLink_param_request_list_message(1, 1))
+    assert len([m for _, m in rig.out if m.get_type() == "PARAM_VALUE"]) == len(PX4.params)
+
+
+# ---------------------------------------------------------- state machine --
+def test_arming_checks_and_force_disarm():
+    rig = Rig("px4")
+    assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 2) == mav.MAV_RESULT_DENIED       # param1 not 0/1
+    rig.takeoff(4.0)
+    assert rig.pos[2] == pytest.approx(-4.0, abs=0.15)
+    assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_DENIED
+    assert any("not landed" in t for t in rig.texts())
+    assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196) == mav.MAV_RESULT_ACCEPTED
+    assert not rig.ap.armed[0]
+    rig.run(3.0)
+    assert rig.pos[2] == 0.0                                                            # it fell
+    assert rig.ap.commands_rejected[0] == 2
+
+
+def test_takeoff_defaults_and_absurd_altitudes():
+    rig = Rig("px4", home=(47.0, 8.0, 400.0))
+    assert rig.cmd(mav.MAV_CMD_NAV_TAKEOFF, *[NAN] * 7) == mav.MAV_RESULT_DENIED        # not armed
+    rig.feed(mav.MAVLink_param_set_message(1, 1, b"MIS_TAKEOFF_ALT", 6.0, mav.MAV_PARAM_TYPE_REAL32))
+    assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    for alt_amsl in (400.0 - 1.0, 400.0 + 5000.0, math.inf):                            # below home, > 1 km, inf
+        assert rig.cmd(mav.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6, alt_amsl) == mav.MAV_RESULT_DENIED
+    assert rig.ap.mode_name(0) == "POSCTL"
+    assert rig.cmd(mav.MAV_CMD_NAV_TAKEOFF, *[NAN] * 7) == mav.MAV_RESULT_ACCEPTED      # NaN: MIS_TAKEOFF_ALT
+    rig.run(8.0)
+    assert rig.pos[2] == pytest.approx(-6.0, abs=0.15)
+    assert rig.ap.mode_name(0) == "AUTO.LOITER"
+
+
+def test_unknown_command_is_unsupported():
+    rig = Rig("px4")
+    assert rig.cmd(mav.MAV_CMD_DO_SET_SERVO, 1, 1500) == mav.MAV_RESULT_UNSUPPORTED
+
+
+def test_offboard_denied_without_stream_then_accepted():
+    rig = Rig("px4")
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_DENIED
+    assert any("Offboard denied" in t for t in rig.texts())
+    rig.setpoint(pos=(0, 0, -3))
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_DENIED            # one setpoint is no stream
+    rig.run(0.2, stream=lambda r: r.setpoint(pos=(0, 0, -3)))
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+    assert rig.ap.mode_name(0) == "OFFBOARD"
+
+
+def test_px4_offboard_takeoff_from_ground_then_failsafe_hold():
+    """Armed on the ground + OFFBOARD: it climbs following the setpoints; when they stop for
+    COM_OF_LOSS_T it holds (COM_OBL_RC_ACT 0)."""
+    rig = Rig("px4")
+    climb = lambda r: r.setpoint(pos=(1, 0, -3))  # noqa: E731
+    rig.run(0.3, stream=climb)
+    assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+    rig.run(6.0, stream=climb)
+    assert np.allclose(rig.pos, (1, 0, -3), atol=0.1)
+    rig.out.clear()
+    rig.run(0.8)
+    assert rig.ap.mode_name(0) == "OFFBOARD"           # 1.0 s not yet elapsed
+    rig.run(0.5)
+    assert rig.ap.mode_name(0) == "AUTO.LOITER"
+    assert any("offboard setpoints lost" in t for t in rig.texts())
+    rig.run(3.0)
+    assert np.allclose(rig.pos, (1, 0, -3), atol=0.15)
+
+
+def test_offboard_loss_land_option():
+    rig = Rig("px4")
+    rig.feed(mav.MAVLink_param_set_message(1, 1, b"COM_OBL_RC_ACT", struct.unpack("<f", struct.pack("<i", 4))[0],
+                                           mav.MAV_PARAM_TYPE_INT32))
+    rig.feed(mav.MAVLink_param_set_message(1, 1, b"COM_OF_LOSS_T", 2.0, mav.MAV_PARAM_TYPE_REAL32))
+    rig.takeoff(3.0)
+    rig.run(0.3, stream=lambda r: r.setpoint(pos=(0, 0, -3)))
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+    rig.run(1.8)
+    assert rig.ap.mode_name(0) == "OFFBOARD"
+    rig.run(0.4)
+    assert rig.ap.mode_name(0) == "AUTO.LAND"
+    rig.run(10.0)
+    assert not rig.ap.armed[0] and rig.pos[2] == 0.0
+
+
+def test_bad_setpoints_rejected_and_counted():
+    rig = Rig("px4")
+    rig.takeoff(3.0)
+    rig.run(0.3, stream=lambda r: r.setpoint(pos=(0, 0, -3)))
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+    rig.out.clear()
+    bad = [dict(pos=(NAN, 0, -3)), dict(pos=(math.inf, 0, -3)), dict(pos=(2e4, 0, -3)),
+           dict(mask=3527, vel=(500, 0, 0)), dict(mask=3128), dict(frame=mav.MAV_FRAME_GLOBAL_INT)]
+    rig.run(2.0, stream=lambda r: [r.setpoint(pos=(0, 0, -3))] + [r.setpoint(**b) for b in bad])
+    assert rig.ap.setpoints_rejected[0] == 20 * len(bad)
+    assert np.allclose(rig.pos, (0, 0, -3), atol=0.1)
+    # STATUSTEXT rate-limited: about one per second, not one per bad setpoint
+    assert 1 <= len([t for t in rig.texts() if t.startswith("Setpoint rejected")]) <= 3
+
+
+def test_body_ned_velocity_is_rotated_by_heading():
+    rig = Rig("px4")
+    rig.takeoff(3.0)
+    yaw = math.pi / 2     # facing east
+    hold = lambda r: r.setpoint(mask=3576 - 1024, pos=(0, 0, -3), yaw=yaw)  # noqa: E731
+    rig.run(0.3, stream=hold)
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+    rig.run(4.0, stream=hold)
+    rig.run(2.0, stream=lambda r: r.setpoint(mask=3527, vel=(1, 0, 0), frame=mav.MAV_FRAME_BODY_NED))
+    v = rig.sim.fleet.vel[0]
+    assert v[1] == pytest.approx(1.0, abs=0.1) and abs(v[0]) < 0.1     # forward = east
+
+
+def test_gcs_sysid_filter():
+    rig = Rig("px4", gcs_sysid=200)
+    assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, src=255) == mav.MAV_RESULT_DENIED
+    assert not rig.ap.armed[0]
+    rig.setpoint(pos=(0, 0, -3), src=255)
+    assert rig.ap.setpoints_rejected[0] == 1
+    assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, src=200) == mav.MAV_RESULT_ACCEPTED
+
+
+def test_geofence_altitude_breach_holds():
+    rig = Rig("px4")
+    rig.feed(mav.MAVLink_param_set_message(1, 1, b"GF_MAX_VER_DIST", 4.0, mav.MAV_PARAM_TYPE_REAL32))
+    rig.out.clear()
+    rig.takeoff(8.0)
+    assert any("Geofence" in t for t in rig.texts())
+    assert rig.ap.mode_name(0) == "AUTO.LOITER"
+    assert -rig.pos[2] < 5.0
+
+
+def test_ardupilot_guided_needs_takeoff_and_velocity_times_out():
+    rig = Rig("ardupilot")
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 4) == mav.MAV_RESULT_ACCEPTED
+    assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    rig.setpoint(pos=(0, 0, -3))
+    rig.run(1.0)
+    assert rig.pos[2] == 0.0
+    assert rig.cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, 0, 0, 3.0) == mav.MAV_RESULT_ACCEPTED
+    rig.run(5.0)
+    assert rig.pos[2] == pytest.approx(-3.0, abs=0.15)
+    rig.setpoint(mask=3527, vel=(1.0, 0, 0))
+    rig.run(2.5)
+    assert rig.sim.fleet.vel[0, 0] == pytest.approx(1.0, abs=0.1)
+    rig.run(2.5)
+    assert abs(rig.sim.fleet.vel[0, 0]) < 0.15
+
+
+def test_land_detector_and_auto_disarm_delay():
+    rig = Rig("px4")
+    rig.takeoff(2.0)
+    assert rig.cmd(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
+    t = 0.0
+    while not rig.ap.landed[0] and t < 10:
+        rig.run(0.1)
+        t += 0.1
+    assert rig.ap.landed[0] and rig.ap.armed[0]      # landed, COM_DISARM_LAND (2 s) not over yet
+    rig.run(2.2)
+    assert not rig.ap.armed[0]
+
+
+def test_battery_drains_with_thrust():
+    rig = Rig("px4")
+    rig.run(1.0)
+    idle_drain = rig.ap.consumed_mah[0]
+    rig.takeoff(3.0)
+    before = rig.ap.consumed_mah[0]
+    rig.run(10.0)
+    per_s = (rig.ap.consumed_mah[0] - before) / 10.0
+    assert per_s > 20 * idle_drain                   # hover draws ~12 A, 3.3 mAh/s
+    assert 2.0 < per_s < 5.0
+    assert rig.ap.voltage[0] < 4 * 4.2 and rig.ap.remaining[0] < 1.0
+
+
+def test_set_message_interval_changes_stream_rate():
+    rig = Rig("px4")
+    assert rig.cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE, 1e6 / 10) == mav.MAV_RESULT_ACCEPTED
+    assert rig.cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_GPS_RAW_INT, -1) == mav.MAV_RESULT_ACCEPTED
+    assert rig.cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, 99999, 1e5) == mav.MAV_RESULT_UNSUPPORTED
+    rig.out.clear()
+    for _ in range(250):
+        rig.sim.step(1)
+        rig.ap.pump_streams(rig.sim.fleet.t)
+    kinds = [m.get_type() for _, m in rig.out]
+    assert kinds.count("ATTITUDE") in (10, 11) and kinds.count("GPS_RAW_INT") == 0
+    assert kinds.count("HEARTBEAT") in (1, 2)
+    assert rig.cmd(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == mav.MAV_RESULT_ACCEPTED
+    version = [m for _, m in rig.out if m.get_type() == "AUTOPILOT_VERSION"][0]
+    assert version.capabilities & mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+
+
+def test_config_errors_name_the_field():
+    for kwargs, field in ((dict(count=0), "count"), (dict(persona="x"), "persona"), (dict(base_port=70000), "base_port"),
+                          (dict(count=2, spawns_enu=((0, 0, 0),)), "spawns_enu"), (dict(speedup=0.0), "speedup"),
+                          (dict(signing_key=b"short"), "signing_key"), (dict(home=(95.0, 0.0, 0.0)), "home")):
+        with pytest.raises(ValueError, match=field):
+            SimConfig(**kwargs)
