@@ -37,10 +37,12 @@ class ControllerGains:
     # Body-rate PID in angular-acceleration units (torque = inertia * output), so the
     # same gains fit any airframe; PX4's MC_*RATE_* are in normalised torque instead.
     rate_p: tuple[float, float, float] = (30.0, 30.0, 10.0)  # 1/s
-    rate_i: tuple[float, float, float] = (10.0, 10.0, 5.0)  # 1/s^2
+    rate_i: tuple[float, float, float] = (10.0, 10.0, 2.0)  # 1/s^2
     rate_d: tuple[float, float, float] = (0.3, 0.3, 0.0)  # dimensionless (on measured rate)
     rate_i_max: float = 5.0  # cap on each rate integrator, rad/s^2
-    rate_max: tuple[float, float, float] = (3.8, 3.8, 3.5)  # MC_ROLLRATE_MAX..., rad/s
+    # MC_ROLLRATE_MAX, MC_PITCHRATE_MAX, MC_YAWRATE_MAX in rad/s. Yaw is kept to what rotor drag
+    # can stop within the yaw P zone (about 4 rad/s^2 of yaw authority at hover), else turns overshoot.
+    rate_max: tuple[float, float, float] = (3.8, 3.8, 1.5)
     thrust_min: float = 0.08  # MPC_THR_MIN, fraction of full collective thrust
     thrust_max: float = 0.95  # MPC_THR_MAX
 
@@ -235,13 +237,17 @@ class CascadedController:
         omega_dot = (fleet.omega - self._prev_omega) / dt
         self._prev_omega = fleet.omega.copy()
         ang_acc = self._rate_p * rate_err + self.rate_int - self._rate_d * omega_dot
-        self.rate_int = np.clip(self.rate_int + np.where(airborne, self._rate_i * rate_err * dt, 0.0),
-                                -self.gains.rate_i_max, self.gains.rate_i_max)
         torque = self._inertia * ang_acc + cross3(fleet.omega, self._inertia * fleet.omega)
 
         # Collective along the current body z (the part of the thrust vector we can produce now).
         collective = np.maximum(np.einsum("ni,ni->n", thrust_vec, -rot[:, :, 2]), 0.0)
-        return self._mix_motors(collective, torque)
+        cmd, mix_sat = self._mix_motors(collective, torque)
+        # Anti-windup from the mixer (as PX4's saturation feedback): an axis the motors could not
+        # deliver does not integrate, else a long yaw turn winds up and overshoots.
+        grow = airborne & ~mix_sat
+        self.rate_int = np.clip(self.rate_int + np.where(grow, self._rate_i * rate_err * dt, 0.0),
+                                -self.gains.rate_i_max, self.gains.rate_i_max)
+        return cmd
 
     def _attitude_rates(self, q: np.ndarray, body_z: np.ndarray, body_z_sp: np.ndarray,
                         q_sp: np.ndarray) -> np.ndarray:
@@ -285,11 +291,12 @@ class CascadedController:
         thrust = np.column_stack([want[:, :2] * scale[:, None], -up])
         return thrust, np.column_stack([xy_sat, xy_sat, z_sat])
 
-    def _mix_motors(self, collective_n: np.ndarray, torque: np.ndarray) -> np.ndarray:
-        """Rotor thrusts from collective + torque with PX4-like desaturation, as commands in [0, 1].
+    def _mix_motors(self, collective_n: np.ndarray, torque: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rotor thrusts from collective + torque with PX4-like desaturation.
 
         Roll/pitch keep priority over collective (the collective shifts to fit them), and yaw
-        gets only the margin that is left.
+        gets only the margin that is left. Returns commands (n, 4) in [0, 1] and an (n, 3)
+        mask of the torque axes (roll, pitch, yaw) that were cut.
         """
         f_max = self.airframe.max_thrust_per_motor_n
         mix = self._mix
@@ -298,6 +305,7 @@ class CascadedController:
         yaw = torque[:, 2:3] * mix[:, 3]
         # Roll/pitch alone wider than the motor range: scale them down.
         span = rp.max(axis=1) - rp.min(axis=1)
+        rp_cut = span > f_max
         rp *= np.minimum(1.0, f_max / np.maximum(span, 1e-12))[:, None]
         thr = base + rp
         low, high = thr.min(axis=1), thr.max(axis=1)
@@ -308,4 +316,4 @@ class CascadedController:
             room = np.where(yaw > 0, (f_max - thr) / yaw, np.where(yaw < 0, -thr / yaw, np.inf))
         k = np.clip(room.min(axis=1), 0.0, 1.0)
         thr += k[:, None] * yaw
-        return np.clip(thr / f_max, 0.0, 1.0)
+        return np.clip(thr / f_max, 0.0, 1.0), np.column_stack([rp_cut, rp_cut, k < 1.0])
