@@ -12,12 +12,14 @@ ENU frame with each vehicle's local origin (``origins_enu``).
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from bridge.frames import geodetic_to_ned_offset, ned_to_enu
+from bridge.fleet import origin_from_global
+from bridge.frames import ned_to_enu
 from bridge.tlog import direction_of, read_tlog
 from mission.report import write_json_atomic
 from mission.trajectory import Trajectory
@@ -35,6 +37,7 @@ class FlightMeta:
     origins_enu: list[list[float]]          # (N, 3) local origin of each vehicle in the common frame
     t0_boot_s: list[float]                  # each vehicle's own clock at mission start, s
     rate_hz: float
+    offsets: list[list[float]]              # (N, 3) formation slot of each vehicle (after assembly)
     t_end_s: float | None = None            # mission time the flight ended (None: crashed mid-flight)
     events: list[dict] = field(default_factory=list)
     step_ms: list[float] = field(default_factory=list)
@@ -91,17 +94,14 @@ def read_telemetry(tlog: str | Path, sysids: list[int]) -> dict:
 
 
 def origins_from_global(telemetry: dict, home: tuple[float, float, float]) -> np.ndarray:
-    """Local origins in the common ENU frame from paired GLOBAL_POSITION_INT and LOCAL_POSITION_NED
-    (for logs without a sidecar: the common frame is then centred on ``home``)."""
-    origins = []
-    for (tl, vl), (tg, vg) in zip(telemetry["local"], telemetry["global"]):
-        if len(tl) == 0 or len(tg) == 0:
-            origins.append([np.nan, np.nan, np.nan])
-            continue
-        j = np.clip(np.searchsorted(tl, tg[0]), 0, len(tl) - 1)
-        global_ned = geodetic_to_ned_offset(*home, vg[0])
-        origins.append(ned_to_enu(global_ned - vl[j, :3]))
-    return np.asarray(origins, dtype=float)
+    """Local origins in the common ENU frame (centred on ``home``) from each vehicle's first
+    GLOBAL_POSITION_INT and the LOCAL_POSITION_NED next to it - for logs without a sidecar."""
+    origins = np.full((len(telemetry["local"]), 3), np.nan)
+    for i, ((tl, vl), (tg, vg)) in enumerate(zip(telemetry["local"], telemetry["global"])):
+        if len(tl) and len(tg):
+            j = min(int(np.searchsorted(tl, tg[0])), len(tl) - 1)
+            origins[i] = origin_from_global(home, vg[0], vl[j, :3])
+    return origins
 
 
 def _sample(t_series: np.ndarray, values: np.ndarray, t_query: np.ndarray, width: int):
@@ -151,3 +151,48 @@ def trajectory_from_telemetry(telemetry: dict, meta: FlightMeta) -> Trajectory:
 
 def trajectory_from_tlog(tlog: str | Path, meta: FlightMeta) -> Trajectory:
     return trajectory_from_telemetry(read_telemetry(tlog, meta.sysids), meta)
+
+
+def meta_from_log(tlog: str | Path, config: str, home: tuple[float, float, float], rate_hz: float,
+                  offsets: np.ndarray) -> FlightMeta:
+    """A sidecar for a log that has none (e.g. recorded by QGroundControl): vehicles are the
+    system ids that sent LOCAL_POSITION_NED, mission time starts at each one's first sample, and
+    frames are aligned from GLOBAL_POSITION_INT about ``home``."""
+    sysids = sorted({rec.msg.get_srcSystem() for rec in read_tlog(tlog, types={"LOCAL_POSITION_NED"})
+                     if direction_of(rec.msg) == "in"})
+    if not sysids:
+        raise ValueError(f"{tlog}: no LOCAL_POSITION_NED from any vehicle in this log")
+    telemetry = read_telemetry(tlog, sysids)
+    return FlightMeta(config=config, overrides={}, sysids=sysids,
+                      origins_enu=origins_from_global(telemetry, home).tolist(),
+                      t0_boot_s=[float(tl[0]) if len(tl) else 0.0 for tl, _ in telemetry["local"]],
+                      rate_hz=rate_hz, offsets=np.asarray(offsets).tolist(), t_end_s=None)
+
+
+def stream_log(tlog: str | Path, url: str, rate: float, stop_after_s: float | None = None) -> int:
+    """Re-send a log's frames to a ground station (QGroundControl, MAVProxy) at ``rate`` x speed,
+    keeping the recorded spacing; returns the number of frames sent."""
+    from pymavlink import mavutil
+
+    if not rate > 0:
+        raise ValueError(f"--rate: must be > 0 (got {rate!r})")
+    out = mavutil.mavlink_connection(url)
+    sent = 0
+    t_log0 = wall0 = None
+    try:
+        for rec in read_tlog(tlog):
+            if direction_of(rec.msg) != "in":
+                continue  # a ground station wants the vehicles' side of the conversation
+            if t_log0 is None:
+                t_log0, wall0 = rec.t, time.monotonic()
+            due = wall0 + (rec.t - t_log0) / rate
+            if stop_after_s is not None and rec.t - t_log0 > stop_after_s:
+                break
+            delay = due - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)  # wall-clock pacing is the point of streaming a log
+            out.write(rec.msg.get_msgbuf())
+            sent += 1
+    finally:
+        out.close()
+    return sent

@@ -34,7 +34,7 @@ def test_common_frame_sampling_and_tilt(tmp_path):
     boot = _write_flight(path)
     meta = FlightMeta(config="x.yaml", overrides={}, sysids=[1, 2],
                       origins_enu=[[0.0, 0.0, 0.0], [4.0, -2.0, 0.0]], t0_boot_s=[boot[1], boot[2]],
-                      rate_hz=10.0, t_end_s=1.5)
+                      rate_hz=10.0, offsets=[[0, 0, 0], [4, -2, 0]], t_end_s=1.5)
     traj = trajectory_from_tlog(path, meta)
     assert traj.t.shape == (16,)
     # at mission time 1.0 s each vehicle is 1 m east of its own origin, 5 m up
@@ -52,7 +52,7 @@ def test_truncated_log_replays_up_to_last_complete_message(tmp_path):
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2 + 7])  # cut in the middle of a record
     meta = FlightMeta(config="x.yaml", overrides={}, sysids=[1, 2], origins_enu=[[0, 0, 0], [0, 0, 0]],
-                      t0_boot_s=[boot[1], boot[2]], rate_hz=50.0, t_end_s=None)
+                      t0_boot_s=[boot[1], boot[2]], rate_hz=50.0, offsets=[[0, 0, 0], [0, 0, 0]], t_end_s=None)
     traj = trajectory_from_tlog(path, meta)
     # half the records: about 1 s of the 2 s flight survives, every surviving sample is exact
     assert 0.9 <= traj.t[-1] <= 1.0

@@ -1,0 +1,242 @@
+"""`formation`: run, fly, replay and compare formation missions."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from mission.config import ConfigError, Scenario, load_scenario
+
+METHODS = ("apf-cd", "leader-follower", "virtual-structure", "behavior")
+
+
+class Progress:
+    """One self-overwriting status line on stderr (a plain line per update when not a terminal)."""
+
+    def __init__(self, total_s: float, label: str):
+        self.total_s, self.label = total_s, label
+        self.tty = sys.stderr.isatty()
+        self.wall0 = time.monotonic()
+
+    def __call__(self, t: float, status: str = "") -> None:
+        frac = min(1.0, t / self.total_s) if self.total_s > 0 else 1.0
+        bar = "#" * int(20 * frac)
+        line = f"{self.label} [{bar:<20}] {status} ({time.monotonic() - self.wall0:.1f}s wall)"
+        if self.tty:
+            sys.stderr.write("\r" + line[:150].ljust(150))
+        else:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+    def done(self) -> None:
+        if self.tty:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _overrides(args) -> dict:
+    overrides = {}
+    if getattr(args, "no_constraints", False):
+        overrides["constraints.enabled"] = False
+    if getattr(args, "method", None):
+        overrides["method"] = args.method
+    if getattr(args, "seed", None) is not None:
+        overrides["seed"] = args.seed
+    if getattr(args, "duration", None) is not None:
+        overrides["duration"] = args.duration
+    return overrides
+
+
+def _load(args) -> Scenario:
+    return load_scenario(args.config, _overrides(args))
+
+
+def _default_out(scenario: Scenario, suffix: str = "") -> Path:
+    return Path("out") / (scenario.name + suffix)
+
+
+def run_fast(scenario: Scenario, out_dir: Path | None, show_progress: bool = True, plots: bool = True) -> dict:
+    """Coordinator in-process against the built-in vehicle model, as fast as the CPU allows."""
+    from bridge.inproc import InProcessFleet
+    from mission.coordinator import make_controller
+    from mission.outputs import write_outputs
+    from mission.runner import fly_mission
+
+    fleet = InProcessFleet(scenario)
+    controller = make_controller(scenario, fleet.state().pos)
+    progress = Progress(scenario.duration_s, f"{scenario.name} (fast)") if show_progress else None
+    traj = fly_mission(scenario, fleet, controller, progress=progress)
+    if progress:
+        progress.done()
+    extra = {"mode": "fast"}
+    if out_dir is None:
+        from mission.metrics import compute_metrics
+        report = {"scenario": scenario.name, "method": scenario.method, **extra}
+        report.update(compute_metrics(traj, scenario, controller.edges, controller.desired))
+        return report
+    return write_outputs(out_dir, traj, scenario, controller.edges, controller.desired, extra=extra, plots=plots)
+
+
+SUMMARY_KEYS = ("reached", "settle_time_s", "formation_error_max_m", "formation_error_mean_m",
+                "edge_error_max_m", "min_clearance_m", "min_separation_m", "max_tilt_rad", "max_speed_mps",
+                "coordinator_step_ms_median")
+
+
+def _print_summary(report: dict, out_dir: Path | None) -> None:
+    for key in SUMMARY_KEYS:
+        value = report.get(key)
+        print(f"  {key:28s} {value:.4f}" if isinstance(value, float) else f"  {key:28s} {value}")
+    if out_dir is not None:
+        print(f"  wrote {out_dir}/report.json")
+
+
+def cmd_run(args) -> int:
+    scenario = _load(args)
+    out_dir = Path(args.out) if args.out else _default_out(scenario, "-fast" if args.fast else "")
+    if args.fast:
+        report = run_fast(scenario, out_dir)
+    else:
+        from mission.live import run_live
+        report = run_live(scenario, out_dir, speedup=args.speedup, backend=args.backend,
+                          overrides=_overrides(args), progress=Progress(scenario.duration_s, scenario.name))
+    _print_summary(report, out_dir)
+    return 0 if report.get("reached") else 3
+
+
+def cmd_fly(args) -> int:
+    from mission.live import fly_over_links
+    scenario = _load(args)
+    out_dir = Path(args.out) if args.out else _default_out(scenario, "-fly")
+    report = fly_over_links(scenario, out_dir, args.endpoint, spawned=False, speedup=args.speedup,
+                            backend=args.backend, overrides=_overrides(args),
+                            assemble_alt_m=None if args.no_assemble else args.assemble_alt,
+                            progress=Progress(scenario.duration_s, scenario.name))
+    _print_summary(report, out_dir)
+    return 0 if report.get("reached") else 3
+
+
+def cmd_replay(args) -> int:
+    from mission.replay import FlightMeta, meta_from_log, meta_path_for, stream_log, trajectory_from_tlog
+    from mission.coordinator import make_controller
+    from mission.outputs import write_outputs
+    import dataclasses
+    import numpy as np
+
+    log = Path(args.log)
+    if not log.is_file():
+        print(f"formation: error: LOG: no such file {str(log)!r}", file=sys.stderr)
+        return 2
+    if args.stream:
+        n = stream_log(log, args.stream, args.rate)
+        print(f"  streamed {n} frames to {args.stream}")
+        return 0
+    sidecar = meta_path_for(log)
+    if sidecar.is_file():
+        meta = FlightMeta.load(sidecar)
+        scenario = load_scenario(args.config or meta.config, meta.overrides)
+    elif args.config:
+        scenario = load_scenario(args.config)
+        meta = meta_from_log(log, args.config, scenario.sim.home, scenario.rate_hz, scenario.formation.offsets)
+    else:
+        print(f"formation: error: LOG: {log} has no sidecar {sidecar.name}; give --config", file=sys.stderr)
+        return 2
+    offsets = np.asarray(meta.offsets, dtype=float)
+    scenario = dataclasses.replace(scenario, formation=dataclasses.replace(scenario.formation, offsets=offsets))
+    traj = trajectory_from_tlog(log, meta)
+    start = traj.pos[0] if len(traj.t) else scenario.vehicles.spawn
+    controller = make_controller(scenario, np.where(np.isfinite(start), start, scenario.vehicles.spawn))
+    out_dir = Path(args.out) if args.out else log.parent / "replay"
+    report = write_outputs(out_dir, traj, scenario, controller.edges, controller.desired,
+                           extra={"mode": "replay", "tlog": str(log), "complete": meta.t_end_s is not None})
+    _print_summary(report, out_dir)
+    return 0
+
+
+def cmd_compare(args) -> int:
+    base = _load(args)
+    rows = []
+    for method in METHODS:
+        scenario = load_scenario(args.config, {**_overrides(args), "method": method})
+        report = run_fast(scenario, None, show_progress=False)
+        rows.append({"method": method, **{k: report.get(k) for k in SUMMARY_KEYS}})
+    if args.json:
+        print(json.dumps({"scenario": base.name, "rows": rows}, indent=2))
+        return 0
+    header = f"{'method':20s} {'mean Δσ [m]':>12s} {'max Δσ [m]':>11s} {'step [ms]':>10s} {'clearance [m]':>14s} {'settle [s]':>11s}"
+    print(f"{base.name}: methods compared on the same vehicles (in-process 6-DOF sim)")
+    print(header)
+    print("-" * len(header))
+
+    def fmt(v, w):
+        return f"{v:{w}.3f}" if isinstance(v, float) else f"{str(v):>{w}s}"
+    for r in rows:
+        print(f"{r['method']:20s} {fmt(r['formation_error_mean_m'], 12)} {fmt(r['formation_error_max_m'], 11)} "
+              f"{fmt(r['coordinator_step_ms_median'], 10)} {fmt(r['min_clearance_m'], 14)} {fmt(r['settle_time_s'], 11)}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="formation", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def scenario_args(sp):
+        sp.add_argument("config", help="scenario YAML (configs/*.yaml)")
+        sp.add_argument("--no-constraints", action="store_true", help="fly without formation constraints")
+        sp.add_argument("--method", choices=METHODS, help="override the scenario's method")
+        sp.add_argument("--seed", type=int, help="override the scenario's seed")
+        sp.add_argument("--duration", type=float, help="override the run length [s]")
+
+    r = sub.add_parser("run", help="fly a scenario with the built-in simulated vehicles")
+    scenario_args(r)
+    r.add_argument("--out", help="output directory (default out/<scenario>)")
+    r.add_argument("--fast", action="store_true", help="in-process vehicle model, no network, as fast as possible")
+    r.add_argument("--speedup", type=float, default=1.0, help="sim time / wall time for the spawned vehicles")
+    r.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink", help="link implementation")
+    r.set_defaults(func=cmd_run)
+
+    f = sub.add_parser("fly", help="fly a scenario with vehicles that are already running (nothing is spawned)")
+    scenario_args(f)
+    f.add_argument("--endpoint", action="append", required=True,
+                   help="pymavlink connection string, e.g. udpin:0.0.0.0:14540 (repeatable)")
+    f.add_argument("--out", help="output directory (default out/<scenario>-fly)")
+    f.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink", help="link implementation")
+    f.add_argument("--speedup", type=float, default=1.0, help="the vehicles' sim speedup, if simulated (timeouts)")
+    f.add_argument("--assemble-alt", type=float, default=5.0,
+                   help="altitude above the start slots the vehicles assemble at [m]")
+    f.add_argument("--no-assemble", action="store_true", help="vehicles already stand on their slots")
+    f.set_defaults(func=cmd_fly)
+
+    rp = sub.add_parser("replay", help="rebuild report and plots from a tlog, or stream it to a ground station")
+    rp.add_argument("log", help="flight.tlog")
+    rp.add_argument("--config", help="scenario, when the log has no flight.json sidecar")
+    rp.add_argument("--out", help="output directory (default <log dir>/replay)")
+    rp.add_argument("--stream", metavar="URL", help="re-send the log to a ground station, e.g. udpout:127.0.0.1:14550")
+    rp.add_argument("--rate", type=float, default=1.0, help="replay speed factor for --stream")
+    rp.set_defaults(func=cmd_replay)
+
+    c = sub.add_parser("compare", help="run all four methods on a scenario (in-process) and print a table")
+    scenario_args(c)
+    c.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    c.set_defaults(func=cmd_compare)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "speedup", 1.0) is not None and getattr(args, "speedup", 1.0) <= 0:
+        parser.error(f"--speedup: must be > 0 (got {args.speedup})")
+    try:
+        return args.func(args)
+    except ConfigError as e:
+        print(f"formation: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\nformation: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,160 @@
+"""Flying a scenario over MAVLink: `formation run` (built-in vehicles) and `formation fly` (any).
+
+Sequence: connect -> wait for a position fix -> align frames -> engage (PX4: armed in OFFBOARD on
+the ground; ArduPilot: GUIDED + NAV_TAKEOFF) -> [fly: assemble onto the start slots] -> mission
+-> land -> wait disarmed. Every message in and out goes to DIR/flight.tlog; DIR/flight.json is
+the sidecar replay needs. The report's flight metrics are computed from the tlog (mission.replay),
+so `formation replay DIR/flight.tlog` gives the same numbers. Ctrl-C lands the vehicles first.
+"""
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bridge.fleet import LinkFleet, open_links
+from bridge.link import LinkConfig
+from bridge.tlog import TlogWriter, direction_of, read_tlog
+from mission.assembly import plan_assembly
+from mission.config import Scenario
+from mission.coordinator import make_controller
+from mission.launcher import SimVehicles
+from mission.outputs import write_outputs
+from mission.replay import FlightMeta, meta_path_for, trajectory_from_tlog
+from mission.runner import FleetSetpoint, fly_mission
+
+ASSEMBLY_TOLERANCE_M = 0.3
+
+
+def _say(msg: str) -> None:
+    print(f"formation: {msg}", file=sys.stderr, flush=True)
+
+
+def setpoint_timing(tlog: Path, sysids: list[int], speedup: float) -> dict:
+    """Per vehicle: setpoints sent and the largest gap between two, in wall and vehicle seconds."""
+    stamps: dict[int, list[float]] = {s: [] for s in sysids}
+    for rec in read_tlog(tlog, types={"SET_POSITION_TARGET_LOCAL_NED"}):
+        if direction_of(rec.msg) == "out" and rec.msg.target_system in stamps:
+            stamps[rec.msg.target_system].append(rec.t)
+    out = {}
+    for sysid, ts in stamps.items():
+        ts = np.asarray(ts)
+        gaps = np.diff(ts) if len(ts) > 1 else np.zeros(1)
+        span = ts[-1] - ts[0] if len(ts) > 1 else 0.0
+        out[str(sysid)] = {"setpoints_sent": int(len(ts)),
+                           "rate_hz_wall": float(len(ts) / span) if span > 0 else None,
+                           "max_gap_s_wall": float(gaps.max()),
+                           "max_gap_s_vehicle": float(gaps.max() * speedup)}
+    return out
+
+
+def _assemble(fleet: LinkFleet, scenario: Scenario, altitude_m: float, layer_spacing_m: float,
+              timeout_s: float) -> Scenario:
+    """Fly the vehicles onto the scenario's start slots; returns the scenario with slots permuted so
+    vehicle i owns slot i."""
+    state = fleet.advance_to(fleet.state().t + 0.1)
+    slots = scenario.vehicles.spawn + np.array([0.0, 0.0, altitude_m])
+    plan = plan_assembly(state.pos, slots, layer_base_m=altitude_m + layer_spacing_m,
+                         layer_spacing_m=layer_spacing_m)
+    _say(f"assembly: vehicle -> slot {plan.slot_of_vehicle.tolist()}")
+    zero = np.zeros((fleet.n, 3))
+    for k, waypoints in enumerate(plan.phases):
+        t_start = wall = time.monotonic()
+        t = state.t
+        while True:
+            fleet.send(FleetSetpoint(pos=waypoints, vel=zero, acc=zero))
+            t += 1.0 / scenario.rate_hz
+            state = fleet.advance_to(t)
+            if np.all(np.linalg.norm(state.pos - waypoints, axis=1) <= ASSEMBLY_TOLERANCE_M):
+                break
+            if time.monotonic() - t_start > timeout_s:
+                far = np.linalg.norm(state.pos - waypoints, axis=1)
+                raise TimeoutError(f"assembly phase {k + 1}/3 not reached within {timeout_s:g} s "
+                                   f"(distances {np.round(far, 2).tolist()} m)")
+        _say(f"assembly phase {k + 1}/3 done in {time.monotonic() - wall:.1f} s wall")
+    perm = plan.slot_of_vehicle
+    spawn = slots[perm]
+    formation = dataclasses.replace(scenario.formation, offsets=scenario.formation.offsets[perm])
+    vehicles = dataclasses.replace(scenario.vehicles, spawn=spawn)
+    return dataclasses.replace(scenario, formation=formation, vehicles=vehicles)
+
+
+def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, spawned: bool,
+                   speedup: float, backend: str, overrides: dict, link_cfg: LinkConfig = LinkConfig(),
+                   assemble_alt_m: float | None = None, progress=None) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tlog_path = out_dir / "flight.tlog"
+    n = scenario.vehicles.count
+    with TlogWriter(tlog_path) as tlog:
+        _say(f"connecting to {n} vehicle(s) on {', '.join(endpoints[:3])}{' ...' if len(endpoints) > 3 else ''}")
+        links = open_links(endpoints, n, backend=backend, cfg=link_cfg, tlog=tlog)
+        fleet = LinkFleet(links, spawn_enu=scenario.vehicles.spawn if spawned else None,
+                          home_lla=scenario.sim.home)
+        try:
+            fleet.wait_ready(rate_hz=max(link_cfg.stream_rate_hz, scenario.rate_hz))
+            fleet.align()
+            _say("vehicles ready; engaging (arm + offboard/guided)")
+            fleet.engage(takeoff_alt_m=2.0)
+            if assemble_alt_m is not None:
+                fleet.start_clock()
+                scenario = _assemble(fleet, scenario, assemble_alt_m, layer_spacing_m=2.0, timeout_s=120.0)
+            fleet.start_clock()
+            meta = FlightMeta(config=scenario.source, overrides=overrides, sysids=fleet.sysids,
+                              origins_enu=fleet.origins_enu.tolist(), t0_boot_s=fleet.t0_boot_s.tolist(),
+                              rate_hz=scenario.rate_hz, offsets=scenario.formation.offsets.tolist())
+            meta.save(meta_path_for(tlog_path))
+            controller = make_controller(scenario, fleet.state().pos)
+            _say(f"mission started ({scenario.method}, {n} vehicles, {scenario.rate_hz:g} Hz)")
+            wall0 = time.monotonic()
+            interrupted = False
+            try:
+                live = fly_mission(scenario, fleet, controller, progress=progress)
+            except KeyboardInterrupt:
+                interrupted = True
+                live = None
+            wall = time.monotonic() - wall0
+            if progress is not None and hasattr(progress, "done"):
+                progress.done()
+            _say("interrupted: landing all vehicles" if interrupted else "mission done; landing")
+            fleet.land_all()
+            fleet.wait_disarmed(timeout_s=max(60.0, 120.0 / speedup))
+            _say("all vehicles landed and disarmed")
+            t_end = float(live.t[-1]) if live is not None else float(fleet.state().t)
+            meta = dataclasses.replace(meta, t_end_s=t_end, events=fleet.events(),
+                                       step_ms=(live.step_ms.tolist() if live is not None else []))
+            meta.save(meta_path_for(tlog_path))
+            link_stats = fleet.link_stats()
+        finally:
+            fleet.close()
+    traj = trajectory_from_tlog(tlog_path, meta)
+    mission_s = t_end
+    extra = {
+        "mode": "udp" if spawned else "fly",
+        "backend": backend,
+        "speedup": speedup,
+        "interrupted": interrupted,
+        "link_stats": link_stats,
+        "setpoints": setpoint_timing(tlog_path, fleet.sysids, speedup),
+        "realtime": {"mission_s_vehicle": mission_s, "mission_s_wall": wall,
+                     "achieved_speedup": mission_s / wall if wall > 0 else None,
+                     "requested_speedup": speedup,
+                     "held": bool(wall > 0 and mission_s / wall >= 0.95 * speedup)},
+        "tlog": tlog_path.name,
+    }
+    if interrupted:
+        raise KeyboardInterrupt
+    return write_outputs(out_dir, traj, scenario, controller.edges, controller.desired, extra=extra)
+
+
+def run_live(scenario: Scenario, out_dir: Path, *, speedup: float, backend: str, overrides: dict,
+             progress=None) -> dict:
+    """`formation run`: start the built-in vehicles the scenario asks for and fly it over UDP."""
+    with SimVehicles(scenario, speedup) as sims:
+        _say(f"started {scenario.vehicles.count} simulated {scenario.sim.persona} vehicle(s) "
+             f"in {len(sims.procs)} process(es), speedup {speedup:g}")
+        urls = sorted({e.url for e in sims.endpoints()}, key=lambda u: int(u.rsplit(':', 1)[1]))
+        return fly_over_links(scenario, out_dir, urls, spawned=True, speedup=speedup, backend=backend,
+                              overrides=overrides, progress=progress)
