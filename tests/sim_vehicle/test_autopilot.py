@@ -106,7 +106,7 @@ def test_type_mask_yaw_bits_and_rejections():
     assert decode_type_mask(3576 - 1024).yaw and not decode_type_mask(3576 - 1024).yaw_rate
     assert decode_type_mask(3576 - 2048).yaw_rate
     for bad, why in ((3128, "position\\+acceleration"), (3576 | 512, "force"), (3576 | 1, "partial position"),
-                     (4095, "no position")):
+                     (3583, "no position")):
         with pytest.raises(SetpointError, match=why):
             decode_type_mask(bad)
 
