@@ -198,9 +198,9 @@ class CascadedController:
         vel_ff = np.where(vel_given, sp.vel, 0.0)
         vel_sp = np.where(pos_given, self._kp_pos * (np.where(pos_given, sp.pos, 0.0) - fleet.pos) + vel_ff, vel_ff)
         # Clip to the limits: horizontal by norm (direction kept), vertical per direction.
-        xy_speed = np.linalg.norm(vel_sp[:, :2], axis=1)
+        xy_speed = np.hypot(vel_sp[:, 0], vel_sp[:, 1])
         vel_sp[:, :2] *= (np.minimum(1.0, lim.xy_vel_max / np.maximum(xy_speed, 1e-12)))[:, None]
-        vel_sp[:, 2] = np.clip(vel_sp[:, 2], -lim.z_vel_max_up, lim.z_vel_max_dn)
+        vel_sp[:, 2] = np.minimum(np.maximum(vel_sp[:, 2], -lim.z_vel_max_up), lim.z_vel_max_dn)
 
         # Velocity PID; an axis with only acceleration given skips it.
         vel_ctrl = pos_given | vel_given | ~acc_given
@@ -211,8 +211,9 @@ class CascadedController:
         thrust_vec, saturated = self._thrust_vector(acc_sp, lim.tilt_max)
         # Anti-windup: integrate only where the thrust vector was not limited.
         grow = vel_ctrl & airborne & ~saturated
-        self.vel_int = np.clip(self.vel_int + np.where(grow, self._ki_vel * vel_err * dt, 0.0),
-                               -self.gains.vel_i_max, self.gains.vel_i_max)
+        i_max = self.gains.vel_i_max
+        self.vel_int = np.minimum(np.maximum(self.vel_int + np.where(grow, self._ki_vel * vel_err * dt, 0.0),
+                                             -i_max), i_max)
         self.acc_sp = acc_sp
 
         # Attitude: body z opposite the thrust vector, heading from yaw setpoint.
@@ -220,8 +221,7 @@ class CascadedController:
         yaw_now = np.arctan2(rot[:, 1, 0], rot[:, 0, 0])
         yaw_sp = np.where(np.isnan(sp.yaw), yaw_now, sp.yaw)
         yaw_rate_ff = np.nan_to_num(sp.yaw_rate, nan=0.0)
-        collective_n = np.linalg.norm(thrust_vec, axis=1)
-        body_z_sp = -thrust_vec / np.maximum(collective_n, 1e-12)[:, None]
+        body_z_sp = -_normalize(thrust_vec)
         x_c = np.zeros((self.n, 3))
         x_c[:, 0], x_c[:, 1] = np.cos(yaw_sp), np.sin(yaw_sp)
         body_y_sp = _normalize(cross3(body_z_sp, x_c))
@@ -229,7 +229,7 @@ class CascadedController:
         q_sp = rotmat_to_quat(np.stack([body_x_sp, body_y_sp, body_z_sp], axis=2))
         rate_sp = self._attitude_rates(fleet.quat, rot[:, :, 2], body_z_sp, q_sp) \
             + yaw_rate_ff[:, None] * rot[:, 2, :]  # yaw-rate feed-forward is about world down, in body axes
-        rate_sp = np.clip(rate_sp, -self._rate_max, self._rate_max)
+        rate_sp = np.minimum(np.maximum(rate_sp, -self._rate_max), self._rate_max)
         self.rate_sp = rate_sp
 
         # Body-rate PID (D on measured angular acceleration) plus gyroscopic compensation.
@@ -245,8 +245,9 @@ class CascadedController:
         # Anti-windup from the mixer (as PX4's saturation feedback): an axis the motors could not
         # deliver does not integrate, else a long yaw turn winds up and overshoots.
         grow = airborne & ~mix_sat
-        self.rate_int = np.clip(self.rate_int + np.where(grow, self._rate_i * rate_err * dt, 0.0),
-                                -self.gains.rate_i_max, self.gains.rate_i_max)
+        i_max = self.gains.rate_i_max
+        self.rate_int = np.minimum(np.maximum(self.rate_int + np.where(grow, self._rate_i * rate_err * dt, 0.0),
+                                              -i_max), i_max)
         return cmd
 
     def _attitude_rates(self, q: np.ndarray, body_z: np.ndarray, body_z_sp: np.ndarray,
@@ -265,8 +266,9 @@ class CascadedController:
         q_mix = quat_mul(quat_conj(qd_red), q_sp)
         q_mix *= np.where(q_mix[:, :1] < 0, -1.0, 1.0)
         w = self._yaw_weight
-        yaw_part = np.column_stack([np.cos(w * np.arccos(np.clip(q_mix[:, 0], -1, 1))), np.zeros((self.n, 2)),
-                                    np.sin(w * np.arcsin(np.clip(q_mix[:, 3], -1, 1)))])
+        yaw_part = np.zeros((self.n, 4))
+        yaw_part[:, 0] = np.cos(w * np.arccos(np.minimum(q_mix[:, 0], 1.0)))  # canonical: w >= 0
+        yaw_part[:, 3] = np.sin(w * np.arcsin(np.minimum(np.maximum(q_mix[:, 3], -1.0), 1.0)))
         qd = quat_mul(qd_red, yaw_part)
         qe = quat_mul(quat_conj(q), qd)
         qe *= np.where(qe[:, :1] < 0, -1.0, 1.0)
@@ -282,14 +284,17 @@ class CascadedController:
         t_min = self.gains.thrust_min * self._t_max_total
         t_max = self.gains.thrust_max * self._t_max_total
         want = m * (acc_sp - GRAVITY_MPS2 * _E3)  # thrust force needed, NED (z negative = up)
-        up = np.clip(-want[:, 2], t_min, t_max)
+        up = np.minimum(np.maximum(-want[:, 2], t_min), t_max)
         z_sat = up != -want[:, 2]
         xy_cap = np.minimum(np.tan(tilt_max) * up, np.sqrt(np.maximum(t_max ** 2 - up ** 2, 0.0)))
-        xy_norm = np.linalg.norm(want[:, :2], axis=1)
+        xy_norm = np.hypot(want[:, 0], want[:, 1])
         scale = np.minimum(1.0, xy_cap / np.maximum(xy_norm, 1e-12))
         xy_sat = scale < 1.0
-        thrust = np.column_stack([want[:, :2] * scale[:, None], -up])
-        return thrust, np.column_stack([xy_sat, xy_sat, z_sat])
+        want[:, :2] *= scale[:, None]
+        want[:, 2] = -up
+        sat = np.empty((self.n, 3), dtype=bool)
+        sat[:, 0], sat[:, 1], sat[:, 2] = xy_sat, xy_sat, z_sat
+        return want, sat
 
     def _mix_motors(self, collective_n: np.ndarray, torque: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rotor thrusts from collective + torque with PX4-like desaturation.
@@ -312,8 +317,10 @@ class CascadedController:
         shift = np.where(low < 0, -low, np.where(high > f_max, f_max - high, 0.0))
         thr += shift[:, None]
         # Largest yaw fraction that keeps every rotor inside [0, f_max].
-        with np.errstate(divide="ignore", invalid="ignore"):
-            room = np.where(yaw > 0, (f_max - thr) / yaw, np.where(yaw < 0, -thr / yaw, np.inf))
-        k = np.clip(room.min(axis=1), 0.0, 1.0)
+        safe_yaw = np.where(yaw == 0.0, 1.0, yaw)
+        room = np.where(yaw > 0, (f_max - thr) / safe_yaw, np.where(yaw < 0, -thr / safe_yaw, np.inf))
+        k = np.minimum(np.maximum(room.min(axis=1), 0.0), 1.0)
         thr += k[:, None] * yaw
-        return np.clip(thr / f_max, 0.0, 1.0), np.column_stack([rp_cut, rp_cut, k < 1.0])
+        sat = np.empty((self.n, 3), dtype=bool)
+        sat[:, 0], sat[:, 1], sat[:, 2] = rp_cut, rp_cut, k < 1.0
+        return np.minimum(np.maximum(thr / f_max, 0.0), 1.0), sat
