@@ -1,7 +1,40 @@
 """Scenario configuration: frozen dataclasses (the seam between the YAML files and the coordinator).
 
 ENU metres, seconds, radians everywhere. The loader (``load_scenario``) validates every field and
-raises ConfigError naming the file, the field path and the bad value.
+raises ConfigError with one line "<file>: <field.path>: <problem> (got <value>)".
+
+Schema (required: vehicles.count, formation.shape, target; everything else has a default):
+
+    name: triangle                 # default: the file name without .yaml
+    method: apf-cd                 # apf-cd | leader-follower | virtual-structure | behavior
+    param_set: tuned               # tuned | paper: defaults for field / constraints / limits / dt
+    vehicles:
+      count: 3                     # 1 .. 10000
+      spawn: [[0, 4, 0], ...]      # (count, 3) start positions; or instead
+      anchor: [0, 0, 0]            # spawn = anchor + slot offsets (default anchor: origin)
+    formation:
+      shape: triangle              # triangle (3) | line | grid | polygon | circle | explicit
+      spacing: 4.0                 # m: side (triangle legs, polygon), pitch (line, grid)
+      offsets: [[x, y, z], ...]    # explicit only; re-centred on their centroid
+      edges: auto-rigid            # auto-rigid | all-pairs | explicit
+      explicit_edges: [[0, 1], ...]   # edges: explicit only
+    target: [30, 30, 30]           # the formation centroid's goal; goal_i = target + offset_i
+    obstacles:                     # ellipsoid {center, radii} | cylinder {center (base), radius,
+      - {type: ellipsoid, center: [15, 15, 0], radii: [5, 5, 30]}     # height} | hemisphere
+      - {type: hemisphere, center: [x, y, 0], radius: 6, velocity: [0.5, 0, 0]}  # {center, radius}
+      - {type: cylinder, radius: 2, height: 30, waypoints: [[t, x, y, z], ...]}  # replaces center
+    field: {eps, kp, m, k, eta, ko, d_l, k_s, inside_gain, vertical_gain, vertical_margin,
+            vortex_gain, stall_speed, stall_time, separation_gain}
+    constraints: {enabled, ks, kd}
+    limits: {max_speed, tilt_max, accel_z_min, accel_z_max, min_separation, drag}
+    rate_hz: 50, dt: 0.01, duration: 40, goal_tolerance: 0.5, seed: 0
+    sim: {persona: px4 | ardupilot, base_port, vehicles_per_process, wind, gust_std,
+          home: [lat deg, lon deg, alt m]}
+
+Param-section keys are the dataclass field names without the unit suffix (see _yaml_name).
+Beyond types and ranges the loader checks the geometry: slots and spawn points at least
+limits.min_separation apart, no spawn point inside an obstacle, no goal inside a static one, and
+that the edge set can be built (auto-rigid passes the formation module's rigidity check).
 """
 from __future__ import annotations
 

@@ -113,10 +113,14 @@ def test_swarm100_is_a_10x10_grid_at_4m():
 
 def test_moving_obstacle_paths_parse():
     s = load_scenario(CONFIGS / "moving_obstacle.yaml")
-    cyl, dome = s.obstacles
-    assert cyl.waypoints == ((0.0, 20.0, -15.0, 0.0), (20.0, 20.0, 15.0, 0.0))
-    assert cyl.center == (20.0, -15.0, 0.0) and cyl.radii == (2.0, 2.0, 30.0)
-    assert dome.velocity == (0.0, -0.4, 0.0) and dome.radii == (4.0, 4.0, 4.0)
+    cyl, ell = s.obstacles
+    assert cyl.waypoints == ((0.0, 20.0, -10.0, 0.0), (20.0, 20.0, 10.0, 0.0))
+    assert cyl.center == (20.0, -10.0, 0.0) and cyl.radii == (2.0, 2.0, 30.0)
+    assert ell.kind == "ellipsoid" and len(ell.waypoints) == 3 and ell.velocity == (0.0, 0.0, 0.0)
+    tree = base()
+    tree["obstacles"] = [{"type": "hemisphere", "center": [20, 9, 0], "radius": 4, "velocity": [0, -0.4, 0]}]
+    (dome,) = parse_scenario(tree).obstacles
+    assert dome.velocity == (0.0, -0.4, 0.0) and dome.radii == (4.0, 4.0, 4.0) and dome.waypoints == ()
 
 
 def test_file_keys_override_the_parameter_set(tmp_path):
