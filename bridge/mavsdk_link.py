@@ -546,7 +546,13 @@ class MavsdkLink:
 
     # ------------------------------------------------------------------ teardown
     def close(self) -> None:
+        """Idempotent. The tap stops first: MAVSDK must not be fed after it is destroyed."""
+        if not self._running and not self._loop.is_running():
+            return
         self._running = False
+        tap = getattr(self, "_tap", None)
+        if tap is not None and tap is not threading.current_thread():
+            tap.join(2.0)
         drone = getattr(self, "_drone", None)
 
         async def _shutdown():
@@ -562,9 +568,6 @@ class MavsdkLink:
                 pass
             self._loop.call_soon_threadsafe(self._loop.stop)
             self._loop_thread.join(2.0)
-        tap = getattr(self, "_tap", None)
-        if tap is not None:
-            tap.join(1.0)
         self._sock.close()
 
     def __enter__(self) -> "MavsdkLink":

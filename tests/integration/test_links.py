@@ -1,0 +1,167 @@
+"""Both link backends against real sim-vehicle processes over loopback, both personas.
+
+Waits are bounded in wall time but conditioned on telemetry (the vehicle's clock), never on sleeps.
+"""
+import math
+
+import numpy as np
+import pytest
+
+from bridge.link import CommandError, LinkConfig, MavConnection, connect, mavlink
+from bridge.tlog import TlogWriter, direction_of, read_tlog, vehicle_of
+
+BACKENDS = ["pymavlink", "mavsdk"]
+PERSONAS = ["px4", "ardupilot"]
+SPEEDUP = 5.0
+
+
+def open_link(backend, url, sysid=1, tlog=None):
+    if backend == "mavsdk":
+        from bridge.mavsdk_link import MavsdkLink
+        return MavsdkLink(url, tlog=tlog, timeout_s=10.0)
+    return connect(url, sysid, tlog=tlog, timeout_s=10.0)
+
+
+def close_link(link):
+    (link.conn if hasattr(link, "conn") else link).close()
+
+
+@pytest.fixture
+def link_factory():
+    opened = []
+
+    def make(backend, url, sysid=1, tlog=None):
+        link = open_link(backend, url, sysid, tlog)
+        opened.append(link)
+        return link
+    yield make
+    for link in opened:
+        close_link(link)
+
+
+def wait_vehicle_s(link, seconds, what="vehicle time"):
+    c0 = link.telemetry().clock_s
+    link.wait_until(lambda t: t.clock_s - c0 >= seconds, 10 + 2 * seconds / SPEEDUP, what)
+
+
+@pytest.mark.parametrize("persona", PERSONAS)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_fly_sequence(sim_vehicle, link_factory, tmp_path, backend, persona):
+    sim = sim_vehicle(count=1, persona=persona, speedup=SPEEDUP)
+    tlog = TlogWriter(tmp_path / "flight.tlog")
+    link = link_factory(backend, f"udpin:127.0.0.1:{sim.send_port(0)}", tlog=tlog)
+    strategy = link.wait_heartbeat(5)
+    assert strategy.name == {"px4": "PX4", "ardupilot": "ArduPilot Copter"}[persona]
+    link.request_streams()
+    tel = link.wait_until(lambda t: strategy.is_ready(t) and t.landed_state != "UNDEFINED", 10,
+                          "a position fix and a landed state")
+    assert not tel.armed and tel.landed_state == "ON_GROUND"
+    assert np.allclose(tel.pos_enu, 0.0, atol=0.05)
+
+    link.engage(takeoff_alt_m=1.5, timeout_s=20)
+    tel = link.telemetry()
+    assert tel.armed and tel.mode == strategy.offboard_mode
+
+    target = np.array([1.5, 1.0, 2.0])
+    c0 = tel.clock_s
+    reached = None
+    while link.telemetry().clock_s - c0 < 15.0:      # 15 s of vehicle time at most
+        link.send_setpoint(pos_enu=target, vel_enu=[0.0, 0.0, 0.0])
+        wait_vehicle_s(link, 0.05)
+        tel = link.telemetry()
+        if np.linalg.norm(tel.pos_enu - target) < 0.15 and np.linalg.norm(tel.vel_enu) < 0.2:
+            reached = tel.clock_s - c0
+            break
+    assert reached is not None, f"setpoint not reached: at {link.telemetry().pos_enu}"
+    c1 = link.telemetry().clock_s
+    while link.telemetry().clock_s - c1 < 1.0:       # then hover there
+        link.send_setpoint(pos_enu=target, vel_enu=[0.0, 0.0, 0.0])
+        wait_vehicle_s(link, 0.05)
+    tel = link.telemetry()
+    assert np.linalg.norm(tel.pos_enu - target) < 0.1 and tel.tilt < 0.05
+
+    link.land()
+    link.wait_until(lambda t: not t.armed, 30, "disarmed after landing")
+    assert link.telemetry().pos_enu[2] == pytest.approx(0.0, abs=0.1)
+    names = [e.name for e in link.events]
+    for expected in ("armed", "in_air", "disarmed"):
+        assert expected in names
+    assert any(e.name == "mode" and e.detail == strategy.offboard_mode for e in link.events)
+    stats = link.stats.as_dict()
+    assert stats["received"] > 100 and stats["bad"] == 0 and stats["command_failures"] == 0
+    close_link(link)
+    tlog.close()
+
+    # the session's tlog through pymavlink's reader: both directions, this vehicle
+    recs = list(read_tlog(tmp_path / "flight.tlog"))
+    ins = [r for r in recs if direction_of(r.msg) == "in"]
+    outs = [r for r in recs if direction_of(r.msg) == "out"]
+    assert {vehicle_of(r.msg) for r in ins} == {1}
+    assert sum(r.msg.get_type() == "LOCAL_POSITION_NED" for r in ins) > 50
+    assert any(r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and r.msg.target_system == 1 for r in outs)
+    assert any(r.msg.get_type() == "COMMAND_LONG" for r in outs)
+    assert all(recs[k].t <= recs[k + 1].t + 0.05 for k in range(len(recs) - 1))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_land_refused_on_the_ground_names_vehicle_and_result(sim_vehicle, link_factory, backend):
+    sim = sim_vehicle(count=2, persona="px4", speedup=SPEEDUP)
+    link = link_factory(backend, f"udpin:127.0.0.1:{sim.send_port(1)}", sysid=2)
+    link.wait_heartbeat(5)
+    with pytest.raises(CommandError, match=r"(?i)vehicle 2: .*land.* failed: DENIED") as ei:
+        link.land()
+    assert ei.value.sysid == 2 and ei.value.result == "DENIED"
+
+
+@pytest.mark.parametrize("persona,mode", [("px4", "AUTO.LAND"), ("ardupilot", "RTL")])
+def test_arming_refused_names_vehicle_denied_and_reason(sim_vehicle, link_factory, persona, mode):
+    sim = sim_vehicle(count=1, persona=persona, speedup=SPEEDUP)
+    link = link_factory("pymavlink", f"udpin:127.0.0.1:{sim.send_port(0)}")
+    link.wait_heartbeat(5)
+    link.set_mode(mode)
+    with pytest.raises(CommandError, match=r"vehicle 1: MAV_CMD_COMPONENT_ARM_DISARM failed: DENIED "
+                                           r"\(vehicle said: 'Arming denied: mode .* not armable'\)"):
+        link.arm()
+
+
+def test_unsupported_command_and_param_round_trip(sim_vehicle, link_factory):
+    sim = sim_vehicle(count=1, persona="px4", speedup=SPEEDUP)
+    link = link_factory("pymavlink", f"udpin:127.0.0.1:{sim.send_port(0)}")
+    link.wait_heartbeat(5)
+    with pytest.raises(CommandError, match="vehicle 1: MAV_CMD_DO_SET_SERVO failed: UNSUPPORTED"):
+        link.command(mavlink.MAV_CMD_DO_SET_SERVO, [1, 1500])
+    assert link.get_param("COM_OBL_RC_ACT") == 0            # INT32, PX4 bytewise
+    assert link.set_param("COM_OBL_RC_ACT", 4) == 4
+    assert link.get_param("COM_OBL_RC_ACT") == 4
+    assert link.set_param("MIS_TAKEOFF_ALT", 3.25) == pytest.approx(3.25)
+
+
+def test_client_to_listen_port_with_udpout(sim_vehicle, link_factory):
+    """pymavlink udpout to the vehicle's listen port gets telemetry back (PX4 SITL behaviour)."""
+    sim = sim_vehicle(count=1, persona="px4", speedup=SPEEDUP)
+    link = link_factory("pymavlink", f"udpout:127.0.0.1:{sim.listen_port(0)}")
+    link.wait_heartbeat(5)
+    link.request_streams(20)
+    link.wait_until(lambda t: math.isfinite(t.pos_ned[0]), 5, "a local position")
+
+
+def test_several_vehicles_on_one_port_by_sysid(sim_vehicle):
+    """Three vehicles (three processes) all send to one port; one connection serves them all."""
+    from simproc import free_base_port
+    shared = free_base_port(1)
+    sims = [sim_vehicle(count=1, persona="px4", speedup=SPEEDUP,
+                        extra=["--instance", k, "--target-port", shared - k, "--spawn", f"{2 * k},0,0"])
+            for k in range(3)]
+    assert len(sims) == 3
+    with MavConnection(f"udpin:127.0.0.1:{shared}", LinkConfig()) as conn:
+        assert conn.discover(3, 10) == [1, 2, 3]
+        links = [conn.vehicle(s) for s in (1, 2, 3)]
+        for link in links:
+            link.wait_heartbeat(5)
+            link.request_streams(20)
+        # a command reaches only its vehicle: arm vehicle 2 alone
+        links[1].arm()
+        tels = [lk.wait_until(lambda t: math.isfinite(t.pos_ned[0]), 5, "position") for lk in links]
+        assert [t.armed for t in tels] == [False, True, False]
+        assert all(lk.stats.received > 10 and lk.stats.bad == 0 for lk in links)
+        links[1].disarm()
