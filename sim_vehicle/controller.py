@@ -16,6 +16,8 @@ from sim_vehicle.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
 from sim_vehicle.physics import QuadFleet, cross3, quat_conj, quat_mul, rotmat_to_quat
 
 _E3 = np.array([0.0, 0.0, 1.0])
+# Beyond this (m, m/s, m/s^2, rad, rad/s) a setpoint is garbage, and products of it could overflow to NaN.
+SETPOINT_ABS_MAX = 1e6
 
 
 @dataclass(frozen=True)
@@ -111,8 +113,9 @@ class SetpointBatch:
             value = np.asarray(getattr(self, name), dtype=float)
             if n < 1 or value.shape != shape:
                 raise ValueError(f"SetpointBatch.{name} must have shape {shape if n >= 1 else '(n, 3)'}, got {value.shape}")
-            if np.any(np.isinf(value)):
-                raise ValueError(f"SetpointBatch.{name} contains inf")
+            if np.any(np.abs(value) > SETPOINT_ABS_MAX):  # NaN compares False: "not given" passes
+                raise ValueError(f"SetpointBatch.{name} has an entry that is inf or beyond "
+                                 f"+-{SETPOINT_ABS_MAX:g}: {value[np.abs(value) > SETPOINT_ABS_MAX][:3]}")
             object.__setattr__(self, name, value)
 
     @property

@@ -144,7 +144,11 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 class QuadFleet:
-    """N independent quadrotors; state is public, mutable numpy arrays (one row per vehicle)."""
+    """N independent quadrotors; state is public, mutable numpy arrays (one row per vehicle).
+
+    step() updates the state arrays in place, so references to fleet.pos etc. stay live.
+    motor_health scales each rotor's thrust (1 healthy, 0 failed) for fault injection.
+    """
 
     def __init__(self, n: int, airframe: Airframe = DEFAULT_AIRFRAME, dt: float = 1 / 250,
                  wind: Wind = Wind(), seed: int = 0) -> None:
@@ -221,8 +225,8 @@ class QuadFleet:
 
         if self.wind.gust_std_mps > 0:
             noise = _normal_noise(self.seed, self._vehicle_ids, self.step_count)
-            self.gust_ned = self._gust_phi * self.gust_ned \
-                + self.wind.gust_std_mps * np.sqrt(1 - self._gust_phi ** 2) * noise
+            self.gust_ned *= self._gust_phi
+            self.gust_ned += self.wind.gust_std_mps * np.sqrt(1 - self._gust_phi ** 2) * noise
         drag = -self._drag * (self.vel - self.air_velocity_ned)
         thrust_ned = -rot[:, :, 2] * wrench[:, :1]  # thrust along -z body
         acc = (thrust_ned + drag) / af.mass_kg
@@ -246,7 +250,7 @@ class QuadFleet:
         dq[:, 0] = np.cos(angle)
         dq[:, 1:] = half * np.sinc(angle / np.pi)[:, None]
         q = quat_mul(self.quat, dq)
-        self.quat = q / np.sqrt(np.einsum("ni,ni->n", q, q))[:, None]
+        self.quat[:] = q / np.sqrt(np.einsum("ni,ni->n", q, q))[:, None]
 
         # Touchdown or resting: no sinking, no sliding, no tipping over on the ground.
         ground = self.pos[:, 2] >= 0.0
@@ -257,7 +261,7 @@ class QuadFleet:
             self.omega[ground] = 0.0
             yaw = quat_to_euler(self.quat[ground])[:, 2]
             self.quat[ground] = quat_from_euler(np.zeros_like(yaw), np.zeros_like(yaw), yaw)
-        self.on_ground = ground
-        self.acc = acc
+        self.on_ground[:] = ground
+        self.acc[:] = acc
         self.step_count += 1
         self.t = self.step_count * self.dt
