@@ -148,6 +148,7 @@ class Autopilot:
         self.last_gcs_hb = np.full(n, -np.inf)
         self.gcs_lost = np.zeros(n, bool)
 
+        self.link_counters: list | None = None   # the server's per-vehicle LinkCounters, if any
         self.setpoints_rejected = np.zeros(n, int)
         self.commands_rejected = np.zeros(n, int)
         self._text_t: dict[tuple[int, str], float] = {}
@@ -705,9 +706,16 @@ class Autopilot:
         present = SENSORS | mav.MAV_SYS_STATUS_PREARM_CHECK
         if self.fence_breached[i]:
             health &= ~mav.MAV_SYS_STATUS_GEOFENCE
+        # error counters on the wire, so a client can watch bad input being dropped:
+        # errors_comm = bad frames, count1 = signing rejects, count2/3 = setpoints/commands rejected,
+        # count4 = unknown message ids (all saturate at 65535)
+        c = self.link_counters[i] if self.link_counters else None
+        errs = [c.rx_bad if c else 0, c.rx_rejected_signing if c else 0, self.setpoints_rejected[i],
+                self.commands_rejected[i], c.rx_unknown if c else 0]
+        errs = [min(int(e), 65535) for e in errs]
         return mav.MAVLink_sys_status_message(present, present, health, 200, int(self.voltage[i] * 1000),
                                               int(self.current_a[i] * 100), int(self.remaining[i] * 100),
-                                              0, 0, 0, 0, 0, 0)
+                                              0, *errs)
 
     def _msg_extended_sys_state(self, i):
         if self.landed[i]:

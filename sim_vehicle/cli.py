@@ -143,4 +143,10 @@ def main(argv=None) -> int:
         server.run()
     finally:
         server.close()
+    st = server.stats
+    print(f"sim-vehicle stopped: {st.sim_s:.1f} s sim in {st.wall_s:.1f} s wall "
+          f"(real-time factor {st.real_time_factor:.2f}, {st.rebases} slow-downs)")
+    for i in range(config.count):
+        counts = " ".join(f"{k}={v}" for k, v in server.counters(i).items())
+        print(f"vehicle {config.instance + i}: {counts}", flush=True)
     return 0

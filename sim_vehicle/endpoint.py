@@ -8,7 +8,10 @@ Bad frames are counted, never raised.
 """
 from __future__ import annotations
 
+import hashlib
+import hmac
 import socket
+import struct
 import time
 from dataclasses import dataclass
 
@@ -55,6 +58,25 @@ class Endpoint:
             s.sign_outgoing = True
             s.timestamp = int((time.time() - _SIGNING_EPOCH) * 1e5)
             s.allow_unsigned_callback = lambda _mav, _msgid: False
+            self.mav.check_signature = self._check_signature
+
+    def _check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        """pymavlink's check with the order fixed: the signature is verified before the stream
+        timestamp is advanced, so a forged frame with a future timestamp cannot lock out the
+        real sender (replay protection per link id / system / component as the spec says)."""
+        s = self.mav.signing
+        digest = hashlib.sha256(s.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            return False
+        tlow, thigh = struct.unpack("<IH", msgbuf[-12:-6])
+        timestamp = tlow + (thigh << 32)
+        stream = (msgbuf[-13], src_system, src_component)
+        last = s.stream_timestamps.get(stream)
+        if (last is not None and timestamp <= last) or (last is None and timestamp + 6_000_000 < s.timestamp):
+            return False     # replayed, or a new stream more than a minute old
+        s.stream_timestamps[stream] = timestamp
+        s.timestamp = max(s.timestamp, timestamp)
+        return True
 
     def fileno(self) -> int:
         return self.sock.fileno()

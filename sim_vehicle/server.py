@@ -170,6 +170,8 @@ class SimServer:
                                    np.array([c.sysid(i) for i in range(n)]), c.home, spawn_ned,
                                    send, gcs_sysid=c.gcs_sysid, rates_hz=dict(c.rates_hz),
                                    gps_noise_m=c.gps_noise, seed=c.seed)
+        if self.endpoints:
+            self.autopilot.link_counters = [ep.counters for ep in self.endpoints]
         self._ap_every = max(1, round(c.physics_hz / c.autopilot_hz))
         self._sp, self._spin = self.autopilot.setpoints()
         self._stop = threading.Event()
