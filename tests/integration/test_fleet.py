@@ -1,0 +1,122 @@
+"""LinkFleet against real sim-vehicle processes: frame alignment, vehicle clocks, a short flight,
+the tlog of the session. Both link backends, both personas."""
+import numpy as np
+import pytest
+
+from bridge.fleet import FleetError, LinkFleet, open_links
+from bridge.link import LinkConfig
+from bridge.tlog import TlogWriter, direction_of, read_tlog
+from mission.runner import FleetSetpoint
+
+BACKENDS = ["pymavlink", "mavsdk"]
+HOME = (47.397742, 8.545594, 488.0)
+SPEEDUP = 5.0
+
+
+def endpoints(sim):
+    return [f"udpin:127.0.0.1:{sim.send_port(i)}" for i in range(sim.count)]
+
+
+def spawn_args(spawns):
+    # "--opt=value": a value starting with "-" would read as an option
+    return [f"--home={','.join(map(str, HOME))}"] + [f"--spawn={','.join(map(str, s))}" for s in spawns]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_alignment_from_global_position_matches_spawn_layout(sim_vehicle, backend):
+    spawns = np.array([[0.0, 0.0, 0.0], [6.0, -3.0, 0.0], [-4.5, 7.25, 0.0]])
+    sim = sim_vehicle(count=3, persona="px4", speedup=SPEEDUP, extra=spawn_args(spawns))
+    links = open_links(endpoints(sim), 3, backend=backend, timeout_s=15)
+    with LinkFleet(links, home_lla=HOME) as fleet:
+        assert fleet.sysids == [1, 2, 3]
+        fleet.wait_ready(timeout_s=15)
+        origins = fleet.align()
+        assert np.allclose(origins, spawns, atol=0.1)
+        state = fleet.state()
+        assert np.allclose(state.pos, spawns, atol=0.1)
+        assert state.healthy.all() and state.t == 0.0
+        # the reference taken from vehicle 0's HOME_POSITION instead of a configured home
+        fleet.home_lla = None
+        rel = fleet.align() - fleet.align()[0]
+        assert np.allclose(rel, spawns - spawns[0], atol=0.1)
+
+
+def test_unknown_backend_and_bad_spawn_are_clear_errors():
+    with pytest.raises(ValueError, match="link backend must be 'pymavlink' or 'mavsdk', got 'grpc'"):
+        open_links(["udpin:127.0.0.1:1"], 1, backend="grpc")
+    with pytest.raises(ValueError, match="one endpoint per vehicle"):
+        open_links(["udpin:127.0.0.1:1"], 2, backend="mavsdk")
+
+
+@pytest.mark.parametrize("persona", ["px4", "ardupilot"])
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_fleet_flight_clock_and_tlog(sim_vehicle, tmp_path, backend, persona):
+    spawns = np.array([[0.0, 0.0, 0.0], [4.0, 1.0, 0.0]])
+    sim = sim_vehicle(count=2, persona=persona, speedup=SPEEDUP, extra=spawn_args(spawns))
+    tlog = TlogWriter(tmp_path / "flight.tlog")
+    links = open_links(endpoints(sim), 2, backend=backend, tlog=tlog, timeout_s=15,
+                       cfg=LinkConfig(stream_rate_hz=50))
+    with LinkFleet(links, spawn_enu=spawns) as fleet:
+        fleet.wait_ready(timeout_s=15)
+        assert np.allclose(fleet.align(), spawns)
+        fleet.engage(takeoff_alt_m=1.0, timeout_s=30)
+        fleet.start_clock()
+        start = fleet.state()
+        assert start.healthy.all()
+        assert np.allclose(start.pos[:, :2], spawns[:, :2], atol=0.1)
+        # the reference climbs to 2.5 m and slides 1 m north at 0.5 m/s
+        goal = spawns + [0.0, 1.0, 2.5]
+        period = 0.05
+        t = 0.0
+        state = start
+        for k in range(1, int(8.0 / period) + 1):
+            frac = np.clip(t / 5.0, 0.0, 1.0)
+            ref = start.pos + frac * (goal - start.pos)
+            vel = (goal - start.pos) / 5.0 if frac < 1.0 else np.zeros((2, 3))
+            fleet.send(FleetSetpoint(pos=ref, vel=vel, acc=np.zeros((2, 3))))
+            t = k * period
+            state = fleet.advance_to(t)
+            assert state.t == pytest.approx(t)
+            assert state.healthy.all()
+        assert np.allclose(state.pos, goal, atol=0.25), state.pos
+        # state is sampled at mission time t on every vehicle's own clock
+        for i, link in enumerate(fleet.links):
+            p, _, _, clock = link.sample_at(fleet.t0_boot_s[i] + t)
+            assert clock <= fleet.t0_boot_s[i] + t + 1e-6
+            assert np.allclose(p + fleet.origins_enu[i], state.pos[i])
+        # a NaN row leaves that vehicle alone
+        sp = FleetSetpoint(pos=np.vstack([goal[0], [np.nan] * 3]), vel=np.zeros((2, 3)), acc=np.zeros((2, 3)))
+        before = [lk.stats.setpoints for lk in fleet.links]
+        fleet.send(sp)
+        assert [lk.stats.setpoints for lk in fleet.links] == [before[0] + 1, before[1]]
+
+        fleet.land_all()
+        fleet.wait_disarmed(timeout_s=45)
+        events = fleet.events()
+        for v in (0, 1):
+            names = [e["event"] for e in events if e["vehicle"] == v]
+            assert "armed" in names and "disarmed" in names and "mission_start" in names
+        stats = fleet.link_stats()
+        assert set(stats) == {"1", "2"}
+        assert all(s["received"] > 100 and s["bad"] == 0 for s in stats.values())
+    tlog.close()
+    counts = {1: 0, 2: 0}
+    outs = 0
+    for rec in read_tlog(tmp_path / "flight.tlog", types={"LOCAL_POSITION_NED", "SET_POSITION_TARGET_LOCAL_NED"}):
+        if direction_of(rec.msg) == "in":
+            counts[rec.msg.get_srcSystem()] += 1
+        else:
+            outs += 1
+    assert min(counts.values()) > 100 and outs > 100
+
+
+def test_engage_failure_lists_each_vehicle(sim_vehicle):
+    """Both vehicles refuse to arm (non-armable mode): one FleetError naming both."""
+    sim = sim_vehicle(count=2, persona="px4", speedup=SPEEDUP)
+    links = open_links(endpoints(sim), 2, timeout_s=15)
+    with LinkFleet(links) as fleet:
+        fleet.wait_ready(timeout_s=15)
+        for link in links:
+            link.set_mode("AUTO.LAND")
+        with pytest.raises(FleetError, match=r"arm failed for 2 vehicle\(s\): vehicle 1: .*DENIED.*vehicle 2: .*DENIED"):
+            fleet.arm_all()
