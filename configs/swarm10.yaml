@@ -1,6 +1,7 @@
-# Ten drones in a 4 x 3 grid (4 m pitch; last row of two) fly 50 m diagonally and climb to 15 m
-# through a field of three obstacles. Shows the auto-rigid edge set (3n - 6 = 24 edges) and the
-# separation term on a formation wider than the gaps it meets.
+# Ten drones in a 4 x 3 grid (4 m pitch; last row of two, 12 m x 8 m) fly 50 m diagonally and
+# climb to 15 m: a dome (radius 6 m) sits exactly on the path, a cylinder and a tall ellipsoid
+# stand either side of it. Shows the auto-rigid edge set (3n - 6 = 24 edges) on a formation
+# wider than the obstacle it meets: it must pass over the dome, not split around it.
 name: swarm10
 method: apf-cd
 param_set: tuned
@@ -13,9 +14,9 @@ formation:
   edges: auto-rigid
 target: [50, 50, 15]
 obstacles:
-  - {type: ellipsoid, center: [20, 28, 0], radii: [4, 4, 25]}
-  - {type: cylinder, center: [35, 22, 0], radius: 2.5, height: 30}
-  - {type: hemisphere, center: [28, 12, 0], radius: 5.0}
+  - {type: hemisphere, center: [25, 25, 0], radius: 6.0}
+  - {type: cylinder, center: [38, 20, 0], radius: 2.0, height: 30}
+  - {type: ellipsoid, center: [14, 34, 0], radii: [4, 4, 25]}
 rate_hz: 50
 dt: 0.01
 duration: 60
