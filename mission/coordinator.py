@@ -3,9 +3,16 @@
 Each call to `step` (one coordinator period 1/rate_hz) integrates the reference (virtual)
 formation in sub-steps of scenario.dt_s:
 
-    f   = field(q) + separation(q) + leash(q, measured)
-    v+  = constraint-dynamics step with drag (linearly implicit, mission.dynamics)
-    a   = limit_acceleration((v+ - v) / dt),   v+ = limit_speed(v + a dt),   q+ = q + v+ dt
+    f   = speed_governor(cap(attraction + vertical + separation + leash - drag v)
+                         + repulsion + vortex)
+    v+  = constraint-dynamics step (linearly implicit, mission.dynamics)
+          split by linearity into a_corr (constraint spring + damping) and a_ext (response to f);
+          the rigid-rotation part of a_ext is removed (goals are world-fixed slot offsets)
+    a_ext *= the largest scales in [0, 1] (horizontal, vertical) that keep every vehicle's
+          a_corr + a_ext inside its caps (one pair for the whole formation), then rate-limited
+          (jerk_max, again one fraction for all)
+    a   = limit_acceleration(a_corr + a_ext) (per vehicle, a safety net), v+ = limit_speed(v + a dt)
+    q+  = q + v+ dt
     q+, v+ = enforce_separation(q+, v+)
 
 and sends every vehicle its reference position with velocity and acceleration feed-forward.
@@ -28,7 +35,8 @@ from mission.dynamics import ConstraintDynamics
 from mission.field import Field
 from mission.formation import build_edges, desired_distances, rigidity_report, reconfigure
 from mission.obstacles import Obstacles
-from mission.reference import enforce_separation, limit_acceleration, limit_speed, separation_force
+from mission.reference import (enforce_separation, feasible_scale, limit_acceleration, limit_speed,
+                               rate_limit, remove_rotation, separation_force, speed_governor)
 from mission.runner import FleetSetpoint, FleetState
 
 LEASH_DEADBAND_M = 1.0
@@ -53,6 +61,7 @@ class Coordinator:
         self.ref_pos = start.copy()
         self.ref_vel = np.zeros((n, 3))
         self.ref_acc = np.zeros((n, 3))
+        self._a_ext = np.zeros((n, 3))    # last limited response to the external forces
         self.n_sub = max(1, int(round(1.0 / (scenario.rate_hz * scenario.dt_s))))
         self.dt = 1.0 / (scenario.rate_hz * self.n_sub)   # sub-steps tile the period exactly
         self._t = 0.0
@@ -68,8 +77,8 @@ class Coordinator:
         self.desired = desired_distances(self.offsets, self.edges)
         self._idx = idx
         used = local if c.enabled else np.zeros((0, 2), int)
-        self.dynamics = ConstraintDynamics(idx.size, used, self.desired[:used.shape[0]], c.ks, c.kd,
-                                           self.scenario.limits.drag_per_s)
+        # drag is applied (explicitly, it is not stiff) with the field force, before the caps
+        self.dynamics = ConstraintDynamics(idx.size, used, self.desired[:used.shape[0]], c.ks, c.kd)
 
     def remove_vehicle(self, i: int) -> None:
         """Reconfigure without vehicle i: new slots, a new rigid edge set, new desired distances."""
@@ -108,17 +117,36 @@ class Coordinator:
         goals = self.goals[idx]
         meas = np.asarray(state.pos, dtype=float)[idx]
         follow = np.asarray(state.healthy, dtype=bool)[idx] & np.all(np.isfinite(meas), axis=1)
-        acc = np.zeros_like(q)
+        coupled = self.dynamics.edges.shape[0] > 0
+        lim = sc.limits
+        a_ext_prev = self._a_ext[idx]
         for k in range(self.n_sub):
             ts = t + k * self.dt
-            f = self.field.force(q, v, goals, ts, self.dt, idx)
-            f += separation_force(q, sc.limits.min_separation_m, sc.field.separation_gain)
-            f += self._leash(q, meas, follow)
-            _, v_new = self.dynamics.step(q, v, f, self.dt)
-            acc = limit_acceleration((v_new - v) / self.dt, v, sc.limits)
-            v_new = limit_speed(v + acc * self.dt, sc.limits)
+            f_goal, f_avoid = self.field.force(q, v, goals, ts, self.dt, idx)
+            f_goal += separation_force(q, lim.min_separation_m, sc.field.separation_gain)
+            f_goal += self._leash(q, meas, follow) - lim.drag_per_s * v
+            # Goal seeking is capped per vehicle to what it can fly (the quadratic attraction
+            # is tens of m/s^2 far out); avoidance stays whole so that, spread over a rigid
+            # formation, one member's repulsion still outweighs the others' capped pull.
+            f = speed_governor(limit_acceleration(f_goal, v, lim) + f_avoid, v, lim)
+            a_corr, a_ext = self.dynamics.split_step(q, v, f, self.dt)
+            if coupled:
+                # Goals are slot offsets fixed in the world: a rigid rotation of the formation
+                # (a torque from one member's repulsion pitching a flat formation) is never wanted.
+                a_ext = remove_rotation(q, a_ext)
+            # Limits act on the response to the external forces only, as one scale pair (and one
+            # rate-limit fraction) for the whole formation: that keeps the motion constraint-
+            # consistent (J dv = 0), and the constraint correction is never weakened or delayed.
+            s = feasible_scale(a_ext, v, lim, offset=a_corr)
+            s = s.min(axis=0, keepdims=True) if coupled else s
+            a_ext = a_ext * s[:, [0, 0, 1]]
+            a_ext = rate_limit(a_ext, a_ext_prev, lim.jerk_max_mps3 * self.dt, uniform=coupled)
+            a_ext_prev = a_ext
+            acc = limit_acceleration(a_corr + a_ext, v, lim)
+            v_new = limit_speed(v + acc * self.dt, lim)
             acc = (v_new - v) / self.dt
-            q, v = enforce_separation(q + v_new * self.dt, v_new, sc.limits.min_separation_m)
+            q, v = enforce_separation(q + v_new * self.dt, v_new, lim.min_separation_m)
+        self._a_ext[idx] = a_ext_prev
         self.ref_pos[idx], self.ref_vel[idx], self.ref_acc[idx] = q, v, acc
         pos = np.full((self.n, 3), np.nan)
         vel = np.full((self.n, 3), np.nan)

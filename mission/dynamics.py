@@ -104,7 +104,7 @@ class ConstraintDynamics:
                                           check_finite=False)
         if self._lu is not None:
             x = self._lu.solve(rhs)
-            scale = np.linalg.norm(rhs) + 1e-300
+            scale = np.linalg.norm(rhs) + 1e-300  # (2-D rhs: Frobenius norms)
             for _ in range(REFINE_ITERS):
                 r = rhs - a @ x
                 if np.linalg.norm(r) <= REFINE_TOL * scale:
@@ -113,12 +113,24 @@ class ConstraintDynamics:
         self._lu = spla.splu(a.tocsc(), permc_spec="COLAMD")
         return self._lu.solve(rhs)
 
+    def split_step(self, q: np.ndarray, v: np.ndarray, f_ext: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The step's acceleration (v+ - v) / dt in two parts, both (N, 3), by linearity:
+
+        a_corr = (A^-1 (v - dt Ks J^T rho) - v) / dt   constraint correction (spring + damping)
+        a_ext  = A^-1 f                                 the constraint-consistent response to f
+        so a caller can scale the response to external forces (limits) without weakening the
+        constraint correction. One factorisation, two right-hand sides.
+        """
+        if self.edges.shape[0] == 0:
+            a_ext = f_ext / (1.0 + dt * self.drag)
+            return -self.drag * v / (1.0 + dt * self.drag), a_ext
+        j = self.jacobian(q)
+        rhs = np.stack([v.ravel() - dt * self.ks * (j.T @ self.residual(q)), dt * f_ext.ravel()], axis=1)
+        sol = self._solve(self._system(q, dt), rhs)
+        return (sol[:, 0].reshape(-1, 3) - v) / dt, sol[:, 1].reshape(-1, 3) / dt
+
     def step(self, q: np.ndarray, v: np.ndarray, f_ext: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """One linearly-implicit step (module docstring): returns (q+, v+), both (N, 3)."""
-        if self.edges.shape[0] == 0:
-            v_new = (v + dt * f_ext) / (1.0 + dt * self.drag)
-            return q + dt * v_new, v_new
-        j = self.jacobian(q)
-        rhs = v.ravel() + dt * (f_ext.ravel() - self.ks * (j.T @ self.residual(q)))
-        v_new = self._solve(self._system(q, dt), rhs).reshape(-1, 3)
+        a_corr, a_ext = self.split_step(q, v, f_ext, dt)
+        v_new = v + dt * (a_corr + a_ext)
         return q + dt * v_new, v_new

@@ -84,8 +84,10 @@ class Field:
         return out
 
     def force(self, q: np.ndarray, v: np.ndarray, goals: np.ndarray, t: float, dt: float,
-              idx: np.ndarray) -> np.ndarray:
-        """Total field acceleration (N_active, 3) at reference positions q, velocities v.
+              idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Field accelerations at reference positions q, velocities v, as two (N_active, 3) parts:
+        (attractive + vertical, repulsive + vortex), i.e. (goal seeking, obstacle avoidance), so
+        the coordinator can cap the first to what a vehicle can fly and keep the second whole.
 
         idx: full vehicle indices of the rows (stall timers are kept per vehicle); advances
         the stall timers by dt and switches vortices on/off (module docstring).
@@ -93,9 +95,10 @@ class Field:
         p = self.p
         f_att = self.attractive(q, goals)
         f_rep, rho, normal = self.repulsive(q, t)
-        f = f_att + f_rep + self.vertical(q, goals, t)
+        f_goal = f_att + self.vertical(q, goals, t)
+        f = f_rep
         if self.obs.n == 0 or p.vortex_gain == 0.0:
-            return f
+            return f_goal, f
         near = rho < p.d_l                                            # (N, O)
         # stall detection
         a_xy, r_xy = f_att[:, :2], f_rep[:, :2]
@@ -115,7 +118,7 @@ class Field:
             tangent = np.stack([-normal[..., 1], normal[..., 0]], axis=2) * self.vortex[None, :, None]
             w = np.where(near & active[None, :], np.clip(1.0 - rho / p.d_l, 0.0, 1.0), 0.0)
             f[:, :2] += p.vortex_gain * (w[..., None] * tangent).sum(axis=1)
-        return f
+        return f_goal, f
 
     def _direction(self, q: np.ndarray, goals: np.ndarray, t: float, obs_idx: np.ndarray) -> np.ndarray:
         """Vortex sign per obstacle: +1 = counter-clockwise normal rotation = pass on the right."""

@@ -21,11 +21,62 @@ G = 9.80665
 # Linear drag over mass of the default airframe (0.3 N s/m / 1.5 kg). A real airframe's is similar;
 # it only shifts how much of the tilt budget goes to holding speed.
 VEHICLE_DRAG_PER_S = 0.2
-SEPARATION_RANGE = 2.0     # the soft separation term acts within this many min_separations
+SEPARATION_RANGE = 2.0
+SPEED_APPROACH_GAIN = 3.0  # 1/s: the speed approaches max_speed with a 1/3 s time constant     # the soft separation term acts within this many min_separations
+
+
+def speed_governor(f: np.ndarray, vel: np.ndarray, limits: LimitParams) -> np.ndarray:
+    """(N, 3) forces with the push along v limited to SPEED_APPROACH_GAIN (v_max - |v|).
+
+    Applied to the external force before the constraint solve, so the speed approaches its cap
+    smoothly (no acceleration step for the vehicles to overshoot) and the constraint forces
+    still see a consistent motion; sideways components (turning) are untouched."""
+    speed = np.linalg.norm(vel, axis=1)
+    u = vel / np.maximum(speed, 1e-9)[:, None]
+    along = (f * u).sum(axis=1)
+    room = SPEED_APPROACH_GAIN * np.maximum(limits.max_speed_mps - speed, 0.0)
+    return f - np.maximum(along - room, 0.0)[:, None] * u
+
+
+def _cone_violation(a: np.ndarray, vel: np.ndarray, limits: LimitParams) -> np.ndarray:
+    """(N,) > 0 where a leaves the tilt cone |a_xy + c_v v_xy| <= tan(tilt_max) (g + a_z)."""
+    thrust_xy = np.linalg.norm(a[:, :2] + VEHICLE_DRAG_PER_S * vel[:, :2], axis=1)
+    return thrust_xy - np.tan(limits.tilt_max_rad) * (G + a[:, 2])
+
+
+def feasible_scale(a: np.ndarray, vel: np.ndarray, limits: LimitParams, offset: np.ndarray | None = None,
+                   iters: int = 24) -> np.ndarray:
+    """(N, 2) largest scales [s_xy, s_z] in [0, 1] with offset + (s_xy a_xy, s_z a_z) inside each
+    vehicle's caps: s_z from the vertical range (closed form), then s_xy from the tilt cone at that
+    vertical acceleration (bisection; the cone is convex). 0 where the offset alone is outside.
+
+    Horizontal and vertical are scaled separately so a capped horizontal pull does not also
+    throttle the climb (a vehicle's tilt limit and thrust range are separate limits too)."""
+    off = np.zeros_like(a) if offset is None else offset
+    az = a[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_z = np.where(az > 0, (limits.accel_z_max_mps2 - off[:, 2]) / az,
+                       np.where(az < 0, (limits.accel_z_min_mps2 - off[:, 2]) / az, 1.0))
+    s_z = np.clip(np.nan_to_num(s_z, nan=0.0), 0.0, 1.0)
+    base = off.copy()
+    base[:, 2] += s_z * az
+    axy = np.zeros_like(a)
+    axy[:, :2] = a[:, :2]
+    s_xy = np.where(_cone_violation(base + axy, vel, limits) <= 0.0, 1.0, 0.0)
+    todo = s_xy < 1.0
+    if todo.any():
+        bt, at, vt = base[todo], axy[todo], vel[todo]
+        lo, hi = np.zeros(bt.shape[0]), np.ones(bt.shape[0])
+        for _ in range(iters):
+            mid = 0.5 * (lo + hi)
+            good = _cone_violation(bt + mid[:, None] * at, vt, limits) <= 0.0
+            lo, hi = np.where(good, mid, lo), np.where(good, hi, mid)
+        s_xy[todo] = lo
+    return np.stack([s_xy, s_z], axis=1)
 
 
 def limit_acceleration(acc: np.ndarray, vel: np.ndarray, limits: LimitParams) -> np.ndarray:
-    """(N, 3) accelerations clipped to the vertical range and the tilt-derived horizontal cap."""
+    """(N, 3) accelerations clipped per vehicle to the vertical range and the tilt cone."""
     out = np.array(acc, dtype=float)
     out[:, 2] = np.clip(out[:, 2], limits.accel_z_min_mps2, limits.accel_z_max_mps2)
     cap = np.tan(limits.tilt_max_rad) * np.maximum(G + out[:, 2], 0.0)
@@ -36,10 +87,35 @@ def limit_acceleration(acc: np.ndarray, vel: np.ndarray, limits: LimitParams) ->
     return out
 
 
+def rate_limit(acc: np.ndarray, acc_prev: np.ndarray, max_step: float, uniform: bool) -> np.ndarray:
+    """Move from acc_prev towards acc by at most max_step (norm) per vehicle; uniform=True uses
+    the one fraction of the worst vehicle for all, which keeps a formation's motion consistent."""
+    step = acc - acc_prev
+    frac = np.minimum(1.0, max_step / np.maximum(np.linalg.norm(step, axis=1), 1e-12))
+    if uniform and frac.size:
+        frac = np.full_like(frac, frac.min())
+    return acc_prev + step * frac[:, None]
+
+
 def limit_speed(vel: np.ndarray, limits: LimitParams) -> np.ndarray:
     """(N, 3) velocities with the 3D speed capped at max_speed (direction kept)."""
     speed = np.linalg.norm(vel, axis=1)
     return vel * np.minimum(1.0, limits.max_speed_mps / np.maximum(speed, 1e-12))[:, None]
+
+
+def remove_rotation(q: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """(N, 3) accelerations minus their least-squares rigid angular part alpha x (q - centroid).
+
+    alpha solves I alpha = sum r x (a - mean a), I the point-mass inertia tensor (positive
+    definite unless all points are collinear; then nothing is removed)."""
+    r = q - q.mean(axis=0)
+    da = a - a.mean(axis=0)
+    inertia = np.eye(3) * (r ** 2).sum() - r.T @ r
+    torque = np.cross(r, da).sum(axis=0)
+    if np.linalg.cond(inertia) > 1e9:
+        return a
+    alpha = np.linalg.solve(inertia, torque)
+    return a - np.cross(alpha, r)
 
 
 def close_pairs(q: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
