@@ -18,6 +18,7 @@ from sim_vehicle.physics import QuadFleet, cross3, quat_conj, quat_mul, rotmat_t
 _E3 = np.array([0.0, 0.0, 1.0])
 # Beyond this (m, m/s, m/s^2, rad, rad/s) a setpoint is garbage, and products of it could overflow to NaN.
 SETPOINT_ABS_MAX = 1e6
+STAMP_AGE_MAX_S = 0.5  # longest a stamped setpoint is carried forward along its feed-forward
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,10 @@ class SetpointBatch:
     acc: np.ndarray = field(default_factory=lambda: np.full((1, 3), np.nan))  # m/s^2
     yaw: np.ndarray = field(default_factory=lambda: np.full(1, np.nan))  # rad
     yaw_rate: np.ndarray = field(default_factory=lambda: np.full(1, np.nan))  # rad/s
+    # Optional (n,) sim time (s) at which pos/vel/acc were valid. When given, the controller
+    # carries the position (and velocity) forward along the feed-forward until the next update,
+    # so a 20-50 Hz stream does not lag by its own period. None or NaN: use as is (stock PX4).
+    stamp: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = np.asarray(self.pos).shape[0] if np.ndim(self.pos) == 2 else -1
@@ -117,6 +122,11 @@ class SetpointBatch:
                 raise ValueError(f"SetpointBatch.{name} has an entry that is inf or beyond "
                                  f"+-{SETPOINT_ABS_MAX:g}: {value[np.abs(value) > SETPOINT_ABS_MAX][:3]}")
             object.__setattr__(self, name, value)
+        if self.stamp is not None:
+            stamp = np.asarray(self.stamp, dtype=float)
+            if stamp.shape != (n,) or np.any(np.isinf(stamp)):
+                raise ValueError(f"SetpointBatch.stamp must be ({n},) sim times (NaN = none), got {self.stamp!r}")
+            object.__setattr__(self, "stamp", stamp)
 
     @property
     def n(self) -> int:
@@ -199,7 +209,14 @@ class CascadedController:
         vel_given = ~np.isnan(sp.vel)
         acc_given = ~np.isnan(sp.acc)
         vel_ff = np.where(vel_given, sp.vel, 0.0)
-        vel_sp = np.where(pos_given, self._kp_pos * (np.where(pos_given, sp.pos, 0.0) - fleet.pos) + vel_ff, vel_ff)
+        acc_ff = np.where(acc_given, sp.acc, 0.0)
+        pos_sp = np.where(pos_given, sp.pos, 0.0)
+        if sp.stamp is not None:
+            # Setpoint age, capped so a stale stream cannot run the target away.
+            age = np.minimum(np.maximum(np.nan_to_num(t - sp.stamp, nan=0.0), 0.0), STAMP_AGE_MAX_S)[:, None]
+            pos_sp = pos_sp + (vel_ff + 0.5 * acc_ff * age) * age
+            vel_ff = np.where(vel_given, vel_ff + acc_ff * age, 0.0)
+        vel_sp = np.where(pos_given, self._kp_pos * (pos_sp - fleet.pos) + vel_ff, vel_ff)
         # Clip to the limits: horizontal by norm (direction kept), vertical per direction.
         xy_speed = np.hypot(vel_sp[:, 0], vel_sp[:, 1])
         vel_sp[:, :2] *= (np.minimum(1.0, lim.xy_vel_max / np.maximum(xy_speed, 1e-12)))[:, None]
@@ -209,7 +226,7 @@ class CascadedController:
         vel_ctrl = pos_given | vel_given | ~acc_given
         vel_err = vel_sp - fleet.vel
         acc_sp = np.where(vel_ctrl, self._kp_vel * vel_err + self.vel_int - self._kd_vel * fleet.acc
-                          + self._drag_ff * vel_sp, 0.0) + np.where(acc_given, sp.acc, 0.0)
+                          + self._drag_ff * vel_sp, 0.0) + acc_ff
 
         thrust_vec, saturated = self._thrust_vector(acc_sp, lim.tilt_max)
         # Anti-windup: integrate only where the thrust vector was not limited.

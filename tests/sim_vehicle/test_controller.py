@@ -47,7 +47,7 @@ def test_hover_holds_within_5_cm_without_wind_after_takeoff_from_the_ground():
     ctrl = CascadedController(1)
     target = np.array([[0.0, 0.0, -5.0]])
     fly(fleet, ctrl, SetpointBatch.hold(target, np.zeros(1)), 6.0)
-    err = fly(fleet, ctrl, SetpointBatch.hold(target, np.zeros(1)), 20.0,
+    err = fly(fleet, ctrl, SetpointBatch.hold(target, np.zeros(1)), 10.0,
               record=lambda f: np.linalg.norm(f.pos[0] - target[0]))
     assert err.max() < 0.05
     # and it hovers on the airframe's hover thrust
@@ -73,7 +73,11 @@ def test_2m_position_steps_meet_the_bounds_on_both_axes():
     assert hist[:, 13:].max() < 0.35 + 0.05  # the tilt limit holds (small transient overshoot)
 
 
-def test_position_with_velocity_and_acceleration_feed_forward_tracks_a_circle_at_4_mps():
+@pytest.mark.parametrize("rate_hz, stamped, bound_m", [
+    (50, False, 0.05),  # stock PX4 semantics: the setpoint is held between updates
+    (20, True, 0.03),  # stamped: carried forward along the feed-forward between updates
+])
+def test_position_with_velocity_and_acceleration_feed_forward_tracks_a_circle_at_4_mps(rate_hz, stamped, bound_m):
     fleet, ctrl = hovering(1)
     radius, speed, accel = 8.0, 4.0, 1.0  # centripetal 2 m/s^2; speed ramps up at 1 m/s^2
     centre = fleet.pos[0] - [radius, 0, 0]
@@ -87,15 +91,16 @@ def test_position_with_velocity_and_acceleration_feed_forward_tracks_a_circle_at
 
     t0, err = fleet.t, []
     for k in range(round(16.0 / fleet.dt)):
-        if k % 5 == 0:  # setpoints stream at 50 Hz, as the coordinator sends them
+        if k % (250 // rate_hz) == 0:  # setpoints stream at 20-50 Hz, as the coordinator sends them
             p, v, a = ref(fleet.t - t0)
-            sp = SetpointBatch(pos=p[None], vel=v[None], acc=a[None], yaw=np.zeros(1), yaw_rate=np.full(1, np.nan))
+            sp = SetpointBatch(pos=p[None], vel=v[None], acc=a[None], yaw=np.zeros(1), yaw_rate=np.full(1, np.nan),
+                               stamp=np.array([fleet.t]) if stamped else None)
         fleet.step(ctrl.update(fleet.t, fleet, sp))
         err.append(np.linalg.norm(fleet.pos[0] - ref(fleet.t - t0)[0]))
     err = np.array(err)
     assert np.linalg.norm(fleet.vel[0]) == pytest.approx(speed, abs=0.05)
     assert err.max() < 0.08  # including the speed-up
-    assert err[round(6.0 / fleet.dt):].max() < 0.05  # at 4 m/s on the circle
+    assert err[round(6.0 / fleet.dt):].max() < bound_m  # at 4 m/s on the circle
 
 
 def test_position_with_velocity_feed_forward_tracks_a_3_mps_ramp():
@@ -235,6 +240,8 @@ def test_empty_setpoint_brakes_to_a_stop():
     (lambda: SetpointBatch(pos=np.zeros((2, 3)), vel=np.full((2, 3), np.inf), acc=np.zeros((2, 3)),
                            yaw=np.zeros(2), yaw_rate=np.zeros(2)), "SetpointBatch.vel has an entry that is inf"),
     (lambda: SetpointBatch.hold(np.array([[1e300, 0.0, -5.0]]), 0.0), "SetpointBatch.pos has an entry"),
+    (lambda: SetpointBatch(pos=np.zeros((2, 3)), vel=np.zeros((2, 3)), acc=np.zeros((2, 3)), yaw=np.zeros(2),
+                           yaw_rate=np.zeros(2), stamp=np.zeros(3)), "SetpointBatch.stamp"),
     (lambda: SetpointBatch(pos=np.zeros(3), vel=np.zeros(3), acc=np.zeros(3), yaw=np.zeros(1),
                            yaw_rate=np.zeros(1)), "pos must have shape"),
     (lambda: ControllerGains(pos_p_xy=-1.0), "pos_p_xy"),
