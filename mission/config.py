@@ -26,7 +26,7 @@ Schema (required: vehicles.count, formation.shape, target; everything else has a
     field: {eps, kp, m, k, eta, ko, d_l, k_s, inside_gain, vertical_gain, vertical_margin,
             vortex_gain, stall_speed, stall_time, separation_gain}
     constraints: {enabled, ks, kd}
-    limits: {max_speed, tilt_max, accel_z_min, accel_z_max, min_separation, drag}
+    limits: {max_speed, tilt_max, accel_z_min, accel_z_max, min_separation, drag, jerk_max}
     rate_hz: 50, dt: 0.01, duration: 40, goal_tolerance: 0.5, seed: 0
     sim: {persona: px4 | ardupilot, base_port, vehicles_per_process, wind, gust_std,
           home: [lat deg, lon deg, alt m]}
@@ -173,7 +173,7 @@ G = 9.81
 MAX_VEHICLES = 10000
 _PORT_SPAN = 40            # PX4 SITL layout: vehicle i sends to base + i and listens on base + 40 + i
 
-_UNIT_SUFFIXES = ("_mps2", "_mps", "_rad", "_per_s", "_m", "_s")
+_UNIT_SUFFIXES = ("_mps3", "_mps2", "_mps", "_rad", "_per_s", "_m", "_s")
 _YAML_NAME = {"wind_enu_mps": "wind"}
 
 # The parameter sets: defaults (YAML names) that keys in the file override.
@@ -183,7 +183,8 @@ _PAPER = {
     "field": dict(eps=1.0, kp=0.5, m=2.0, k=2.0, eta=0.8, ko=2.0, d_l=10.0, k_s=5.0,
                   vertical_gain=0.0, vortex_gain=0.0),
     "constraints": dict(ks=10.0, kd=5.0),
-    "limits": dict(max_speed=1000.0, tilt_max=1.55, accel_z_min=-9.0, accel_z_max=1000.0),
+    "limits": dict(max_speed=1000.0, tilt_max=1.55, accel_z_min=-9.0, accel_z_max=1000.0,
+                   jerk_max=1e6),
     "top": dict(dt=0.01),
 }
 # tuned: method.md's guidance for real limits (the coordinator engineer tunes these numbers).
@@ -233,7 +234,7 @@ _RANGES = {
     "constraints.ks": _NONNEG, "constraints.kd": _NONNEG,
     "limits.max_speed": _POS, "limits.tilt_max": _Range(0.0, np.pi / 2, lo_open=True, hi_open=True),
     "limits.accel_z_min": _Range(-G, 0.0, lo_open=True), "limits.accel_z_max": _POS,
-    "limits.min_separation": _NONNEG, "limits.drag": _NONNEG,
+    "limits.min_separation": _NONNEG, "limits.drag": _NONNEG, "limits.jerk_max": _POS,
     "rate_hz": _Range(0.0, 1000.0, lo_open=True), "dt": _Range(0.0, 1.0, lo_open=True),
     "duration": _Range(0.0, 1e6, lo_open=True), "goal_tolerance": _POS,
     "formation.spacing": _Range(0.0, 1e4, lo_open=True),

@@ -284,3 +284,13 @@ def test_slots_closer_than_the_separation_are_refused(tmp_path):
     tree["formation"]["spacing"] = 0.8
     assert error_of(tmp_path, tree).startswith(
         "formation.spacing: slots 0 and 1 are 0.8 m apart, closer than limits.min_separation = 1 m (got 0.8)")
+
+
+def test_param_fields_added_by_the_coordinator_load_by_their_short_name(tmp_path):
+    # limits.jerk_max is LimitParams.jerk_max_mps3: loaded with no loader change, range-checked
+    tree = base()
+    tree["limits"] = {"jerk_max": 12.0}
+    assert load_scenario(write(tmp_path, tree)).limits.jerk_max_mps3 == 12.0
+    assert load_scenario(CONFIGS / "paper_triangle.yaml").limits.jerk_max_mps3 >= 1e5
+    tree["limits"] = {"jerk_max": 0}
+    assert error_of(tmp_path, tree) == "limits.jerk_max: must be > 0 (got 0)"
