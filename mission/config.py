@@ -241,6 +241,9 @@ _RANGES = {
     "sim.gust_std": _NONNEG,
 }
 
+_INT_RANGES = {"sim.base_port": (1024, 65535), "sim.vehicles_per_process": (1, MAX_VEHICLES)}
+_CHOICES = {"sim.persona": PERSONAS}
+
 _MISSING = object()
 
 
@@ -378,7 +381,11 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 
 
 def _params(ctx: _Ctx, section: str, raw, cls, defaults: dict, skip=()):
-    """One of the param dataclasses from its YAML section over the parameter set's defaults."""
+    """One of the param dataclasses from its YAML section over the parameter set's defaults.
+
+    The field's default gives its type: bool, int (range from _INT_RANGES), float (range from
+    _RANGES), str (choices from _CHOICES), or a 3-tuple of floats.
+    """
     fields_ = [f for f in dataclasses.fields(cls) if f.name not in skip]
     names = {_yaml_name(f.name): f for f in fields_}
     raw = {} if raw is None else raw
@@ -393,13 +400,17 @@ def _params(ctx: _Ctx, section: str, raw, cls, defaults: dict, skip=()):
         if isinstance(default, bool):
             kwargs[f.name] = _bool(ctx, path, value)
         elif isinstance(default, int):
-            kwargs[f.name] = _int(ctx, path, value, 0, 2**31 - 1)
+            kwargs[f.name] = _int(ctx, path, value, *_INT_RANGES.get(path, (0, 2**31 - 1)))
         elif isinstance(default, float):
             kwargs[f.name] = _float(ctx, path, value)
+        elif isinstance(default, str) and path in _CHOICES:
+            kwargs[f.name] = _choice(ctx, path, value, _CHOICES[path])
         elif isinstance(default, str):
-            if not isinstance(value, str):
-                ctx.fail(path, "must be a string", value)
+            if not isinstance(value, str) or not value.isprintable():
+                ctx.fail(path, "must be a single-line string", value)
             kwargs[f.name] = value
+        elif isinstance(default, tuple) and len(default) == 3:
+            kwargs[f.name] = _vec(ctx, path, value)
         else:
             ctx.fail(path, "cannot be set from a scenario file", value)
     return cls(**kwargs)
@@ -678,26 +689,12 @@ def parse_scenario(raw, source: str = "<scenario>", overridden: frozenset[str] =
 
 
 def _parse_sim(ctx: _Ctx, raw, n: int) -> SimSpec:
-    raw = {} if raw is None else raw
-    names = {_yaml_name(f.name): f.name for f in dataclasses.fields(SimSpec)}
-    _mapping(ctx, "sim", raw, names)
-    kw = {}
-    if "persona" in raw:
-        kw["persona"] = _choice(ctx, "sim.persona", raw["persona"], PERSONAS)
-    if "base_port" in raw:
-        kw["base_port"] = _int(ctx, "sim.base_port", raw["base_port"], 1024, 65535 - _PORT_SPAN - n + 1)
-    if "vehicles_per_process" in raw:
-        kw["vehicles_per_process"] = _int(ctx, "sim.vehicles_per_process", raw["vehicles_per_process"],
-                                          1, MAX_VEHICLES)
-    if "wind" in raw:
-        kw["wind_enu_mps"] = _vec(ctx, "sim.wind", raw["wind"])
-    if "gust_std" in raw:
-        kw["gust_std_mps"] = _float(ctx, "sim.gust_std", raw["gust_std"])
-    if "home" in raw:
-        lat, lon, alt = _vec(ctx, "sim.home", raw["home"], 3, "numbers [lat deg, lon deg, alt m]",
-                             _Range(-1e4, 1e4))
-        if not (-90.0 < lat < 90.0 and -180.0 <= lon <= 180.0 and -1000.0 <= alt <= 10000.0):
-            ctx.fail("sim.home", "must be [lat in (-90, 90), lon in [-180, 180], alt in [-1000, 10000] m]",
-                     raw["home"])
-        kw["home"] = (lat, lon, alt)
-    return SimSpec(**kw)
+    sim = _params(ctx, "sim", raw, SimSpec, {})
+    if sim.base_port + _PORT_SPAN + n - 1 > 65535:
+        ctx.fail("sim.base_port", f"too high for {n} vehicles (listen ports base + {_PORT_SPAN} + i "
+                 "must stay <= 65535)", sim.base_port)
+    lat, lon, alt = sim.home
+    if not (-90.0 < lat < 90.0 and -180.0 <= lon <= 180.0 and -1000.0 <= alt <= 10000.0):
+        ctx.fail("sim.home", "must be [lat in (-90, 90), lon in [-180, 180], alt in [-1000, 10000] m]",
+                 list(sim.home))
+    return sim

@@ -218,6 +218,10 @@ def via(fn):
     (mutate("formation.edges", "explicit"), "formation.explicit_edges: required field missing"),
     (mutate("formation.explicit_edges", [[0, 1]]), "formation.explicit_edges: only for edges explicit"),
     (mutate("sim.home", [91, 0, 0]), "sim.home: must be [lat in (-90, 90)"),
+    (mutate("sim.persona", "dji"), "sim.persona: must be one of px4 | ardupilot (got 'dji')"),
+    (mutate("sim.base_port", 65500), "sim.base_port: too high for 3 vehicles"),
+    (mutate("sim.base_port", 80), "sim.base_port: must be an integer in [1024, 65535] (got 80)"),
+    (mutate("sim.wind", [1, 2]), "sim.wind: must be 3 finite numbers within +-1e6 (got [1, 2])"),
     (via(lambda t: t.pop("target")), "target: required field missing"),
 ])
 def test_each_bad_input_names_file_field_and_value(tmp_path, change, expected):
