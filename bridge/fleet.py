@@ -82,7 +82,7 @@ def open_links(endpoints: Sequence[str], count: int, *, backend: str = "pymavlin
         links = []
         try:
             for url in endpoints:
-                links.append(MavsdkLink(url, cfg=cfg, timeout_s=timeout_s))
+                links.append(MavsdkLink(url, cfg=cfg, tlog=tlog, timeout_s=timeout_s))
         except Exception:
             for link in links:
                 link.close()

@@ -445,7 +445,16 @@ class MavsdkLink:
         if not self._has_sp:
             self.hold_here()
         self.wait_setpoint_stream(1.0, timeout_s)
-        self._act("offboard start", self._offboard.start)
+        # MAVSDK stops resending (and start() says NO_SETPOINT_SET) once a heartbeat shows the
+        # vehicle outside offboard more than 3 s after the plugin last started: set it again first.
+        for attempt in range(3):
+            self._run(self._last_sp(), 5.0)
+            try:
+                self._act("offboard start", self._offboard.start)
+                break
+            except CommandError as e:
+                if "NO_SETPOINT_SET" not in str(e) or attempt == 2:
+                    raise
         strategy = self.wait_heartbeat(timeout_s)
         self.wait_until(lambda t: t.mode == strategy.offboard_mode, timeout_s, f"mode {strategy.offboard_mode}")
 
@@ -468,7 +477,10 @@ class MavsdkLink:
         self.start_offboard(timeout_s)
         if not self.telemetry().armed:
             self.arm()
-        z0 = self.telemetry().pos_enu[2]
+        here = self.telemetry().pos_enu
+        z0 = here[2]
+        # MAVSDK keeps resending the last setpoint: make it the take-off point, not the ground
+        self.send_setpoint(pos_enu=here + [0.0, 0.0, takeoff_alt_m])
         self.takeoff(takeoff_alt_m)
         self.wait_until(lambda t: t.pos_enu[2] - z0 >= 0.9 * takeoff_alt_m, timeout_s,
                         f"take-off to {takeoff_alt_m:.1f} m")
@@ -503,17 +515,23 @@ class MavsdkLink:
             yaw_deg = math.degrees(y) if math.isfinite(y) else 0.0
         off = self._offboard
         if pos is not None and vel is not None and acc is not None:
-            coro = off.set_position_velocity_acceleration_ned(PositionNedYaw(*pos, yaw_deg),
-                                                              VelocityNedYaw(*vel, yaw_deg), AccelerationNed(*acc))
+            def make():
+                return off.set_position_velocity_acceleration_ned(
+                    PositionNedYaw(*pos, yaw_deg), VelocityNedYaw(*vel, yaw_deg), AccelerationNed(*acc))
         elif pos is not None and vel is not None:
-            coro = off.set_position_velocity_ned(PositionNedYaw(*pos, yaw_deg), VelocityNedYaw(*vel, yaw_deg))
+            def make():
+                return off.set_position_velocity_ned(PositionNedYaw(*pos, yaw_deg), VelocityNedYaw(*vel, yaw_deg))
         elif pos is not None:
-            coro = off.set_position_ned(PositionNedYaw(*pos, yaw_deg))
+            def make():
+                return off.set_position_ned(PositionNedYaw(*pos, yaw_deg))
         elif vel is not None:
-            coro = off.set_velocity_ned(VelocityNedYaw(*vel, yaw_deg))
+            def make():
+                return off.set_velocity_ned(VelocityNedYaw(*vel, yaw_deg))
         else:
-            coro = off.set_acceleration_ned(AccelerationNed(*acc))
+            def make():
+                return off.set_acceleration_ned(AccelerationNed(*acc))
         now = time.monotonic()
+        self._last_sp = make
         with self._cv:
             if not self._has_sp:
                 self._sp_stream_clock0 = self._clock
@@ -523,7 +541,7 @@ class MavsdkLink:
             self._sp_user_wall = now
         self.stats.setpoints += 1
         try:
-            self._run(coro, 5.0)
+            self._run(make(), 5.0)
         except OffboardError as e:
             raise CommandError(self.sysid, "offboard setpoint", getattr(e.result, "name", str(e))) from None
 
