@@ -31,7 +31,7 @@ MAX_VEL_MPS = 100.0
 MAX_ACC_MPS2 = 100.0
 MAX_YAW_RATE = 20.0
 MAX_TAKEOFF_M = 1000.0
-STREAM_FRESH_S = 0.5         # offboard entry: setpoints at >= 2 Hz, the last one at most this old
+STREAM_FRESH_S = 0.5         # offboard entry: setpoints within max(this, COM_OF_LOSS_T) of each other and of now
 LAND_ALT_M = 0.3             # land detector thresholds
 LAND_VZ_MPS = 0.3
 LAND_HOLD_S = 0.5
@@ -209,7 +209,10 @@ class Autopilot:
         self.speed[i] = self._si("takeoff_speed")[i]
 
     def _offboard_stream_ok(self, i: int) -> bool:
-        return (self.t - self.ext_t[i] <= STREAM_FRESH_S) and (self.ext_t[i] - self.ext_prev_t[i] <= STREAM_FRESH_S)
+        # PX4 takes the offboard signal as present while setpoints come within COM_OF_LOSS_T; the
+        # window is never below 0.5 s so a wall-clock 20 Hz client still passes under speedup + load
+        window = max(STREAM_FRESH_S, float(self._si("offboard_loss_t")[i]))
+        return (self.t - self.ext_t[i] <= window) and (self.ext_t[i] - self.ext_prev_t[i] <= window)
 
     def set_mode(self, i: int, mode: Mode):
         """A mode change requested over MAVLink (raises CommandRejected)."""

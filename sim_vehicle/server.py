@@ -188,8 +188,9 @@ class SimServer:
         d["commands_rejected"] = int(self.autopilot.commands_rejected[i])
         return d
 
-    def step(self, steps: int = 1) -> None:
-        """Advance the whole fleet by `steps` physics steps (no I/O)."""
+    def step(self, steps: int = 1, streams: bool = False) -> None:
+        """Advance the whole fleet by `steps` physics steps; with streams, send telemetry as it
+        falls due (per step, so stream rates hold whatever the burst length)."""
         f, ap = self.fleet, self.autopilot
         for _ in range(steps):
             if f.step_count % self._ap_every == 0:
@@ -200,6 +201,8 @@ class SimServer:
             cmd = np.where(np.isnan(self._spin)[:, None], cmd, self._spin[:, None])
             f.step(cmd)
             ap.t = f.t
+            if streams:
+                ap.pump_streams(f.t)
         self.stats.steps += steps
 
     def poll(self, timeout: float = 0.0) -> int:
@@ -230,8 +233,7 @@ class SimServer:
             target = sim0 + c.speedup * (now - wall0) if math.isfinite(c.speedup) else f.t + max_burst * dt
             due = min(max_burst, int((target - f.t) / dt + 1e-9))
             if due > 0:
-                self.step(due)
-                self.autopilot.pump_streams(f.t)
+                self.step(due, streams=True)
             if math.isfinite(c.speedup) and (target - f.t) / c.speedup > MAX_LAG_S:
                 wall0, sim0 = time.monotonic(), f.t   # cannot keep up: run slower instead of bursting
                 self.stats.rebases += 1

@@ -64,7 +64,7 @@ async def fly(base_port: int):
         await action.takeoff()
         await wait_until(lambda: near(0.0, 0.0, -5.0), "takeoff to 5 m")
         await wait_until(lambda: mode_is(FlightMode.HOLD), "HOLD after takeoff")
-        assert await tel.landed_state() == LandedState.IN_AIR
+        await wait_until(lambda: _landed_state_is(tel, LandedState.IN_AIR), "landed state IN_AIR")
 
         await offboard.set_position_ned(PositionNedYaw(0.0, 0.0, -5.0, 0.0))
         await offboard.start()
@@ -94,8 +94,12 @@ async def fly(base_port: int):
         async def disarmed():
             return not await tel.armed()
         await wait_until(disarmed, "auto-disarm after landing")
-        assert await tel.landed_state() == LandedState.ON_GROUND
+        await wait_until(lambda: _landed_state_is(tel, LandedState.ON_GROUND), "landed state ON_GROUND")
         assert abs((await pv()).position.down_m) < 0.05
+
+
+async def _landed_state_is(tel, state):
+    return await tel.landed_state() == state
 
 
 async def _health_armable(tel):

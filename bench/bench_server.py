@@ -1,0 +1,66 @@
+"""Real-time factor of one sim-vehicle server hosting N vehicles (run by hand).
+
+The server runs its real loop (physics + controller at 250 Hz, autopilot, MAVLink encoding and
+UDP sends) as fast as it can (speedup inf) with LOCAL_POSITION_NED and ATTITUDE at 50 Hz plus the
+default streams, all vehicles hovering. RTF = sim seconds / wall seconds; >= 1 means the process
+keeps up in real time. Telemetry goes to loopback ports nobody listens on (the kernel drops it),
+so only the sender's cost is measured.
+
+    python bench/bench_server.py --count 100 --seconds 10
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from simproc import free_base_port  # noqa: E402
+
+from sim_vehicle.personas import Mode  # noqa: E402
+from sim_vehicle.server import SimConfig, SimServer  # noqa: E402
+
+
+def bench(count: int, wall_s: float, rate_hz: float) -> None:
+    base = free_base_port(min(count, 40))
+    listen = base + 40 if count <= 40 else 45000   # > 40 vehicles: base+40.. would overlap the send ports
+    config = SimConfig(count=count, base_port=base, listen_base=listen, speedup=math.inf,
+                       rates_hz=(("LOCAL_POSITION_NED", rate_hz), ("ATTITUDE", rate_hz)))
+    server = SimServer(config)
+    ap = server.autopilot
+    for i in range(count):
+        ap.arm(i)
+        ap.set_mode(i, Mode.TAKEOFF)
+    server.step(250 * 6)     # everyone airborne and holding before timing
+    sent0 = sum(ep.counters.tx for ep in server.endpoints)
+    sim0 = server.fleet.t
+    runner = threading.Thread(target=server.run)
+    t0 = time.perf_counter()
+    runner.start()
+    time.sleep(wall_s)
+    server.stop()
+    runner.join()
+    wall = time.perf_counter() - t0
+    sim = server.fleet.t - sim0
+    sent = sum(ep.counters.tx for ep in server.endpoints) - sent0
+    server.close()
+    airborne = int((server.fleet.pos[:, 2] < -1.0).sum())
+    print(f"N={count:4d}: {sim:6.2f} s sim in {wall:5.2f} s wall -> real-time factor {sim / wall:5.2f}; "
+          f"{sent / sim:8.0f} datagrams per sim second; {airborne}/{count} airborne")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--count", type=int, action="append", help="fleet size (repeatable; default 1, 10, 100)")
+    p.add_argument("--seconds", type=float, default=10.0, help="wall seconds per fleet size")
+    p.add_argument("--rate", type=float, default=50.0, help="LOCAL_POSITION_NED and ATTITUDE rate, Hz")
+    a = p.parse_args()
+    for n in a.count or [1, 10, 100]:
+        bench(n, a.seconds, a.rate)
+
+
+if __name__ == "__main__":
+    main()
