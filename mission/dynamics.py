@@ -14,7 +14,8 @@ The matrix is symmetric positive definite for any gains and dt, so the step is u
 stable; it damps the stiff modes (numerical dissipation), which keeps the Lyapunov candidate
 V = 0.5 |qdot|^2 + 0.5 Ks |rho|^2 non-increasing without external forces.
 
-Solve: dense Cholesky for small fleets; otherwise a sparse LU of the matrix is cached and reused
+Solve: dense Cholesky for small fleets (same matrix, assembled without scipy.sparse overhead);
+otherwise a sparse LU of the matrix is cached and reused
 as the solver for later steps with iterative refinement (the matrix only changes as the
 formation rotates or deforms), refactored when refinement stops converging quickly.
 """
@@ -65,6 +66,10 @@ class ConstraintDynamics:
         self._a_indptr = np.searchsorted(keys // dof, np.arange(dof + 1))
         self._dense = dof <= DENSE_MAX_DOF
         self._lu = None
+        # dense path: incidence matrix (N, E) so that J^T x = D @ (u * x) without scipy overhead
+        self._incidence = np.zeros((n, e))
+        self._incidence[edges[:, 0], np.arange(e)] = 1.0
+        self._incidence[edges[:, 1], np.arange(e)] = -1.0
 
     # ---- constraint quantities ---------------------------------------------------------------
     def residual(self, q: np.ndarray) -> np.ndarray:
@@ -98,10 +103,15 @@ class ConstraintDynamics:
         data = np.bincount(self._inverse, weights=vals, minlength=self._keys.size)
         return sp.csr_matrix((data, self._a_indices, self._a_indptr), shape=(3 * self.n, 3 * self.n))
 
+    def _dense_system(self, u: np.ndarray, dt: float) -> np.ndarray:
+        outer = (u[:, :, None] * u[:, None, :]).reshape(-1)
+        b = dt * self.kd + dt * dt * self.ks
+        vals = np.concatenate([np.full(3 * self.n, 1.0 + dt * self.drag), b * outer, b * outer, -b * outer, -b * outer])
+        flat = np.zeros((3 * self.n) ** 2)
+        flat[self._keys] = np.bincount(self._inverse, weights=vals, minlength=self._keys.size)
+        return flat.reshape(3 * self.n, 3 * self.n)
+
     def _solve(self, a: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray:
-        if self._dense:
-            return scipy.linalg.cho_solve(scipy.linalg.cho_factor(a.toarray(), check_finite=False), rhs,
-                                          check_finite=False)
         if self._lu is not None:
             x = self._lu.solve(rhs)
             scale = np.linalg.norm(rhs) + 1e-300  # (2-D rhs: Frobenius norms)
@@ -124,9 +134,16 @@ class ConstraintDynamics:
         if self.edges.shape[0] == 0:
             a_ext = f_ext / (1.0 + dt * self.drag)
             return -self.drag * v / (1.0 + dt * self.drag), a_ext
-        j = self.jacobian(q)
-        rhs = np.stack([v.ravel() - dt * self.ks * (j.T @ self.residual(q)), dt * f_ext.ravel()], axis=1)
-        sol = self._solve(self._system(q, dt), rhs)
+        if self._dense:
+            u = 2.0 * (q[self.edges[:, 0]] - q[self.edges[:, 1]])
+            jt_rho = (self._incidence @ (u * self.residual(q)[:, None])).ravel()
+            rhs = np.stack([v.ravel() - dt * self.ks * jt_rho, dt * f_ext.ravel()], axis=1)
+            sol = scipy.linalg.cho_solve(scipy.linalg.cho_factor(self._dense_system(u, dt), check_finite=False),
+                                         rhs, check_finite=False)
+        else:
+            j = self.jacobian(q)
+            rhs = np.stack([v.ravel() - dt * self.ks * (j.T @ self.residual(q)), dt * f_ext.ravel()], axis=1)
+            sol = self._solve(self._system(q, dt), rhs)
         return (sol[:, 0].reshape(-1, 3) - v) / dt, sol[:, 1].reshape(-1, 3) / dt
 
     def step(self, q: np.ndarray, v: np.ndarray, f_ext: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

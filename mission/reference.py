@@ -38,17 +38,11 @@ def speed_governor(f: np.ndarray, vel: np.ndarray, limits: LimitParams) -> np.nd
     return f - np.maximum(along - room, 0.0)[:, None] * u
 
 
-def _cone_violation(a: np.ndarray, vel: np.ndarray, limits: LimitParams) -> np.ndarray:
-    """(N,) > 0 where a leaves the tilt cone |a_xy + c_v v_xy| <= tan(tilt_max) (g + a_z)."""
-    thrust_xy = np.linalg.norm(a[:, :2] + VEHICLE_DRAG_PER_S * vel[:, :2], axis=1)
-    return thrust_xy - np.tan(limits.tilt_max_rad) * (G + a[:, 2])
-
-
-def feasible_scale(a: np.ndarray, vel: np.ndarray, limits: LimitParams, offset: np.ndarray | None = None,
-                   iters: int = 24) -> np.ndarray:
+def feasible_scale(a: np.ndarray, vel: np.ndarray, limits: LimitParams, offset: np.ndarray | None = None) -> np.ndarray:
     """(N, 2) largest scales [s_xy, s_z] in [0, 1] with offset + (s_xy a_xy, s_z a_z) inside each
-    vehicle's caps: s_z from the vertical range (closed form), then s_xy from the tilt cone at that
-    vertical acceleration (bisection; the cone is convex). 0 where the offset alone is outside.
+    vehicle's caps: s_z from the vertical range (and from keeping the cone open for the offset),
+    then s_xy from the tilt cone at that vertical acceleration, |s A + B| <= R (a quadratic in s; closed form). 0 where the offset alone is
+    outside.
 
     Horizontal and vertical are scaled separately so a capped horizontal pull does not also
     throttle the climb (a vehicle's tilt limit and thrust range are separate limits too)."""
@@ -57,22 +51,23 @@ def feasible_scale(a: np.ndarray, vel: np.ndarray, limits: LimitParams, offset: 
     with np.errstate(divide="ignore", invalid="ignore"):
         s_z = np.where(az > 0, (limits.accel_z_max_mps2 - off[:, 2]) / az,
                        np.where(az < 0, (limits.accel_z_min_mps2 - off[:, 2]) / az, 1.0))
-    s_z = np.clip(np.nan_to_num(s_z, nan=0.0), 0.0, 1.0)
-    base = off.copy()
-    base[:, 2] += s_z * az
-    axy = np.zeros_like(a)
-    axy[:, :2] = a[:, :2]
-    s_xy = np.where(_cone_violation(base + axy, vel, limits) <= 0.0, 1.0, 0.0)
-    todo = s_xy < 1.0
-    if todo.any():
-        bt, at, vt = base[todo], axy[todo], vel[todo]
-        lo, hi = np.zeros(bt.shape[0]), np.ones(bt.shape[0])
-        for _ in range(iters):
-            mid = 0.5 * (lo + hi)
-            good = _cone_violation(bt + mid[:, None] * at, vt, limits) <= 0.0
-            lo, hi = np.where(good, mid, lo), np.where(good, hi, mid)
-        s_xy[todo] = lo
-    return np.stack([s_xy, s_z], axis=1)
+    big_a = a[:, :2]
+    big_b = off[:, :2] + VEHICLE_DRAG_PER_S * vel[:, :2]
+    tan_t = np.tan(limits.tilt_max_rad)
+    # a downward pull shrinks the cone: keep enough g + a_z for the horizontal offset
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_cone = np.where(az < 0, (G + off[:, 2] - np.linalg.norm(big_b, axis=1) / tan_t) / -az, 1.0)
+    s_z = np.clip(np.nan_to_num(np.minimum(s_z, s_cone), nan=0.0), 0.0, 1.0)
+    radius = tan_t * np.maximum(G + off[:, 2] + s_z * az, 0.0)
+    qa = (big_a ** 2).sum(axis=1)
+    qb = (big_a * big_b).sum(axis=1)
+    qc = (big_b ** 2).sum(axis=1) - radius ** 2
+    disc = qb ** 2 - qa * qc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        upper = (-qb + np.sqrt(np.maximum(disc, 0.0))) / qa
+    s_xy = np.where(qa <= 1e-18, np.where(qc <= 0, 1.0, 0.0), np.where(disc >= 0, upper, 0.0))
+    s_xy = np.where(qc > 0, 0.0, s_xy)     # offset alone outside the cone
+    return np.stack([np.clip(np.nan_to_num(s_xy, nan=0.0), 0.0, 1.0), s_z], axis=1)
 
 
 def limit_acceleration(acc: np.ndarray, vel: np.ndarray, limits: LimitParams) -> np.ndarray:
@@ -111,11 +106,19 @@ def remove_rotation(q: np.ndarray, a: np.ndarray) -> np.ndarray:
     r = q - q.mean(axis=0)
     da = a - a.mean(axis=0)
     inertia = np.eye(3) * (r ** 2).sum() - r.T @ r
-    torque = np.cross(r, da).sum(axis=0)
-    if np.linalg.cond(inertia) > 1e9:
+    torque = _cross(r, da).sum(axis=0)
+    w = np.linalg.eigvalsh(inertia)
+    if w[0] <= 1e-9 * max(w[-1], 1e-12):
         return a
     alpha = np.linalg.solve(inertia, torque)
-    return a - np.cross(alpha, r)
+    return a - _cross(np.broadcast_to(alpha, r.shape), r)
+
+
+def _cross(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Row-wise cross product (np.cross's axis handling costs more than the arithmetic here)."""
+    return np.stack([x[:, 1] * y[:, 2] - x[:, 2] * y[:, 1],
+                     x[:, 2] * y[:, 0] - x[:, 0] * y[:, 2],
+                     x[:, 0] * y[:, 1] - x[:, 1] * y[:, 0]], axis=1)
 
 
 def close_pairs(q: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,0 +1,71 @@
+"""Median coordinator step (field + constraints + integration + setpoints) for 10 / 100 / 1000
+drones in a grid formation with 10 obstacles. Run by hand: python bench/bench_coordinator.py.
+
+Aims (issue 3): <= 0.1 ms, 0.5 ms, 5 ms. The reference formation is fed back as the measured
+state (no physics), so only the coordinator is timed.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from mission.config import ConstraintParams, FieldParams, FormationSpec, LimitParams, ObstacleSpec, Scenario, VehicleSpec
+from mission.coordinator import Coordinator
+from mission.formation import slot_offsets
+from mission.runner import FleetState
+
+SPACING_M = 4.0
+
+
+def grid_scenario(n: int) -> Scenario:
+    offsets = slot_offsets("grid", n, SPACING_M)
+    side = float(np.ptp(offsets[:, 0]) + SPACING_M)
+    # 10 obstacles spread along the way to a target 3 formation-widths ahead
+    xs = np.linspace(0.5, 2.5, 10) * side
+    obstacles = tuple(
+        ObstacleSpec(kind=("cylinder", "ellipsoid", "hemisphere")[k % 3],
+                     center=(float(x), float((-1) ** k * 0.3 * side), 0.0),
+                     radii=(3.0, 3.0, 3.0 if k % 3 == 2 else 25.0))
+        for k, x in enumerate(xs))
+    return Scenario(name=f"bench-grid-{n}", source="bench", method="apf-cd", param_set="tuned",
+                    vehicles=VehicleSpec(count=n, spawn=offsets.copy()),
+                    formation=FormationSpec(shape="grid", offsets=offsets, spacing_m=SPACING_M),
+                    target=(3.0 * side, 0.0, 15.0), obstacles=obstacles,
+                    field=FieldParams(eta=1000.0, vertical_gain=2.0, vortex_gain=1.0),
+                    constraints=ConstraintParams(ks=1000.0, kd=100.0), limits=LimitParams(),
+                    duration_s=60.0)
+
+
+def bench(n: int, steps: int) -> float:
+    sc = grid_scenario(n)
+    coord = Coordinator(sc, sc.vehicles.spawn)
+    healthy = np.ones(n, bool)
+    tilt = np.zeros(n)
+    times = []
+    period = 1.0 / sc.rate_hz
+    for k in range(steps):
+        t = k * period
+        state = FleetState(t=t, pos=coord.ref_pos.copy(), vel=coord.ref_vel.copy(), tilt=tilt, healthy=healthy)
+        t0 = time.perf_counter()
+        coord.step(t, state)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--sizes", type=int, nargs="*", default=[10, 100, 1000])
+    args = ap.parse_args()
+    aims = {10: 0.1, 100: 0.5, 1000: 5.0}
+    for n in args.sizes:
+        ms = bench(n, args.steps if n < 1000 else max(args.steps // 4, 20))
+        aim = aims.get(n)
+        print(f"{n:5d} drones, 10 obstacles: median coordinator step {ms:8.3f} ms"
+              + (f"  (aim {aim} ms)" if aim else ""))
+
+
+if __name__ == "__main__":
+    main()
