@@ -27,7 +27,7 @@ class ControllerGains:
     pos_p_xy: float = 2.0  # MPC_XY_P, 1/s
     pos_p_z: float = 2.5  # MPC_Z_P, 1/s
     vel_p_xy: float = 9.0  # MPC_XY_VEL_P_ACC, 1/s
-    vel_i_xy: float = 0.4  # MPC_XY_VEL_I_ACC, 1/s^2
+    vel_i_xy: float = 2.0  # MPC_XY_VEL_I_ACC, 1/s^2 (PX4 default 0.4 leaves a wind step ~15 s to trim out)
     vel_d_xy: float = 0.1  # MPC_XY_VEL_D_ACC, s
     vel_p_z: float = 6.0  # MPC_Z_VEL_P_ACC, 1/s
     vel_i_z: float = 1.0  # MPC_Z_VEL_I_ACC, 1/s^2

@@ -206,14 +206,14 @@ def test_reset_zeroes_only_the_masked_integrators():
         ctrl.reset(np.array([True]))
 
 
-def test_steady_wind_is_rejected_by_the_integrator():
+def test_a_sudden_5_mps_wind_is_trimmed_out_by_the_integrator():
     fleet, ctrl = hovering(1)
     fleet.wind_mean_ned[:] = [4.0, -3.0, 0.0]
     target = fleet.pos.copy()
-    fly(fleet, ctrl, SetpointBatch.hold(target, np.zeros(1)), 15.0)
-    err = fly(fleet, ctrl, SetpointBatch.hold(target, np.zeros(1)), 5.0,
+    err = fly(fleet, ctrl, SetpointBatch.hold(target, np.zeros(1)), 9.0,
               record=lambda f: np.linalg.norm(f.pos[0] - target[0]))
-    assert err.max() < 0.05
+    assert err.max() < 0.06
+    assert err[round(6.0 / fleet.dt):].max() < 0.02
 
 
 def test_motor_commands_stay_in_range_and_finite_after_a_motor_failure():
