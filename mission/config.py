@@ -30,6 +30,9 @@ Schema (required: vehicles.count, formation.shape, target; everything else has a
     rate_hz: 50, dt: 0.01, duration: 40, goal_tolerance: 0.5, seed: 0
     sim: {persona: px4 | ardupilot, base_port, vehicles_per_process, wind, gust_std,
           home: [lat deg, lon deg, alt m]}
+    geofence: {enabled: false, max_altitude: 120, max_distance: 1000, polygon: [[x, y], ...],
+               action: hold | land}
+    security: {signing_key: <64 hex chars>}  or  {key_file: path/to/key.hex}   # never printed
 
 Param-section keys are the dataclass field names without the unit suffix (see _yaml_name).
 Beyond types and ranges the loader checks the geometry: slots and spawn points at least
@@ -130,6 +133,23 @@ class SimSpec:
 
 
 @dataclass(frozen=True)
+class GeofenceSpec:
+    """Where vehicles may fly: the coordinator clamps setpoints to it, sim-vehicle enforces it."""
+    enabled: bool = False
+    max_altitude_m: float = 120.0  # above home (ENU z)
+    max_distance_m: float = 1000.0 # horizontal, from home (the ENU origin)
+    polygon: tuple[tuple[float, float], ...] = ()   # optional ENU inclusion polygon (x, y), >= 3 vertices
+    action: str = "hold"           # breach action: "hold" | "land" (PX4 GF_ACTION)
+
+
+@dataclass(frozen=True)
+class SecuritySpec:
+    """MAVLink 2 signing. The key is never printed (repr=False) nor echoed in errors."""
+    signing_key: bytes | None = field(default=None, repr=False)   # 32 bytes
+    key_file: str = ""             # where the key came from, if from a file
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     source: str                    # file path it was loaded from
@@ -148,6 +168,8 @@ class Scenario:
     goal_tolerance_m: float = 0.5
     seed: int = 0
     sim: SimSpec = field(default_factory=SimSpec)
+    geofence: GeofenceSpec = field(default_factory=GeofenceSpec)
+    security: SecuritySpec = field(default_factory=SecuritySpec)
 
     @property
     def goals(self) -> np.ndarray:
@@ -239,10 +261,11 @@ _RANGES = {
     "duration": _Range(0.0, 1e6, lo_open=True), "goal_tolerance": _POS,
     "formation.spacing": _Range(0.0, 1e4, lo_open=True),
     "sim.gust_std": _NONNEG,
+    "geofence.max_altitude": _POS, "geofence.max_distance": _POS,
 }
 
 _INT_RANGES = {"sim.base_port": (1024, 65535), "sim.vehicles_per_process": (1, MAX_VEHICLES)}
-_CHOICES = {"sim.persona": PERSONAS}
+_CHOICES = {"sim.persona": PERSONAS, "geofence.action": ("hold", "land")}
 
 _MISSING = object()
 
@@ -305,7 +328,8 @@ def _mapping(ctx: _Ctx, path: str, raw, allowed, required=()) -> dict:
     allowed = tuple(allowed)
     for key in raw:
         if key not in allowed:
-            ctx.fail(_join(path, key), f"unknown key (allowed: {', '.join(allowed)})", raw[key])
+            # the value is not shown: under a misspelt key it may be anything, even a signing key
+            ctx.fail(_join(path, key), f"unknown key (allowed: {', '.join(allowed)})")
     for key in required:
         if key not in raw:
             ctx.fail(_join(path, key), "required field missing")
@@ -520,7 +544,8 @@ _OVERRIDE_PATH = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\[\d+\])*(\.[A-Za-z_][A-Za-
 _OVERRIDE_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]")
 
 _TOP_KEYS = ("name", "method", "param_set", "vehicles", "formation", "target", "obstacles", "field",
-             "constraints", "limits", "rate_hz", "dt", "duration", "goal_tolerance", "seed", "sim")
+             "constraints", "limits", "rate_hz", "dt", "duration", "goal_tolerance", "seed", "sim",
+             "geofence", "security")
 
 
 def _read_yaml(source: str, path: Path):
@@ -679,13 +704,16 @@ def parse_scenario(raw, source: str = "<scenario>", overridden: frozenset[str] =
                  [[round(float(x), 3) for x in spawn[i]], [round(float(x), 3) for x in spawn[j]]])
 
     sim = _parse_sim(ctx, raw.get("sim"), n)
+    geofence = _parse_geofence(ctx, raw.get("geofence"), spawn, goals)
+    security = _parse_security(ctx, raw.get("security"))
 
     return Scenario(
         name=name, source=source, method=method, param_set=param_set,
         vehicles=VehicleSpec(count=n, spawn=_frozen(spawn)),
         formation=FormationSpec(shape=shape, offsets=_frozen(offsets), spacing_m=spacing),
         target=target, obstacles=obstacles, field=field_p, constraints=constraints, limits=limits,
-        rate_hz=rate_hz, dt_s=dt, duration_s=duration, goal_tolerance_m=goal_tol, seed=seed, sim=sim)
+        rate_hz=rate_hz, dt_s=dt, duration_s=duration, goal_tolerance_m=goal_tol, seed=seed, sim=sim,
+        geofence=geofence, security=security)
 
 
 def _parse_sim(ctx: _Ctx, raw, n: int) -> SimSpec:
@@ -698,3 +726,71 @@ def _parse_sim(ctx: _Ctx, raw, n: int) -> SimSpec:
         ctx.fail("sim.home", "must be [lat in (-90, 90), lon in [-180, 180], alt in [-1000, 10000] m]",
                  list(sim.home))
     return sim
+
+
+def _parse_geofence(ctx: _Ctx, raw, spawn: np.ndarray, goals: np.ndarray) -> GeofenceSpec:
+    raw = {} if raw is None else raw
+    _mapping(ctx, "geofence", raw, ("enabled", "max_altitude", "max_distance", "polygon", "action"))
+    fence = _params(ctx, "geofence", {k: v for k, v in raw.items() if k != "polygon"}, GeofenceSpec, {},
+                    skip=("polygon",))
+    polygon: tuple[tuple[float, float], ...] = ()
+    if "polygon" in raw:
+        poly = _rows(ctx, "geofence.polygon", raw["polygon"], 2)
+        if len(poly) < 3:
+            ctx.fail("geofence.polygon", "needs at least 3 [x, y] vertices", raw["polygon"])
+        polygon = tuple((float(x), float(y)) for x, y in poly)
+    fence = dataclasses.replace(fence, polygon=polygon)
+    if not fence.enabled:
+        return fence
+    # a mission that starts or ends outside its own fence is a config error, not a breach
+    for what, pts in (("start", spawn), ("goal", goals)):
+        outside = ((pts[:, 2] > fence.max_altitude_m)
+                   | (np.hypot(pts[:, 0], pts[:, 1]) > fence.max_distance_m))
+        if polygon:
+            from matplotlib.path import Path as _PolyPath   # point-in-polygon; matplotlib is a dependency
+            outside |= ~_PolyPath(np.asarray(polygon)).contains_points(pts[:, :2])
+        bad = np.flatnonzero(outside)
+        if bad.size:
+            ctx.fail("geofence", f"the {what} of vehicle {bad[0]} is outside the fence",
+                     [round(float(x), 3) for x in pts[bad[0]]])
+    return fence
+
+
+_HEX_KEY = re.compile(r"[0-9a-fA-F]{64}")
+
+
+def _parse_security(ctx: _Ctx, raw) -> SecuritySpec:
+    """signing_key: 64 hex characters, or key_file: a file holding them (relative to the config)."""
+    raw = {} if raw is None else raw
+    if not isinstance(raw, dict):
+        ctx.fail("security", "must be a mapping with signing_key or key_file (value not shown)")
+    _mapping(ctx, "security", raw, ("signing_key", "key_file"))
+    if "signing_key" in raw and "key_file" in raw:
+        ctx.fail("security", "give signing_key or key_file, not both")
+    if "signing_key" in raw:
+        key = raw["signing_key"]
+        if not isinstance(key, str) or not _HEX_KEY.fullmatch(key.strip()):
+            size = f"{len(key)} characters" if isinstance(key, str) else type(key).__name__
+            # never echo key material, not even a wrong key
+            ctx.fail("security.signing_key", f"must be 64 hex characters (32 bytes) (got <hidden: {size}>)")
+        return SecuritySpec(signing_key=bytes.fromhex(key.strip()))
+    if "key_file" in raw:
+        name = raw["key_file"]
+        if not isinstance(name, str) or not name.strip() or not name.isprintable():
+            ctx.fail("security.key_file", "must be a file path", name)
+        path = Path(name).expanduser()
+        if not path.is_absolute():
+            path = Path(ctx.source).parent / path
+        try:
+            # a regular, small file only: a device or FIFO would block the loader
+            if not path.is_file() or path.stat().st_size > 1024:
+                ctx.fail("security.key_file", "must be a regular file of at most 1 KiB", str(path))
+            text = path.read_text(encoding="ascii").strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else "not ASCII text"
+            ctx.fail("security.key_file", f"cannot read the key file: {reason}", str(path))
+        if not _HEX_KEY.fullmatch(text):
+            ctx.fail("security.key_file", "the file must hold 64 hex characters (32 bytes); contents not shown",
+                     str(path))
+        return SecuritySpec(signing_key=bytes.fromhex(text), key_file=str(path))
+    return SecuritySpec()

@@ -143,7 +143,7 @@ def test_overrides_apply_with_validation(tmp_path):
     assert load_scenario(p, {"sim.persona": "ardupilot"}).sim.persona == "ardupilot"
     with pytest.raises(ConfigError, match=r"triangle\.yaml: method: must be one of .* \(got 'lf'\) \[from override\]"):
         load_scenario(p, {"method": "lf"})
-    with pytest.raises(ConfigError, match=r"constraints\.enable: unknown key .* \(got False\)"):
+    with pytest.raises(ConfigError, match=r"constraints\.enable: unknown key \(allowed: enabled, ks, kd"):
         load_scenario(p, {"constraints.enable": False})
     with pytest.raises(ConfigError, match=r"override 'obstacles\[4\]\.radius': index \[4\] out of range"):
         load_scenario(p, {"obstacles[4].radius": 1.0})
@@ -298,3 +298,54 @@ def test_param_fields_added_by_the_coordinator_load_by_their_short_name(tmp_path
     assert load_scenario(CONFIGS / "paper_triangle.yaml").limits.jerk_max_mps3 >= 1e5
     tree["limits"] = {"jerk_max": 0}
     assert error_of(tmp_path, tree) == "limits.jerk_max: must be > 0 (got 0)"
+
+
+def test_geofence_section(tmp_path):
+    tree = base()
+    tree["geofence"] = {"enabled": True, "max_altitude": 50, "max_distance": 200, "action": "land",
+                        "polygon": [[-10, -10], [40, -10], [40, 40], [-10, 40]]}
+    g = load_scenario(write(tmp_path, tree)).geofence
+    assert (g.enabled, g.max_altitude_m, g.max_distance_m, g.action) == (True, 50.0, 200.0, "land")
+    assert g.polygon == ((-10.0, -10.0), (40.0, -10.0), (40.0, 40.0), (-10.0, 40.0))
+    assert load_scenario(CONFIGS / "triangle.yaml").geofence.enabled is False
+    tree["geofence"]["max_altitude"] = 20
+    assert error_of(tmp_path, tree) == "geofence: the goal of vehicle 0 is outside the fence (got [27.333, 31.333, 30.0])"
+    tree["geofence"]["max_altitude"] = 50
+    tree["geofence"]["polygon"] = [[-10, -10], [20, -10], [20, 20], [-10, 20]]
+    assert error_of(tmp_path, tree).startswith("geofence: the goal of vehicle 0 is outside the fence")
+    tree["geofence"]["polygon"] = [[0, 0], [1, 1]]
+    assert error_of(tmp_path, tree) == "geofence.polygon: needs at least 3 [x, y] vertices (got [[0, 0], [1, 1]])"
+    tree["geofence"] = {"action": "explode"}
+    assert error_of(tmp_path, tree) == "geofence.action: must be one of hold | land (got 'explode')"
+
+
+KEY = "0123456789abcdef" * 4
+
+
+def test_signing_key_inline_or_from_file_and_never_shown(tmp_path):
+    tree = base()
+    tree["security"] = {"signing_key": KEY}
+    sec = load_scenario(write(tmp_path, tree)).security
+    assert sec.signing_key == bytes.fromhex(KEY) and KEY not in repr(sec)
+    (tmp_path / "fleet.key").write_text(KEY + "\n")
+    tree["security"] = {"key_file": "fleet.key"}          # relative to the config file
+    sec = load_scenario(write(tmp_path, tree)).security
+    assert sec.signing_key == bytes.fromhex(KEY) and sec.key_file == str(tmp_path / "fleet.key")
+    for bad, expected in [
+        ({"signing_key": KEY[:-1] + "z"}, "security.signing_key: must be 64 hex characters (32 bytes) (got <hidden: 64 characters>)"),
+        ({"signing_kee": KEY}, "security.signing_kee: unknown key (allowed: signing_key, key_file)"),
+        ({"signing_key": KEY, "key_file": "fleet.key"}, "security: give signing_key or key_file, not both"),
+        (KEY, "security: must be a mapping with signing_key or key_file (value not shown)"),
+    ]:
+        tree["security"] = bad
+        assert error_of(tmp_path, tree) == expected
+    tree = base()
+    tree["securty"] = {"signing_key": KEY}
+    assert KEY not in error_of(tmp_path, tree)
+    tree = base()
+    tree["security"] = {"key_file": "/dev/zero"}
+    assert error_of(tmp_path, tree) == "security.key_file: must be a regular file of at most 1 KiB (got '/dev/zero')"
+    (tmp_path / "bad.key").write_text(KEY[:10])
+    tree["security"] = {"key_file": "bad.key"}
+    msg = error_of(tmp_path, tree)
+    assert msg.startswith("security.key_file: the file must hold 64 hex characters") and KEY[:10] not in msg

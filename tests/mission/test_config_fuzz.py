@@ -63,7 +63,8 @@ def test_arbitrary_trees_raise_only_config_errors(tree):
 
 @SETTINGS
 @given(st.dictionaries(st.sampled_from(["name", "method", "param_set", "vehicles", "formation", "target",
-                                        "obstacles", "field", "constraints", "limits", "dt", "sim"]),
+                                        "obstacles", "field", "constraints", "limits", "dt", "sim",
+                                        "geofence", "security"]),
                        values, max_size=8))
 def test_trees_with_the_right_top_keys_raise_only_config_errors(tree):
     check(lambda: parse_scenario(tree, source=SRC))
