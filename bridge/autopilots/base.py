@@ -91,19 +91,22 @@ class AutopilotStrategy(ABC):
 
     # ---- streams and readiness -----------------------------------------------------------
     def request_streams(self, link: "VehicleLink", rate_hz: float) -> list[str]:
-        """Ask for position/attitude at rate_hz and the status messages at up to 2 Hz.
+        """Ask for local position/attitude at rate_hz, global position at <= 5 Hz, status at <= 2 Hz.
 
         A refused interval is not fatal (the vehicle may stream it anyway); the refusals are
         returned and recorded as link events.
         """
         from bridge.link import CommandError  # the link module imports this one
-        fast = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE,
-                mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
+        fast = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE)
+        # global position only aligns frames and feeds ground stations: a few Hz is plenty
+        medium = (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,)
         slow = (mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
                 mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
                 mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+        plan = ([(m, rate_hz) for m in fast] + [(m, min(rate_hz, 5.0)) for m in medium]
+                + [(m, min(rate_hz, 2.0)) for m in slow])
         refused = []
-        for msg_id, hz in [(m, rate_hz) for m in fast] + [(m, min(rate_hz, 2.0)) for m in slow]:
+        for msg_id, hz in plan:
             try:
                 link.set_message_interval(msg_id, hz)
             except CommandError as e:

@@ -165,3 +165,22 @@ def test_several_vehicles_on_one_port_by_sysid(sim_vehicle):
         assert [t.armed for t in tels] == [False, True, False]
         assert all(lk.stats.received > 10 and lk.stats.bad == 0 for lk in links)
         links[1].disarm()
+
+
+def test_signing_key_lets_us_command_and_locks_out_unsigned(sim_vehicle, link_factory):
+    key = bytes(range(32))
+    sim = sim_vehicle(count=1, persona="px4", speedup=SPEEDUP, extra=["--signing-key", key.hex()])
+    cfg = LinkConfig(signing_key=key, command_timeout_s=0.3, command_retries=1)
+    with MavConnection(f"udpin:127.0.0.1:{sim.send_port(0)}", cfg) as conn:
+        link = conn.vehicle(1)
+        link.wait_heartbeat(5)
+        with MavConnection(f"udpout:127.0.0.1:{sim.listen_port(0)}",
+                           LinkConfig(command_timeout_s=0.3, command_retries=1)) as rogue_conn:
+            rogue = rogue_conn.vehicle(1)   # unsigned: the vehicle never takes it as a peer
+            with pytest.raises(CommandError, match="vehicle 1: MAV_CMD_COMPONENT_ARM_DISARM failed: TIMEOUT"):
+                rogue.arm()
+            assert rogue.stats.received == 0
+            assert not link.telemetry().armed
+        link.set_mode("AUTO.LOITER")    # the key holder can
+        assert link.telemetry().mode == "AUTO.LOITER"
+        assert link.stats.command_failures == 0
