@@ -84,6 +84,14 @@ def _rate(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"{text!r} is not NAME=HZ") from None
 
 
+# SimConfig field -> the option that sets it, so config errors name what the user typed
+_OPTION_OF_FIELD = {"count": "--count", "persona": "--persona", "base_port": "--base-port", "instance": "--instance",
+                    "speedup": "--speedup", "home": "--home", "spawns_enu": "--spawn", "signing_key": "--signing-key",
+                    "gcs_sysid": "--gcs-sysid", "listen_base": "--listen-port", "target_base": "--target-port",
+                    "wind_enu": "--wind", "gust_std": "--gust", "gps_noise": "--gps-noise", "rates_hz": "--rate",
+                    "seed": "--seed"}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="sim-vehicle", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--count", type=_int_range(1, 1000), default=1, help="number of vehicles (default 1)")
@@ -121,7 +129,8 @@ def config_from_args(argv=None) -> SimConfig:
                          listen_base=a.listen_port, target_base=a.target_port, wind_enu=a.wind, gust_std=a.gust,
                          gps_noise=a.gps_noise, rates_hz=tuple(a.rate), seed=a.seed)
     except ValueError as e:
-        p.error(str(e))
+        field, _, why = str(e).partition(": ")
+        p.error(f"argument {_OPTION_OF_FIELD.get(field, field)}: {why}")
 
 
 def main(argv=None) -> int:

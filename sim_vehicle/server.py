@@ -75,7 +75,8 @@ class SimConfig:
                 bad(name, port, f"gives ports outside 1..65535 for instance {self.instance}, count {self.count}")
         if lb + self.instance < tb + self.instance + self.count and tb + self.instance < lb + self.instance + self.count \
                 and self.listen_addr == self.target_addr:
-            bad("listen_base", lb, f"overlaps the send ports {tb + self.instance}..{tb + self.instance + self.count - 1}")
+            bad("listen_base", lb, f"overlaps the send ports {tb + self.instance}..{tb + self.instance + self.count - 1}"
+                                   " (more than 40 vehicles need a separate listen port range)")
         if not (self.speedup > 0 and not math.isnan(self.speedup)):
             bad("speedup", self.speedup, "must be > 0 (inf: as fast as possible)")
         lat, lon, alt = self.home if len(self.home) == 3 else bad("home", self.home, "must be LAT,LON,ALT")

@@ -8,11 +8,15 @@ import math
 import os
 import random
 import socket
+import subprocess
+import sys
 
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav2
 from simproc import MavClient
+
+from sim_vehicle.cli import config_from_args
 
 pytestmark = pytest.mark.slow
 M = mavutil.mavlink
@@ -147,3 +151,28 @@ def test_signing_rejects_unsigned_and_wrong_key(sim_vehicle):
         good.wait(good.armed, "armed by the signed command")
     finally:
         good.close()
+
+
+@pytest.mark.parametrize("args, option", [
+    (["--count", "0"], "--count"), (["--count", "3", "--spawn", "1,2,0"], "--spawn"),
+    (["--signing-key", "abc"], "--signing-key"), (["--signing-key", "zz" * 32], "--signing-key"),
+    (["--base-port", "70000"], "--base-port"), (["--speedup", "-1"], "--speedup"), (["--home", "1,2"], "--home"),
+    (["--home", "95,0,0"], "--home"), (["--persona", "inav"], "--persona"), (["--count", "100"], "--listen-port"),
+    (["--gcs-sysid", "300"], "--gcs-sysid"), (["--spawn", "1,2,nan"], "--spawn"), (["--rate", "FOO=3"], "--rate"),
+    (["--wind", "50,0,0"], "--wind"), (["--instance", "249", "--count", "2"], "--instance"),
+])
+def test_bad_cli_arguments_one_line_naming_the_option(args, option, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        config_from_args(args)
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2
+    assert err.count("\n") == 1 and err.startswith("sim-vehicle: error: argument " + option), err
+
+
+def test_port_in_use_is_a_clear_error(sim_vehicle):
+    sim = sim_vehicle(persona="px4", speedup=1.0)
+    second = subprocess.run([sys.executable, "-m", "sim_vehicle", "--base-port", str(sim.base_port)],
+                            capture_output=True, text=True, timeout=30)
+    assert second.returncode == 1
+    assert f"cannot listen on 127.0.0.1:{sim.listen_port(0)}" in second.stderr
+    assert sim.process.poll() is None, "the running simulator was disturbed"
