@@ -3,6 +3,8 @@
 Prints steps per second and the real-time factor at the fleet's step rate (250 Hz):
 RTF = (sim seconds advanced) / (wall seconds spent), so RTF >= 1 means N vehicles
 can be hosted in real time by one process (before MAVLink is added on top).
+CPU time is printed next to wall time: on a shared machine the wall figures include
+time other processes held the core, the CPU figures do not.
 """
 from __future__ import annotations
 
@@ -15,8 +17,8 @@ from sim_vehicle.controller import CascadedController, SetpointBatch
 from sim_vehicle.physics import QuadFleet
 
 
-def bench(n: int, min_wall_s: float) -> tuple[float, float, float]:
-    """(steps per second, ms per step, real-time factor) for n vehicles tracking a moving setpoint."""
+def bench(n: int, min_wall_s: float) -> tuple[float, float]:
+    """(wall s, CPU s) per physics+controller step for n vehicles tracking a moving setpoint."""
     fleet = QuadFleet(n)
     ctrl = CascadedController(n)
     fleet.pos[:, 2] = -5.0  # start airborne so every code path (not the ground clamp) is timed
@@ -25,7 +27,7 @@ def bench(n: int, min_wall_s: float) -> tuple[float, float, float]:
     nan3 = np.full((n, 3), np.nan)
     offsets = np.column_stack([np.arange(n) * 0.1, np.zeros(n), np.full(n, -5.0)])
     steps = 0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     while True:
         for _ in range(50):
             # A 3 m/s north ramp with velocity feed-forward, as the coordinator streams it.
@@ -35,11 +37,11 @@ def bench(n: int, min_wall_s: float) -> tuple[float, float, float]:
         steps += 50
         wall = time.perf_counter() - t0
         if wall >= min_wall_s:
+            cpu = time.process_time() - c0
             break
     if not np.all(np.isfinite(fleet.pos)):
         raise RuntimeError(f"N={n}: state went non-finite during the benchmark")
-    rate = steps / wall
-    return rate, 1e3 / rate, rate * fleet.dt
+    return wall / steps, cpu / steps
 
 
 def main() -> None:
@@ -53,10 +55,13 @@ def main() -> None:
         parser.error(f"--sizes must be comma-separated integers, got {args.sizes!r}")
     if any(s < 1 for s in sizes) or not args.seconds > 0:
         parser.error("--sizes must be positive and --seconds > 0")
-    print(f"{'N':>6} {'steps/s':>10} {'ms/step':>9} {'RTF@250Hz':>10} {'vehicle-steps/s':>16}")
+    dt = QuadFleet(1).dt
+    print(f"{'N':>6} {'steps/s':>9} {'ms/step':>8} {'RTF@250Hz':>9} | {'cpu steps/s':>11} {'cpu ms/step':>11} "
+          f"{'cpu RTF':>8} | {'vehicle-steps/s':>15}")
     for n in sizes:
-        rate, ms, rtf = bench(n, args.seconds)
-        print(f"{n:>6} {rate:>10.0f} {ms:>9.3f} {rtf:>10.2f} {rate * n:>16.0f}")
+        wall, cpu = bench(n, args.seconds)
+        print(f"{n:>6} {1 / wall:>9.0f} {wall * 1e3:>8.3f} {dt / wall:>9.2f} | {1 / cpu:>11.0f} {cpu * 1e3:>11.3f} "
+              f"{dt / cpu:>8.2f} | {n / wall:>15.0f}")
 
 
 if __name__ == "__main__":
