@@ -1,10 +1,11 @@
 """PX4-like cascaded multicopter controller for N vehicles at once (NED, body FRD).
 
 position P -> velocity PID (+ velocity and acceleration feed-forward) -> acceleration
--> thrust vector with tilt limit and vertical priority -> attitude (quaternion-free,
-PX4's tilt-priority quaternion error) -> body-rate PID -> mixer with saturation -> motor commands.
+-> thrust vector with tilt limit and vertical priority -> attitude (PX4's tilt-priority
+quaternion error) -> body-rate PID -> mixer with saturation -> motor commands.
 
-The hover thrust (MPC_THR_HOVER) is taken from the airframe, as a tuned PX4 has it.
+The hover thrust (MPC_THR_HOVER) is taken from the airframe, as a tuned PX4 has it. D terms
+act on measured acceleration / angular acceleration, not on the error (no setpoint kick).
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ class ControllerGains:
     pos_p_z: float = 2.5  # MPC_Z_P, 1/s
     vel_p_xy: float = 9.0  # MPC_XY_VEL_P_ACC, 1/s
     vel_i_xy: float = 2.0  # MPC_XY_VEL_I_ACC, 1/s^2 (PX4 default 0.4 leaves a wind step ~15 s to trim out)
-    vel_d_xy: float = 0.1  # MPC_XY_VEL_D_ACC, s
+    vel_d_xy: float = 0.1  # MPC_XY_VEL_D_ACC, s (on measured acceleration)
     vel_p_z: float = 6.0  # MPC_Z_VEL_P_ACC, 1/s
     vel_i_z: float = 1.0  # MPC_Z_VEL_I_ACC, 1/s^2
     vel_d_z: float = 0.0  # MPC_Z_VEL_D_ACC, s
@@ -41,7 +42,7 @@ class ControllerGains:
     # same gains fit any airframe; PX4's MC_*RATE_* are in normalised torque instead.
     rate_p: tuple[float, float, float] = (30.0, 30.0, 10.0)  # 1/s
     rate_i: tuple[float, float, float] = (10.0, 10.0, 2.0)  # 1/s^2
-    rate_d: tuple[float, float, float] = (0.3, 0.3, 0.0)  # dimensionless (on measured rate)
+    rate_d: tuple[float, float, float] = (0.3, 0.3, 0.0)  # s (on measured angular acceleration)
     rate_i_max: float = 5.0  # cap on each rate integrator, rad/s^2
     # MC_ROLLRATE_MAX, MC_PITCHRATE_MAX, MC_YAWRATE_MAX in rad/s. Yaw is kept to what rotor drag
     # can stop within the yaw P zone (about 4 rad/s^2 of yaw authority at hover), else turns overshoot.
