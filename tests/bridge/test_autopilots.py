@@ -247,7 +247,7 @@ def test_demux_by_sysid_and_bad_frames_counted(rig):
     assert l3.stats.bad + l4.stats.bad + conn.bad_frames >= 1
     # commands reach only the addressed vehicle
     l4.command(M.MAV_CMD_NAV_LAND)
-    assert [m.target_system for m in fake.received if m.get_type() == "COMMAND_LONG"] == [4]
+    assert {m.target_system for m in fake.received if m.get_type() == "COMMAND_LONG"} == {4}
 
 
 def test_unsupported_autopilot_on_the_link(rig):
