@@ -3,10 +3,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from sim_vehicle.airframe import DEFAULT_AIRFRAME, Airframe
 from sim_vehicle.controller import CascadedController, ControllerGains, FlightLimits, SetpointBatch
-from sim_vehicle.physics import QuadFleet
+from sim_vehicle.physics import QuadFleet, quat_from_euler
 
 ALT = -10.0  # hover altitude, NED z
 
@@ -227,6 +230,16 @@ def test_motor_commands_stay_in_range_and_finite_after_a_motor_failure():
     assert abs(fleet.pos[1, 0] - 3.0) < 0.05  # ... and the healthy one is not affected
 
 
+def test_recovers_from_a_tumble_and_returns_to_its_position():
+    fleet, ctrl = hovering(3)
+    start = fleet.pos.copy()
+    fleet.quat[:] = quat_from_euler(np.array([1.0, 2.5, 3.1]), np.zeros(3), np.zeros(3))  # up to upside down
+    fleet.omega[:] = [5.0, 0.0, 2.0]
+    fly(fleet, ctrl, SetpointBatch.hold(start, np.zeros(3)), 6.0)
+    np.testing.assert_allclose(fleet.pos, start, atol=0.05)
+    assert fleet.tilt().max() < 0.01
+
+
 def test_empty_setpoint_brakes_to_a_stop():
     fleet, ctrl = hovering(1)
     fleet.vel[0] = [3.0, -2.0, 1.0]
@@ -263,3 +276,32 @@ def test_bad_limits_and_mismatched_sizes_are_rejected_at_update():
     ctrl.limits = FlightLimits.default(2)
     with pytest.raises(ValueError, match="setpoint n=3"):
         ctrl.update(fleet.t, fleet, SetpointBatch.empty(3))
+
+
+finite = dict(allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(euler=arrays(float, (3, 3), elements=st.floats(-3.1, 3.1, **finite)),
+       omega=arrays(float, (3, 3), elements=st.floats(-20, 20, **finite)),
+       vel=arrays(float, (3, 3), elements=st.floats(-30, 30, **finite)),
+       target=arrays(float, (3, 3), elements=st.floats(-1e5, 1e5, **finite)),
+       given_mask=arrays(bool, (3, 3, 3)),
+       yaw=arrays(float, 3, elements=st.floats(-10, 10, **finite)))
+def test_any_state_and_setpoint_gives_bounded_finite_motor_commands(euler, omega, vel, target, given_mask, yaw):
+    fleet = QuadFleet(3)
+    fleet.pos[:, 2] = ALT
+    fleet.on_ground[:] = False
+    fleet.quat[:] = quat_from_euler(euler[:, 0], euler[:, 1], euler[:, 2])
+    fleet.omega[:] = omega
+    fleet.vel[:] = vel
+    ctrl = CascadedController(3)
+    # each of pos / vel / acc given or not per entry: every PX4 type_mask combination
+    pos, v_sp, a_sp = (np.where(given_mask[k], target / (1, 100, 1000)[k], np.nan) for k in range(3))
+    sp = SetpointBatch(pos=pos, vel=v_sp, acc=a_sp, yaw=yaw, yaw_rate=np.full(3, np.nan))
+    for _ in range(20):
+        cmd = ctrl.update(fleet.t, fleet, sp)
+        assert cmd.shape == (3, 4)
+        assert np.all(np.isfinite(cmd)) and np.all((cmd >= 0) & (cmd <= 1))
+        fleet.step(cmd)
+    assert np.all(np.isfinite(fleet.pos)) and np.all(np.isfinite(ctrl.vel_int)) and np.all(np.isfinite(ctrl.rate_int))
