@@ -320,7 +320,7 @@ class Autopilot:
                 self.ext_active[i] = True   # GUIDED: a target sent during the climb takes over now
 
         # RTL legs: climb, return over home (the local origin), then land.
-        rtl = (self.mode == Mode.RTL) & self.armed & arrived
+        rtl = (self.mode == Mode.RTL) & self.armed & arrived & (np.linalg.norm(pos - self.goal, axis=1) < 0.5)
         for i in np.flatnonzero(rtl):
             if self.rtl_phase[i] == 0:
                 self.rtl_phase[i] = 1
@@ -328,6 +328,7 @@ class Autopilot:
                 self.speed[i] = min(5.0, self.limits.xy_vel_max[i])
             else:
                 self._enter_mode(i, Mode.LAND)
+                self.tgt[i, :2] = self.goal[i, :2] = 0.0     # land on home, not where the lag left it
 
         # Offboard setpoint loss (PX4) and GUIDED velocity/acceleration timeout (ArduPilot).
         age = t - self.ext_t

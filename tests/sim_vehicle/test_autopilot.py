@@ -64,7 +64,14 @@ class Rig:
         assert self.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
         amsl = self.ap.vehicle_home_lla[0, 2] + alt
         assert self.cmd(mav.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6, amsl) == mav.MAV_RESULT_ACCEPTED
-        self.run(8.0)
+        self.run_until(lambda: not self.ap.taking_off[0], 15.0)
+        self.run(0.5)
+
+    def run_until(self, done, max_seconds):
+        t_end = self.sim.fleet.t + max_seconds
+        while not done():
+            assert self.sim.fleet.t < t_end, "condition not reached in sim time"
+            self.run(0.1)
 
 
 # ---------------------------------------------------------------- personas --
@@ -228,8 +235,8 @@ def test_offboard_loss_land_option():
     assert rig.ap.mode_name(0) == "OFFBOARD"
     rig.run(0.4)
     assert rig.ap.mode_name(0) == "AUTO.LAND"
-    rig.run(10.0)
-    assert not rig.ap.armed[0] and rig.pos[2] == 0.0
+    rig.run_until(lambda: not rig.ap.armed[0], 15.0)
+    assert rig.pos[2] == 0.0
 
 
 def test_bad_setpoints_rejected_and_counted():
@@ -345,3 +352,71 @@ def test_config_errors_name_the_field():
                           (dict(signing_key=b"short"), "signing_key"), (dict(home=(95.0, 0.0, 0.0)), "home")):
         with pytest.raises(ValueError, match=field):
             SimConfig(**kwargs)
+
+
+def test_rtl_returns_home_and_lands():
+    rig = Rig("px4")
+    rig.takeoff(3.0)
+    rig.run(0.3, stream=lambda r: r.setpoint(pos=(6, -4, -3)))
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+    rig.run(6.0, stream=lambda r: r.setpoint(pos=(6, -4, -3)))
+    assert np.allclose(rig.pos, (6, -4, -3), atol=0.2)
+    rig.feed(mav.MAVLink_param_set_message(1, 1, b"RTL_RETURN_ALT", 5.0, mav.MAV_PARAM_TYPE_REAL32))
+    assert rig.cmd(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH) == mav.MAV_RESULT_ACCEPTED
+    top = []
+    rig.run_until(lambda: top.append(-rig.pos[2]) or rig.ap.mode_name(0) == "AUTO.LAND", 20.0)
+    assert max(top) == pytest.approx(5.0, abs=0.2)                    # climbed to RTL_RETURN_ALT first
+    rig.run_until(lambda: not rig.ap.armed[0], 20.0)
+    assert np.allclose(rig.pos, 0.0, atol=0.2)
+
+
+def test_set_mode_message_and_command_int():
+    rig = Rig("ardupilot")
+    rig.out.clear()
+    rig.feed(mav.MAVLink_set_mode_message(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4))
+    assert rig.ap.mode_name(0) == "GUIDED"
+    assert [m.result for _, m in rig.out if m.get_type() == "COMMAND_ACK"] == [mav.MAV_RESULT_ACCEPTED]
+    rig.feed(mav.MAVLink_set_mode_message(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3))     # AUTO: not emulated
+    assert rig.ap.mode_name(0) == "GUIDED" and rig.ap.commands_rejected[0] == 1
+    assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    rig.out.clear()
+    rig.feed(mav.MAVLink_command_int_message(1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT, mav.MAV_CMD_NAV_TAKEOFF, 0, 0,
+                                             0, 0, 0, NAN, 0, 0, 2.0))
+    assert [m.result for _, m in rig.out if m.get_type() == "COMMAND_ACK"] == [mav.MAV_RESULT_ACCEPTED]
+    rig.run_until(lambda: not rig.ap.taking_off[0], 10.0)
+    assert rig.pos[2] == pytest.approx(-2.0, abs=0.15)
+
+
+def test_ardupilot_request_data_stream():
+    rig = Rig("ardupilot")
+    rig.feed(mav.MAVLink_request_data_stream_message(1, 1, mav.MAV_DATA_STREAM_POSITION, 20, 1))
+    rig.feed(mav.MAVLink_request_data_stream_message(1, 1, mav.MAV_DATA_STREAM_EXTRA1, 0, 0))   # stop ATTITUDE
+    rig.out.clear()
+    for _ in range(250):
+        rig.sim.step(1, streams=True)
+    kinds = [m.get_type() for _, m in rig.out]
+    assert kinds.count("LOCAL_POSITION_NED") in (20, 21) and kinds.count("GLOBAL_POSITION_INT") in (20, 21)
+    assert kinds.count("ATTITUDE") == 0
+
+
+def test_ardupilot_gcs_heartbeat_loss_lands():
+    rig = Rig("ardupilot")
+    rig.feed(mav.MAVLink_param_set_message(1, 1, b"FS_GCS_ENABLE", 5.0, mav.MAV_PARAM_TYPE_INT8))
+    gcs_hb = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 4) == mav.MAV_RESULT_ACCEPTED
+    assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert rig.cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, 0, 0, 3.0) == mav.MAV_RESULT_ACCEPTED
+    rig.run(6.0, stream=lambda r: r.feed(gcs_hb))
+    assert rig.ap.mode_name(0) == "GUIDED"
+    rig.out.clear()
+    rig.run(5.5)                                                          # FS_GCS_TIMEOUT 5 s
+    assert rig.ap.mode_name(0) == "LAND" and any("GCS lost" in t for t in rig.texts())
+
+
+def test_px4_disarms_when_no_takeoff_after_arming():
+    rig = Rig("px4")
+    assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    rig.run(9.5)
+    assert rig.ap.armed[0]
+    rig.run(1.0)                                                          # COM_DISARM_PRFLT 10 s
+    assert not rig.ap.armed[0]
