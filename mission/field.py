@@ -7,7 +7,9 @@ Forces are accelerations on a unit-mass reference drone, ENU, force = -grad U:
   distance to the obstacle's cross-section outline at the drone's altitude; the force
   eta (Ko/rho - Ko/D_L) Ko/rho^2 points along the outward planar normal. rho is floored at
   RHO_MIN so the force stays finite; inside (rho <= 0) an extra inside_gain * |rho| outward push
-  (the paper's constant K_s potential inside gives no force, so it is not used).
+  (the paper's constant K_s potential inside gives no force, so it is not used). Above an
+  obstacle's top (rho then measured to the top, see Obstacles.planar) the repulsion fades
+  linearly to zero at top + vertical_margin.
 - vertical virtual field (ours; the paper names it without a formula):
       F_z = vertical_gain * max_o [ w_h * w_v * w_a ]
       w_h = clip(1 - rho_fp / D_L, 0, 1)^2     rho_fp: planar distance to the obstacle's footprint
@@ -16,7 +18,8 @@ Forces are accelerations on a unit-mass reference drone, ENU, force = -grad U:
       w_a = clip(u_goal . u_to_obstacle, 0, 1)  only while the obstacle is ahead (horizontally)
   so a drone approaching an obstacle it cannot get around climbs over it, and the push stops
   once it is above top + margin or has passed.
-- local minima: a drone is stalled when its speed < stall_speed, it is farther than
+- local minima: a drone is stalled when its speed (averaged over ~stall_time_s, so an
+  oscillation about the minimum counts) < stall_speed, it is farther than
   STALL_GOAL_DIST_M from its goal and its horizontal attraction and repulsion oppose (angle >
   120 deg). Stalled for stall_time_s -> the vortex of its nearest obstacle switches on, with a
   direction chosen once for the whole formation: pass on the side away from the obstacle centre
@@ -42,6 +45,7 @@ class Field:
         self.p = params
         self.obs = obstacles
         self.stall_time = np.zeros(n)               # s each drone has been stalled (full index)
+        self.v_avg = np.zeros((n, 3))               # velocity averaged over ~stall_time_s
         self.vortex = np.zeros(obstacles.n, int)    # per obstacle: 0 off, +1 / -1 direction
 
     def attractive(self, q: np.ndarray, goals: np.ndarray) -> np.ndarray:
@@ -65,6 +69,10 @@ class Field:
         rc = np.maximum(rho, RHO_MIN)
         mag = np.where(rho < p.d_l, p.eta * (p.ko / rc - p.ko / p.d_l) * p.ko / rc ** 2, 0.0)
         mag = mag + np.where(rho <= 0.0, p.inside_gain * -np.minimum(rho, 0.0), 0.0)
+        # above the top the repulsion fades out linearly over vertical_margin (continuous at the
+        # top, zero at top + margin, where the vertical field also ends)
+        above = q[:, 2:3] - self.obs.top(t)[None, :]
+        mag = mag * np.clip(1.0 - np.maximum(above, 0.0) / max(p.vertical_margin_m, 1e-9), 0.0, 1.0)
         out[:, :2] = (mag[..., None] * pq.normal).sum(axis=1)
         return out, rho, pq.normal
 
@@ -104,7 +112,10 @@ class Field:
         a_xy, r_xy = f_att[:, :2], f_rep[:, :2]
         opposing = (a_xy * r_xy).sum(axis=1) < STALL_COS * np.linalg.norm(a_xy, axis=1) * np.linalg.norm(r_xy, axis=1)
         far = np.linalg.norm(q - goals, axis=1) > STALL_GOAL_DIST_M
-        stalled = (np.linalg.norm(v, axis=1) < p.stall_speed_mps) & far & opposing & near.any(axis=1)
+        # averaged velocity: a formation oscillating in front of an obstacle is stalled too
+        self.v_avg[idx] += (v - self.v_avg[idx]) * min(dt / max(p.stall_time_s, dt), 1.0)
+        slow = np.linalg.norm(self.v_avg[idx], axis=1) < p.stall_speed_mps
+        stalled = slow & far & opposing & near.any(axis=1)
         self.stall_time[idx] = np.where(stalled, self.stall_time[idx] + dt, 0.0)
         triggered = self.stall_time[idx] >= p.stall_time_s
         if triggered.any():
@@ -133,3 +144,4 @@ class Field:
         mask = np.ones(self.stall_time.size, bool)
         mask[idx] = False
         self.stall_time[mask] = 0.0
+        self.v_avg[mask] = 0.0

@@ -126,13 +126,26 @@ class Obstacles:
         return axes, exists
 
     def planar(self, points: np.ndarray, t: float) -> PlanarQuery:
-        """Planar distance and outward normal to each cross-section at the points' altitudes."""
+        """Planar distance and outward normal to each cross-section at the points' altitudes.
+
+        Above an obstacle's top, rho is the distance to the top's outline (the apex point of an
+        ellipsoid or dome, the rim of a cylinder): hypot(planar distance to it, z - top). It
+        equals the cross-section distance at the top, so the repulsion fades with height instead
+        of vanishing in one step as the cross-section shrinks to nothing (a step the vehicles
+        would have to fly). Below the bottom (underground) rho is +inf.
+        """
         p = np.asarray(points, dtype=float)
         c = self.centers(t)
         axes, exists = self.cross_section(p[:, 2], t)
         d = p[:, None, :2] - c[None, :, :2]                           # (P, O, 2)
         rho, normal = self._ellipse_distance(d, np.where(exists[..., None], axes, 1.0))
-        rho = np.where(exists, rho, np.inf)
+        above = p[:, 2:3] - (c[None, :, 2] + self.radii[None, :, 2])   # (P, O) height over the top
+        rim = np.where(self.kind[None, :] == KINDS["cylinder"], self.radii[None, :, 0], 0.0)
+        planar_top = np.sqrt((d ** 2).sum(axis=2))
+        over = np.hypot(np.maximum(planar_top - rim, 0.0), above)
+        axis_normal = d / np.maximum(planar_top, 1e-12)[..., None]
+        normal = np.where((above > 0)[..., None], axis_normal, normal)
+        rho = np.where(exists, rho, np.where(above > 0, over, np.inf))
         return PlanarQuery(rho=rho, normal=normal, exists=exists)
 
     def footprint_planar(self, points: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
