@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim_vehicle.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
-from sim_vehicle.physics import QuadFleet, cross3, quat_conj, quat_mul, rotmat_to_quat
+from sim_vehicle.physics import QuadFleet, cross3, quat_conj, quat_from_euler, quat_mul
 
 _E3 = np.array([0.0, 0.0, 1.0])
 # Beyond this (m, m/s, m/s^2, rad, rad/s) a setpoint is garbage, and products of it could overflow to NaN.
@@ -243,11 +243,13 @@ class CascadedController:
         yaw_sp = np.where(np.isnan(sp.yaw), yaw_now, sp.yaw)
         yaw_rate_ff = np.nan_to_num(sp.yaw_rate, nan=0.0)
         body_z_sp = -_normalize(thrust_vec)
-        x_c = np.zeros((self.n, 3))
-        x_c[:, 0], x_c[:, 1] = np.cos(yaw_sp), np.sin(yaw_sp)
-        body_y_sp = _normalize(cross3(body_z_sp, x_c))
-        body_x_sp = cross3(body_y_sp, body_z_sp)
-        q_sp = rotmat_to_quat(np.stack([body_x_sp, body_y_sp, body_z_sp], axis=2))
+        # Attitude setpoint with that body z and ZYX yaw = yaw_sp exactly (so telemetry yaw matches
+        # the setpoint while tilted): roll/pitch from body z seen in the yaw-rotated frame.
+        c, s = np.cos(yaw_sp), np.sin(yaw_sp)
+        zx = c * body_z_sp[:, 0] + s * body_z_sp[:, 1]
+        zy = c * body_z_sp[:, 1] - s * body_z_sp[:, 0]
+        zz = body_z_sp[:, 2]  # > 0: the thrust vector always keeps an upward part
+        q_sp = quat_from_euler(np.arctan2(-zy, np.hypot(zx, zz)), np.arctan2(zx, zz), yaw_sp)
         rate_sp = self._attitude_rates(fleet.quat, rot[:, :, 2], body_z_sp, q_sp) \
             + yaw_rate_ff[:, None] * rot[:, 2, :]  # yaw-rate feed-forward is about world down, in body axes
         rate_sp = np.minimum(np.maximum(rate_sp, -self._rate_max), self._rate_max)

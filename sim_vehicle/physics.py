@@ -81,10 +81,12 @@ def quat_from_euler(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.
     cr, sr = np.cos(np.asarray(roll) / 2), np.sin(np.asarray(roll) / 2)
     cp, sp = np.cos(np.asarray(pitch) / 2), np.sin(np.asarray(pitch) / 2)
     cy, sy = np.cos(np.asarray(yaw) / 2), np.sin(np.asarray(yaw) / 2)
-    return np.stack([cr * cp * cy + sr * sp * sy,
-                     sr * cp * cy - cr * sp * sy,
-                     cr * sp * cy + sr * cp * sy,
-                     cr * cp * sy - sr * sp * cy], axis=-1)
+    q = np.empty(np.shape(cr) + (4,))
+    q[..., 0] = cr * cp * cy + sr * sp * sy
+    q[..., 1] = sr * cp * cy - cr * sp * sy
+    q[..., 2] = cr * sp * cy + sr * cp * sy
+    q[..., 3] = cr * cp * sy - sr * sp * cy
+    return q
 
 
 def quat_to_euler(q: np.ndarray) -> np.ndarray:
@@ -94,27 +96,6 @@ def quat_to_euler(q: np.ndarray) -> np.ndarray:
     pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
     yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return np.stack([roll, pitch, yaw], axis=-1)
-
-
-def rotmat_to_quat(r: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) rotation matrices -> (n, 4) unit quaternions [w, x, y, z] with w >= 0.
-
-    Each row picks the numerically best of the four standard formulas (Shepperd).
-    """
-    n = r.shape[0]
-    r00, r11, r22 = r[:, 0, 0], r[:, 1, 1], r[:, 2, 2]
-    d21, s21 = r[:, 2, 1] - r[:, 1, 2], r[:, 2, 1] + r[:, 1, 2]
-    d02, s02 = r[:, 0, 2] - r[:, 2, 0], r[:, 0, 2] + r[:, 2, 0]
-    d10, s10 = r[:, 1, 0] - r[:, 0, 1], r[:, 1, 0] + r[:, 0, 1]
-    cand = np.empty((4, n, 4))  # candidate k is exact when component k is the largest
-    cand[0] = np.column_stack([1 + r00 + r11 + r22, d21, d02, d10])
-    cand[1] = np.column_stack([d21, 1 + r00 - r11 - r22, s10, s02])
-    cand[2] = np.column_stack([d02, s10, 1 - r00 + r11 - r22, s21])
-    cand[3] = np.column_stack([d10, s02, s21, 1 - r00 - r11 + r22])
-    best = np.argmax(np.column_stack([r00 + r11 + r22, r00, r11, r22]), axis=1)
-    q = cand[best, np.arange(n)]
-    q /= np.sqrt(np.einsum("ni,ni->n", q, q))[:, None]
-    return q * np.where(q[:, :1] < 0, -1.0, 1.0)
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:

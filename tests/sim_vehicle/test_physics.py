@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 
 from sim_vehicle.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
-from sim_vehicle.physics import (QuadFleet, Wind, quat_from_euler, quat_to_euler, quat_to_rotmat,
-                                 rotmat_to_quat)
+from sim_vehicle.physics import QuadFleet, Wind, quat_from_euler, quat_to_euler, quat_to_rotmat
 
 G = GRAVITY_MPS2
 NO_DRAG = Airframe(drag_coeff_n_s_per_m=(0.0, 0.0, 0.0))
@@ -199,8 +198,8 @@ def test_euler_and_quaternion_conversions_round_trip():
     euler = np.column_stack([rng.uniform(-3, 3, 200), rng.uniform(-1.5, 1.5, 200), rng.uniform(-3.1, 3.1, 200)])
     q = quat_from_euler(euler[:, 0], euler[:, 1], euler[:, 2])
     np.testing.assert_allclose(quat_to_euler(q), euler, atol=1e-9)
-    q_back = rotmat_to_quat(quat_to_rotmat(q))
-    np.testing.assert_allclose(np.abs(np.einsum("ni,ni->n", q, q_back)), 1.0, atol=1e-12)
+    rot = quat_to_rotmat(q)
+    np.testing.assert_allclose(np.einsum("nji,njk->nik", rot, rot), np.broadcast_to(np.eye(3), rot.shape), atol=1e-12)
     fleet = QuadFleet(200)
     fleet.quat[:] = q
     np.testing.assert_allclose(fleet.euler(), euler, atol=1e-9)
