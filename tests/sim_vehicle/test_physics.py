@@ -116,27 +116,30 @@ def test_vectorised_fleet_of_five_equals_five_single_runs():
     rng = np.random.default_rng(7)
     cmds = rng.uniform(0.4, 0.6, size=(400, 5, 4))
     start = rng.uniform(-3, 3, size=(5, 3)) + [0, 0, -50.0]
-    wind = Wind(mean_ned_mps=(1.0, -2.0, 0.3), gust_std_mps=1.5)
-    fleet = airborne(5, wind=wind, seed=3)
+    fleet = airborne(5)
     fleet.pos[:] = start
     for c in cmds:
         fleet.step(c)
     for i in range(5):
-        # a single vehicle with the same index sees the same gusts as row i of the fleet
-        single = airborne(i + 1, wind=wind, seed=3)
-        single.pos[:] = start[: i + 1]
+        single = airborne(1)
+        single.pos[:] = start[i]
         for c in cmds:
-            single.step(c[: i + 1])
-        np.testing.assert_allclose(single.pos[i], fleet.pos[i], rtol=0, atol=1e-12)
-        np.testing.assert_allclose(single.quat[i], fleet.quat[i], rtol=0, atol=1e-12)
-    solo = airborne(1)
-    solo.pos[:] = start[:1]
-    solo_wind = airborne(1, wind=wind, seed=3)
-    solo_wind.pos[:] = start[:1]
-    for c in cmds:
-        solo.step(c[:1])
-        solo_wind.step(c[:1])
-    assert not np.allclose(solo.pos, solo_wind.pos)  # the wind was really there
+            single.step(c[i:i + 1])
+        np.testing.assert_allclose(single.pos[0], fleet.pos[i], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(single.vel[0], fleet.vel[i], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(single.quat[0], fleet.quat[i], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(single.omega[0], fleet.omega[i], rtol=0, atol=1e-12)
+
+
+def test_a_vehicles_gusts_do_not_depend_on_the_fleet_size():
+    wind = Wind(mean_ned_mps=(1.0, -2.0, 0.3), gust_std_mps=1.5)
+    hover = np.full(4, DEFAULT_AIRFRAME.hover_command)
+    big, small, calm = airborne(5, wind=wind, seed=3), airborne(2, wind=wind, seed=3), airborne(2)
+    for _ in range(400):
+        for f in (big, small, calm):
+            f.step(np.tile(hover, (f.n, 1)))
+    np.testing.assert_allclose(small.pos, big.pos[:2], rtol=0, atol=1e-12)
+    assert not np.allclose(small.pos, calm.pos, atol=0.1)  # the wind was really there
 
 
 def test_disarmed_vehicle_sits_on_the_ground_without_sinking_or_sliding():
