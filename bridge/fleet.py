@@ -39,6 +39,9 @@ class VehicleLinkLike(Protocol):
     events: list
     stats: object
 
+    pos_clock_s: float   # vehicle clock of the latest position sample
+    lost: bool
+
     def telemetry(self) -> Telemetry: ...
     def sample_at(self, clock_s: float) -> tuple[np.ndarray, np.ndarray, float, float]: ...
     def add_listener(self, cv: threading.Condition) -> None: ...
@@ -149,7 +152,8 @@ class LinkFleet:
         self._cv = threading.Condition()
         for link in self.links:
             link.add_listener(self._cv)
-        self._pool = ThreadPoolExecutor(max_workers=min(16, self.n), thread_name_prefix="fleet")
+        # one worker per vehicle (up to 128): PX4 disarms a vehicle left armed on the ground too long
+        self._pool = ThreadPoolExecutor(max_workers=min(128, self.n), thread_name_prefix="fleet")
 
     # ------------------------------------------------------------------ setup
     def _each(self, step: str, fn) -> None:
@@ -235,7 +239,7 @@ class LinkFleet:
             vel[i] = v
             tilt[i] = a
             fresh = math.isfinite(clock) and target - clock <= self.stale_s
-            healthy[i] = (fresh and not link.telemetry().lost and bool(np.all(np.isfinite(p)))
+            healthy[i] = (fresh and not link.lost and bool(np.all(np.isfinite(p)))
                           and bool(np.all(np.isfinite(v))) and math.isfinite(a))
         for i in np.flatnonzero(~healthy & ~self._lost_marked):
             self._lost_marked[i] = True
@@ -268,13 +272,13 @@ class LinkFleet:
         best = -math.inf
         with self._cv:
             while True:
-                tels = [link.telemetry() for link in self.links]
-                mts = np.array([tel.pos_clock_s for tel in tels]) - self.t0_boot_s
+                # cheap reads, no snapshots: this runs on every position sample of every vehicle
+                mts = np.array([link.pos_clock_s for link in self.links]) - self.t0_boot_s
                 mts = np.where(np.isfinite(mts), mts, -np.inf)
                 lead = float(np.max(mts))
                 # not waited for: lost vehicles and those lagging the leader by more than stale_s
-                behind = [(i, float(mts[i])) for i, tel in enumerate(tels)
-                          if not tel.lost and mts[i] < t - 1e-6 and lead - mts[i] <= self.stale_s]
+                behind = [(i, float(mts[i])) for i, link in enumerate(self.links)
+                          if not link.lost and mts[i] < t - 1e-6 and lead - mts[i] <= self.stale_s]
                 if not behind:
                     break
                 progress = min(mt for _, mt in behind)

@@ -266,6 +266,10 @@ class VehicleLink:
             if handler is not None:
                 handler(self, msg)
             self._cv.notify_all()
+        if mtype == "LOCAL_POSITION_NED":  # what fleet waiters wait for; not every frame
+            self._notify_listeners()
+
+    def _notify_listeners(self) -> None:
         for cv in self._listeners:
             with cv:
                 cv.notify_all()
@@ -360,6 +364,11 @@ class VehicleLink:
                 self._lost = True
                 self._event("lost", f"no HEARTBEAT for {now - self._last_hb:.1f} s")
                 self._cv.notify_all()
+                lost = True
+            else:
+                lost = False
+        if lost:
+            self._notify_listeners()
 
     # ------------------------------------------------------------------ state
     def telemetry(self) -> Telemetry:
@@ -389,6 +398,15 @@ class VehicleLink:
         if pos is None:
             return np.full(3, np.nan), np.full(3, np.nan), math.nan, math.nan
         return ned_to_enu(pos[1]), ned_to_enu(pos[2]), (att[1] if att else math.nan), pos[0]
+
+    @property
+    def pos_clock_s(self) -> float:
+        """Vehicle clock of the latest LOCAL_POSITION_NED (cheap: no snapshot)."""
+        return self._pos_clock
+
+    @property
+    def lost(self) -> bool:
+        return self._lost
 
     @property
     def streaming(self) -> bool:
@@ -683,6 +701,25 @@ _HANDLERS: dict[str, Callable[[VehicleLink, object], None]] = {
 }
 
 
+def parse_datagram(mav, data: bytes) -> list | None:
+    """The frames of one UDP datagram; None if some of it was unusable (then counted as bad).
+
+    A datagram never continues in the next one, so an incomplete frame left at its end (junk
+    that looked like a header) is dropped instead of swallowing the next datagram's frames.
+    """
+    try:
+        msgs = mav.parse_buffer(data) or []
+    except Exception:  # robust_parsing makes this rare; never let it escape the receive loop
+        msgs = None
+    if mav.buf_len() > 0:
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        if msgs is not None:
+            msgs.append(mavlink.MAVLink_bad_data(b"", "incomplete frame at the end of a datagram"))
+    return msgs
+
+
 class MavConnection:
     """One pymavlink connection, one receive thread, demultiplexed by source system id."""
 
@@ -804,11 +841,10 @@ class MavConnection:
                 self._dispatch(msg, None)
 
     def _feed(self, data: bytes, addr) -> None:
-        try:
-            msgs = self.mav.parse_buffer(data) or []
-        except Exception:
-            msgs = []
+        msgs = parse_datagram(self.mav, data)
+        if msgs is None:
             self._bad(addr)
+            return
         for m in msgs:
             self._dispatch(m, addr)
 

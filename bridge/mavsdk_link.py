@@ -43,7 +43,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from bridge.autopilots import AutopilotStrategy, UnsupportedAutopilot, strategy_for  # noqa: E402
 from bridge.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
 from bridge.link import (_HISTORY, CommandError, Event, LinkConfig, LinkError, LinkStats,  # noqa: E402
-                         LinkTimeout, Telemetry, _tilt)
+                         LinkTimeout, Telemetry, _tilt, parse_datagram)
 from bridge.tlog import TlogWriter  # noqa: E402
 
 # MAVSDK logs every STATUSTEXT and discovery at debug/info level to stdout; keep warnings and errors
@@ -178,7 +178,8 @@ class MavsdkLink:
             with self._cv:
                 cb(item)
                 self._cv.notify_all()
-            self._notify()
+            if cb == self._on_pv:  # what fleet waiters wait for
+                self._notify()
 
     def _notify(self):
         for cv in self._listeners:
@@ -224,11 +225,10 @@ class MavsdkLink:
                 self._check_lost(now)
 
     def _tap_frames(self, data: bytes) -> None:
-        try:
-            msgs = self._parser.parse_buffer(data) or []
-        except Exception:  # never let a malformed datagram stop the tap
-            msgs = []
+        msgs = parse_datagram(self._parser, data)
+        if msgs is None:
             self.stats.bad += 1
+            msgs = []
         for m in msgs:
             if m.get_type() == "BAD_DATA":
                 self.stats.bad += 1
@@ -240,7 +240,6 @@ class MavsdkLink:
             with self._cv:
                 self._tap_one(m)
                 self._cv.notify_all()
-        self._notify()
 
     def _tap_one(self, m) -> None:
         self.stats.received += 1
@@ -286,6 +285,8 @@ class MavsdkLink:
                 self._lost = True
                 self._event("lost", f"no HEARTBEAT for {now - self._last_hb:.1f} s")
                 self._cv.notify_all()
+        if self._lost:
+            self._notify()
 
     # ------------------------------------------------------------------ telemetry callbacks (under _cv)
     def _event(self, name: str, detail: str = "") -> None:
@@ -400,6 +401,14 @@ class MavsdkLink:
     def _last_text(self, since: float = -math.inf) -> str:
         texts = [t for (ts, _, t) in list(self.statustext) if ts >= since]
         return f"; vehicle said: {texts[-1]!r}" if texts else ""
+
+    @property
+    def pos_clock_s(self) -> float:
+        return self._pos_clock
+
+    @property
+    def lost(self) -> bool:
+        return self._lost
 
     @property
     def streaming(self) -> bool:
