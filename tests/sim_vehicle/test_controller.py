@@ -160,6 +160,11 @@ def test_velocity_only_and_yaw_rate_setpoints():
     np.testing.assert_allclose(fleet.vel[0], [1.0, -2.0, 0.5], atol=0.03)
     # yaw rate about world down; with the vehicle nearly level that is body z
     assert fleet.omega[0, 2] == pytest.approx(0.5, abs=0.02)
+    # the exposed loop outputs: rate setpoint carries the feed-forward, and at constant velocity
+    # the acceleration setpoint is just the drag being fed forward
+    assert ctrl.rate_sp[0, 2] == pytest.approx(0.5, abs=0.02)
+    drag_acc = np.array(DEFAULT_AIRFRAME.drag_coeff_n_s_per_m) / DEFAULT_AIRFRAME.mass_kg * [1.0, -2.0, 0.5]
+    np.testing.assert_allclose(ctrl.acc_sp[0], drag_acc, atol=0.1)
 
 
 def test_acceleration_only_setpoint_gives_that_acceleration():
