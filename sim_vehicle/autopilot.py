@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import common as mav
 from bridge.frames import ned_offset_to_geodetic
 from sim_vehicle.controller import FlightLimits, SetpointBatch
 from sim_vehicle.params import ParamStore, decode_value, encode_value
-from sim_vehicle.personas import HOLDING_MODES, Action, Mode, Persona, SetpointError
+from sim_vehicle.personas import Action, Mode, Persona, SetpointError
 
 FORCE_MAGIC = 21196          # COMPONENT_ARM_DISARM param2: force (skip checks)
 IDLE_THROTTLE = 0.05         # motor command of an armed vehicle waiting on the ground
@@ -109,8 +109,7 @@ class Autopilot:
         self.t = 0.0
 
         self.params = ParamStore(n, persona.params)
-        sysid_param = {"px4": "MAV_SYS_ID", "ardupilot": "SYSID_THISMAV"}[persona.name]
-        self.params.values[:, self.params.index[sysid_param]] = self.sysids
+        self.params.values[:, self.params.index[persona.sysid_param]] = self.sysids
         self._apply_limits()
 
         self.armed = np.zeros(n, bool)
@@ -292,7 +291,7 @@ class Autopilot:
             self.text(i, "Landing detected", mav.MAV_SEVERITY_INFO)
 
         # Auto-disarm: after landing (flew) or when it never took off after arming.
-        land_delay, preflight_delay = self._disarm_delays()
+        land_delay, preflight_delay = self.persona.disarm_delays(self.params, self.mode)
         since = np.where(self.flying, t - self.landed_since, t - np.maximum(self.armed_at, self.landed_since))
         due = self.armed & self.landed & ~self.taking_off & (since >= np.where(self.flying, land_delay, preflight_delay))
         for i in np.flatnonzero(due):
@@ -315,7 +314,9 @@ class Autopilot:
             self.taking_off[i] = False
             self.text(i, "Takeoff complete", mav.MAV_SEVERITY_INFO)
             if self.mode[i] == Mode.TAKEOFF:
+                reached = self.goal[i].copy()
                 self._enter_mode(i, Mode.LOITER)
+                self.tgt[i] = self.goal[i] = reached    # hold the takeoff point, not where it was
             elif self.ext_t[i] > self.takeoff_started[i]:
                 self.ext_active[i] = True   # GUIDED: a target sent during the climb takes over now
 
@@ -365,18 +366,6 @@ class Autopilot:
         for i in np.flatnonzero((self.remaining < LOW_BATTERY) & ~self.low_batt_warned):
             self.low_batt_warned[i] = True
             self.text(i, f"Low battery: {100 * self.remaining[i]:.0f}% remaining", mav.MAV_SEVERITY_WARNING)
-
-    def _disarm_delays(self) -> tuple[np.ndarray, np.ndarray]:
-        land = self._si("disarm_land")
-        pre = self._si("disarm_preflight")
-        if self.persona.name == "ardupilot":
-            # ArduPilot disarms as soon as LAND touches down; DISARM_DELAY 0 means never otherwise
-            land = np.where(self.mode == Mode.LAND, 0.0, np.where(land > 0, land, np.inf))
-            pre = np.where(pre > 0, pre, np.inf)
-        else:
-            land = np.where(land >= 0, land, np.inf)
-            pre = np.where(pre >= 0, pre, np.inf)
-        return land, pre
 
     def setpoints(self) -> tuple[SetpointBatch, np.ndarray]:
         """Controller setpoints and (n,) motor override (NaN = use the controller's output)."""
@@ -436,7 +425,7 @@ class Autopilot:
                 self._on_param(i, msg, kind, src)
         elif kind == "TIMESYNC" and msg.tc1 == 0:
             self.send(i, mav.MAVLink_timesync_message(int(self.t * 1e9), msg.ts1))
-        elif kind == "REQUEST_DATA_STREAM" and self.persona.name == "ardupilot":
+        elif kind == "REQUEST_DATA_STREAM" and self.persona.data_streams:
             if self._for_me(i, msg.target_system):
                 self._on_request_data_stream(i, msg)
 
@@ -451,8 +440,8 @@ class Autopilot:
         except SetpointError as e:
             self._reject_setpoint(i, str(e))
             return
-        if self.persona.external_mode == Mode.GUIDED and self.mode[i] != Mode.GUIDED:
-            self._reject_setpoint(i, "not in GUIDED")
+        if not self.persona.setpoints_any_mode and self.mode[i] != self.persona.external_mode:
+            self._reject_setpoint(i, f"not in {self.persona.mode_name(self.persona.external_mode)}")
             return
         p = np.array([m.x, m.y, m.z]) if use.pos else np.full(3, np.nan)
         v = np.array([m.vx, m.vy, m.vz]) if use.vel else np.full(3, np.nan)
@@ -568,15 +557,15 @@ class Autopilot:
     def _cmd_takeoff(self, i: int, param7: float) -> int:
         if not self.armed[i]:
             raise CommandRejected("Takeoff denied: not armed")
-        if self.persona.name == "ardupilot":
-            if self.mode[i] != Mode.GUIDED:
-                raise CommandRejected("Takeoff denied: not in GUIDED")
+        if self.persona.takeoff_in_external_mode:
+            if self.mode[i] != self.persona.external_mode:
+                raise CommandRejected(f"Takeoff denied: not in {self.persona.mode_name(self.persona.external_mode)}")
             if not self.landed[i]:
                 raise CommandRejected("Takeoff denied: already flying", FAILED)
         alt = self.persona.takeoff_altitude(param7, float(self.vehicle_home_lla[i, 2]), float(self._si("takeoff_alt")[i]))
         if not (math.isfinite(alt) and 0.0 < alt <= MAX_TAKEOFF_M):
             raise CommandRejected(f"Takeoff denied: altitude {alt:g} m not in (0, {MAX_TAKEOFF_M:g}]")
-        if self.persona.name == "ardupilot":
+        if self.persona.takeoff_in_external_mode:
             self._hold_here(i)
             self.ext_active[i] = False
             self._start_takeoff(i, alt)
@@ -637,7 +626,7 @@ class Autopilot:
             try:
                 if not self._from_controller(i, src):
                     raise ValueError(f"PARAM_SET from sysid {src} ignored")
-                if name in ("MAV_SYS_ID", "SYSID_THISMAV"):
+                if name == self.persona.sysid_param:
                     raise ValueError(f"{name} is read only here")
                 value = decode_value(m.param_value, self.params.defs[k], self.persona.bytewise)
                 self.params.set(i, name, value)

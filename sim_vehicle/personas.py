@@ -33,9 +33,6 @@ class Mode(IntEnum):
     BRAKE = 9
 
 
-HOLDING_MODES = (Mode.MANUAL, Mode.ALTCTL, Mode.POSCTL, Mode.LOITER, Mode.BRAKE)
-
-
 class Action(IntEnum):
     """What a failsafe or a fence breach does."""
     NONE = 0
@@ -116,6 +113,10 @@ class Persona(ABC):
     armable_modes: frozenset
     frames: dict[int, FrameRule]
     setpoints_need_takeoff: bool   # ArduPilot flies GUIDED setpoints only after NAV_TAKEOFF
+    takeoff_in_external_mode: bool  # ArduPilot: NAV_TAKEOFF only in GUIDED, on the ground, stays GUIDED
+    data_streams: bool             # honours REQUEST_DATA_STREAM (ArduPilot)
+    setpoints_any_mode: bool       # PX4 takes setpoints in any mode (the stream must precede OFFBOARD)
+    sysid_param: str
 
     def si(self, store: ParamStore, key: str) -> np.ndarray:
         entry = self.si_map[key]
@@ -172,6 +173,10 @@ class Persona(ABC):
     @abstractmethod
     def gcs_loss(self, store: ParamStore) -> tuple[np.ndarray, np.ndarray]:
         """(n,) GCS heartbeat timeout (s, inf = off) and Action."""
+
+    @abstractmethod
+    def disarm_delays(self, store: ParamStore, mode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) auto-disarm delays (s, inf = never): landed after a flight, and armed without taking off."""
 
 
 def _lookup(table: tuple[Action, ...], values: np.ndarray) -> np.ndarray:
@@ -241,6 +246,10 @@ class PX4(Persona):
     armable_modes = frozenset(Mode) - {Mode.RTL, Mode.LAND}
     frames = {mav.MAV_FRAME_LOCAL_NED: FrameRule(False, False), mav.MAV_FRAME_BODY_NED: FrameRule(False, True)}
     setpoints_need_takeoff = False
+    takeoff_in_external_mode = False
+    data_streams = False
+    setpoints_any_mode = True
+    sysid_param = "MAV_SYS_ID"
 
     def encode_mode(self, mode):
         return px4_custom_mode(*_PX4_ENC[mode])
@@ -284,6 +293,10 @@ class PX4(Persona):
     def gcs_loss(self, store):
         n = store.values.shape[0]
         return np.full(n, np.inf), np.full(n, int(Action.NONE))
+
+    def disarm_delays(self, store, mode):
+        land, pre = store.col("COM_DISARM_LAND"), store.col("COM_DISARM_PRFLT")
+        return np.where(land >= 0, land, np.inf), np.where(pre >= 0, pre, np.inf)
 
 
 # ---------------------------------------------------------- ArduPilot ----
@@ -338,6 +351,10 @@ class ArduPilot(Persona):
     frames = {mav.MAV_FRAME_LOCAL_NED: FrameRule(False, False), mav.MAV_FRAME_LOCAL_OFFSET_NED: FrameRule(True, False),
               mav.MAV_FRAME_BODY_NED: FrameRule(True, True), mav.MAV_FRAME_BODY_OFFSET_NED: FrameRule(True, True)}
     setpoints_need_takeoff = True
+    takeoff_in_external_mode = True
+    data_streams = True
+    setpoints_any_mode = False
+    sysid_param = "SYSID_THISMAV"
 
     def encode_mode(self, mode):
         return _AP_ENC[Mode.GUIDED if mode == Mode.TAKEOFF else mode]
@@ -379,6 +396,12 @@ class ArduPilot(Persona):
         en = store.col("FS_GCS_ENABLE")
         act = _lookup((Action.NONE, Action.RTL, Action.RTL, Action.RTL, Action.RTL, Action.LAND), en)
         return np.where(en > 0, store.col("FS_GCS_TIMEOUT"), np.inf), act
+
+    def disarm_delays(self, store, mode):
+        # LAND disarms on touchdown; otherwise DISARM_DELAY, where 0 means never
+        delay = store.col("DISARM_DELAY")
+        delay = np.where(delay > 0, delay, np.inf)
+        return np.where(mode == Mode.LAND, 0.0, delay), delay
 
 
 PERSONAS: dict[str, type[Persona]] = {"px4": PX4, "ardupilot": ArduPilot}
