@@ -2,6 +2,9 @@
 
 The vehicles use the PX4 SITL port layout (vehicle i sends to base+i, listens on base+40+i,
 system id i+1), ``vehicles_per_process`` to a process, each process told its first instance.
+PX4's layout only holds 40 vehicles (vehicle 40 would send to vehicle 0's listen port), so larger
+fleets listen from base+N on instead; the coordinator answers the address it hears from, so it
+never needs the listen ports.
 """
 from __future__ import annotations
 
@@ -12,6 +15,9 @@ import sys
 from dataclasses import dataclass
 
 from mission.config import Scenario
+
+
+PX4_LISTEN_OFFSET = 40
 
 
 @dataclass(frozen=True)
@@ -50,6 +56,8 @@ class SimVehicles:
             cmd = [sys.executable, "-m", "sim_vehicle", "--count", str(count), "--instance", str(first),
                    "--base-port", str(self.base_port), "--persona", sim.persona,
                    "--speedup", f"{self.speedup:g}", "--home", _fmt(sim.home), "--seed", str(self.scenario.seed)]
+            if n > PX4_LISTEN_OFFSET:
+                cmd += ["--listen-port", str(self.base_port + n)]
             for spawn in self.scenario.vehicles.spawn[first:first + count]:
                 cmd += ["--spawn", _fmt(spawn)]
             if any(sim.wind_enu_mps):
