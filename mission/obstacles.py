@@ -14,8 +14,8 @@ Distances:
   monotone, accurate near it). +inf where the obstacle has no cross-section at that altitude.
 - 3D signed distance to the surface (negative inside): exact for hemisphere and cylinder; for the
   ellipsoid the standard first-order estimate k0 (k0 - 1) / k1 with k0 = |p/r|, k1 = |p/r^2|
-  (exact for spheres and on the surface, a slight over/under-estimate away from it for elongated
-  ellipsoids: the paper's (5, 5, 30) one is within ~10 % at the clearances that matter).
+  (exact for spheres and on the surface; for the paper's elongated (5, 5, 30) ellipsoid it is
+  conservative at 0.2-3 m: a few % low on the sides, up to ~25 % low near the pointed top).
 Poses: constant velocity (centre + v t), or waypoints (t, x, y, z) linear between, held at the ends.
 """
 from __future__ import annotations
