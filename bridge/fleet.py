@@ -112,8 +112,7 @@ def open_links(endpoints: Sequence[str], count: int, *, backend: str = "pymavlin
             raise LinkError(f"system id(s) {sorted(dup)} heard on more than one endpoint")
         links.sort(key=lambda lk: lk.sysid)
         for link in links:
-            # the HEARTBEAT that made it "heard" may have preceded the link: wait for the next one
-            link.wait_heartbeat(max(1.0, deadline - time.monotonic()))
+            link.wait_heartbeat(max(1.0, deadline - time.monotonic()))  # raises for an unsupported autopilot
         return links[:count]
     except Exception:
         for c in conns:

@@ -744,6 +744,7 @@ class MavConnection:
         self._addr: dict[int, tuple] = {}          # sysid -> UDP address last heard from
         self._addr_sysid: dict[tuple, int] = {}
         self.heard: dict[int, int] = {}            # sysid -> HEARTBEAT.autopilot, for discovery
+        self._last_heartbeat: dict[int, object] = {}
         self.bad_frames = 0                        # malformed frames not attributable to a vehicle
         self.foreign_frames = 0                    # frames from sysids without a link
         self._heard_cv = threading.Condition()
@@ -758,7 +759,11 @@ class MavConnection:
             raise ValueError(f"system id must be 1..254, got {sysid}")
         link = self._links.get(sysid)
         if link is None:
-            link = self._links[sysid] = VehicleLink(self, sysid)
+            link = VehicleLink(self, sysid)
+            hb = self._last_heartbeat.get(sysid)
+            if hb is not None:
+                link._handle(hb)  # discovered already: start from its last HEARTBEAT, not the next
+            self._links[sysid] = link
         return link
 
     def discover(self, count: int, timeout_s: float) -> list[int]:
@@ -869,11 +874,12 @@ class MavConnection:
             self._addr_sysid[addr] = sysid
         if self.tlog is not None:
             self.tlog.write(msg.get_msgbuf())
-        if msg.get_type() == "HEARTBEAT" and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID \
-                and sysid not in self.heard:
-            with self._heard_cv:
-                self.heard[sysid] = msg.autopilot
-                self._heard_cv.notify_all()
+        if msg.get_type() == "HEARTBEAT" and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+            self._last_heartbeat[sysid] = msg
+            if sysid not in self.heard:
+                with self._heard_cv:
+                    self.heard[sysid] = msg.autopilot
+                    self._heard_cv.notify_all()
         link = self._links.get(sysid)
         if link is None:
             self.foreign_frames += 1

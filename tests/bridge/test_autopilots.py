@@ -280,3 +280,18 @@ def test_setpoint_frames_ned_and_masks(rig):
     assert (m.x, m.y, m.z, m.vx, m.vy, m.vz) == (2.0, 1.0, -3.0, 0.0, 0.5, 1.0)
     assert m.type_mask == 3520 and m.coordinate_frame == M.MAV_FRAME_LOCAL_NED and m.target_system == 1
     link.stop_streaming()
+
+
+def test_heartbeat_timeout_marks_lost_then_regained():
+    port = _free_port()
+    cfg = LinkConfig(heartbeat_timeout_s=0.3)
+    with MavConnection(f"udpin:127.0.0.1:{port}", cfg) as conn:
+        fake = FakeAutopilot(port)
+        try:
+            link = _linked(conn, fake)
+            link.wait_until(lambda t: t.lost, 3.0, "lost")     # no more heartbeats from the fake
+            fake.heartbeat(1)
+            link.wait_until(lambda t: not t.lost, 3.0, "regained")
+            assert [e.name for e in link.events if e.name in ("lost", "regained")] == ["lost", "regained"]
+        finally:
+            fake.close()
