@@ -46,6 +46,8 @@ def _overrides(args) -> dict:
         overrides["seed"] = args.seed
     if getattr(args, "duration", None) is not None:
         overrides["duration"] = args.duration
+    if getattr(args, "base_port", None) is not None:
+        overrides["sim.base_port"] = args.base_port
     return overrides
 
 
@@ -194,6 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--fast", action="store_true", help="in-process vehicle model, no network, as fast as possible")
     r.add_argument("--speedup", type=float, default=1.0, help="sim time / wall time for the spawned vehicles")
     r.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink", help="link implementation")
+    r.add_argument("--base-port", type=int, help="UDP base port of the spawned vehicles (default: the config's sim.base_port)")
     r.set_defaults(func=cmd_run)
 
     f = sub.add_parser("fly", help="fly a scenario with vehicles that are already running (nothing is spawned)")
