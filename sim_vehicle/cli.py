@@ -117,9 +117,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+_VECTOR_OPTIONS = ("--spawn", "--home", "--wind")
+
+
+def _attach_vectors(argv: list[str]) -> list[str]:
+    """'--spawn -3,6,0' -> '--spawn=-3,6,0': argparse would take '-3,6,0' for an option."""
+    out, it = [], iter(argv)
+    for arg in it:
+        nxt = next(it, None) if arg in _VECTOR_OPTIONS else None
+        out.append(f"{arg}={nxt}" if nxt is not None else arg)
+    return out
+
+
 def config_from_args(argv=None) -> SimConfig:
     p = build_parser()
-    a = p.parse_args(argv)
+    a = p.parse_args(_attach_vectors(sys.argv[1:] if argv is None else list(argv)))
     if a.spawn and len(a.spawn) != a.count:
         p.error(f"argument --spawn: given {len(a.spawn)} times, --count is {a.count}")
     try:

@@ -176,3 +176,18 @@ def test_port_in_use_is_a_clear_error(sim_vehicle):
     assert second.returncode == 1
     assert f"cannot listen on 127.0.0.1:{sim.listen_port(0)}" in second.stderr
     assert sim.process.poll() is None, "the running simulator was disturbed"
+
+
+def test_sigterm_stops_cleanly_with_counters(sim_vehicle):
+    sim = sim_vehicle(count=2, persona="px4", speedup=5.0)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.sendto(b"\xfd\x09garbage", ("127.0.0.1", sim.listen_port(1)))
+    gcs = MavClient(f"udpin:127.0.0.1:{sim.send_port(1)}")
+    gcs.wait_sim(0.5)   # the garbage was read by now: telemetry comes after it on the same loop
+    gcs.close()
+    raw.close()
+    sim.process.terminate()
+    assert sim.process.wait(timeout=10) == 0
+    gcs_lines = "\n".join(sim.output)
+    assert "sim-vehicle stopped" in gcs_lines
+    assert "vehicle 1: rx_datagrams=1 rx_ok=0 rx_bad=1" in gcs_lines, gcs_lines

@@ -12,6 +12,7 @@ mavsdk = pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.offboard import OffboardAsync  # noqa: E402
+from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
 from mavsdk.plugins.offboard import PositionNedYaw, VelocityNedYaw  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode, LandedState  # noqa: E402
@@ -109,3 +110,26 @@ async def _health_armable(tel):
 def test_mavsdk_flies_px4_persona(sim_vehicle):
     sim = sim_vehicle(count=1, persona="px4", speedup=5.0)
     asyncio.run(asyncio.wait_for(fly(sim.base_port), timeout=150))
+
+
+async def params(base_port: int):
+    """MAVSDK's parameter client agrees with the PX4 bytewise int encoding, and a set sticks."""
+    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(config) as sdk:
+        await sdk.add_any_connection(f"udpin://127.0.0.1:{base_port}")
+        system = await sdk.first_autopilot(timeout_s=15.0)
+        assert system is not None
+        param = ParamAsync(system)
+        assert await param.get_param_int("MAV_SYS_ID") == 1
+        assert await param.get_param_int("GF_ACTION") == 2
+        await param.set_param_int("COM_OBL_RC_ACT", 4)
+        assert await param.get_param_int("COM_OBL_RC_ACT") == 4
+        await param.set_param_float("MPC_XY_VEL_MAX", 3.5)
+        assert abs(await param.get_param_float("MPC_XY_VEL_MAX") - 3.5) < 1e-6
+        names = {p.name for p in (await param.get_all_params()).int_params}
+        assert {"COM_OBL_RC_ACT", "GF_ACTION", "MAV_SYS_ID"} <= names
+
+
+def test_mavsdk_params_bytewise(sim_vehicle):
+    sim = sim_vehicle(count=1, persona="px4", speedup=2.0)
+    asyncio.run(asyncio.wait_for(params(sim.base_port), timeout=60))

@@ -1,9 +1,12 @@
 """pymavlink flies the ArduPilot persona in GUIDED over loopback UDP; times are vehicle times."""
 import math
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 from simproc import MavClient
+
+from bridge.frames import geodetic_to_ned_offset, ned_to_enu
 
 pytestmark = pytest.mark.slow
 M = mavutil.mavlink
@@ -112,3 +115,25 @@ def test_param_changes_behaviour(sim_vehicle):
         assert 1.2 < top < 1.6, f"top speed {top:.2f} m/s with WPNAV_SPEED 150 cm/s"
     finally:
         gcs.close()
+
+
+def test_three_vehicles_in_one_process_ports_sysids_and_global_position(sim_vehicle):
+    spawns = [(0.0, 0.0, 0.0), (10.0, -4.0, 0.0), (-3.0, 6.0, 0.0)]
+    home = (47.0, 8.0, 500.0)
+    extra = ["--home", ",".join(map(str, home))]
+    for s in spawns:
+        extra += ["--spawn", ",".join(map(str, s))]
+    sim = sim_vehicle(count=3, persona="ardupilot", speedup=4.0, extra=extra)
+    for i, spawn in enumerate(spawns):
+        gcs = MavClient(f"udpin:127.0.0.1:{sim.send_port(i)}")
+        try:
+            gcs.wait(lambda: gcs.latest.get("GLOBAL_POSITION_INT") and gcs.latest.get("HOME_POSITION"), "positions")
+            g = gcs.latest["GLOBAL_POSITION_INT"]
+            assert g.get_srcSystem() == i + 1
+            ned = geodetic_to_ned_offset(*home, np.array([g.lat / 1e7, g.lon / 1e7, g.alt / 1e3]))
+            assert np.allclose(ned_to_enu(ned), spawn, atol=0.05)           # home + spawn + local (0, 0, 0)
+            assert gcs.pos() == (0.0, 0.0, 0.0)                             # own local origin at its spawn
+            h = gcs.latest["HOME_POSITION"]
+            assert abs(h.latitude - g.lat) <= 1 and abs(h.longitude - g.lon) <= 1
+        finally:
+            gcs.close()
