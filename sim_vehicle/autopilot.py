@@ -157,6 +157,7 @@ class Autopilot:
         self.interval = np.tile(self._default_interval, (n, 1))
         # stagger vehicles so a big fleet does not burst all its streams in the same step
         self.next_due = self._rng.uniform(0.0, 0.02, (n, 1)) + np.zeros((n, len(STREAM_NAMES)))
+        self._earliest_due = self.next_due.min()
         self._builders = {name: getattr(self, "_msg_" + name.lower()) for name in STREAM_NAMES}
         self._on_demand = dict(self._builders, AUTOPILOT_VERSION=self._msg_autopilot_version)
         self._snap_t = -1.0
@@ -590,6 +591,7 @@ class Autopilot:
         k = STREAM_NAMES.index(name)
         self.interval[i, k] = self._default_interval[k] if hz is None else (1.0 / hz if hz > 0 else np.inf)
         self.next_due[i, k] = self.t + (0.0 if np.isfinite(self.interval[i, k]) else np.inf)
+        self._earliest_due = min(self._earliest_due, self.next_due[i, k])
 
     def _on_request_data_stream(self, i: int, m):
         names = AP_STREAM_GROUPS.get(m.req_stream_id)
@@ -639,12 +641,12 @@ class Autopilot:
     # -------------------------------------------------------- telemetry ----
     def pump_streams(self, t: float):
         """Send every stream that is due at sim time t."""
-        due = self.next_due <= t
-        if not due.any():
+        if t < self._earliest_due:
             return
-        rows, cols = np.nonzero(due)
+        rows, cols = np.nonzero(self.next_due <= t)
         nxt = self.next_due[rows, cols] + self.interval[rows, cols]
         self.next_due[rows, cols] = np.where(nxt > t, nxt, t + self.interval[rows, cols])   # no catch-up bursts
+        self._earliest_due = self.next_due.min()
         for i, k in zip(rows.tolist(), cols.tolist()):
             self.send(i, self._build(i, STREAM_NAMES[k]))
 

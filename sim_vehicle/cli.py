@@ -89,7 +89,17 @@ _OPTION_OF_FIELD = {"count": "--count", "persona": "--persona", "base_port": "--
                     "speedup": "--speedup", "home": "--home", "spawns_enu": "--spawn", "signing_key": "--signing-key",
                     "gcs_sysid": "--gcs-sysid", "listen_base": "--listen-port", "target_base": "--target-port",
                     "wind_enu": "--wind", "gust_std": "--gust", "gps_noise": "--gps-noise", "rates_hz": "--rate",
-                    "seed": "--seed"}
+                    "motor_faults": "--motor-fail", "seed": "--seed"}
+
+
+def _motor_fault(text: str) -> tuple[int, int, float, float]:
+    parts = text.split(",")
+    try:
+        if len(parts) not in (3, 4):
+            raise ValueError
+        return int(parts[0]), int(parts[1]), float(parts[2]), float(parts[3]) if len(parts) == 4 else 0.0
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not VEHICLE,MOTOR,TIME[,HEALTH]") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -112,6 +122,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wind", type=_floats(3, "E,N,U (m/s)"), default=(0.0, 0.0, 0.0), help="constant wind E,N,U m/s")
     p.add_argument("--gust", type=_nonneg(10.0), default=0.0, help="gust standard deviation, m/s")
     p.add_argument("--gps-noise", type=_nonneg(50.0), default=0.0, help="telemetry position noise std, m")
+    p.add_argument("--motor-fail", type=_motor_fault, action="append", default=[], metavar="V,M,T[,H]",
+                   help="fault: vehicle V's (0-based in this process) motor M (1-4) drops to thrust fraction H "
+                        "(default 0) at sim time T s; repeatable")
     p.add_argument("--rate", type=_rate, action="append", default=[], help="stream rate NAME=HZ (e.g. ATTITUDE=50)")
     p.add_argument("--seed", type=_int_range(0, 2**31 - 1), default=0, help="random seed (gusts, noise)")
     return p
@@ -139,7 +152,8 @@ def config_from_args(argv=None) -> SimConfig:
                          speedup=a.speedup, home=a.home, spawns_enu=tuple(a.spawn), signing_key=a.signing_key,
                          gcs_sysid=a.gcs_sysid, listen_addr=a.listen_addr, target_addr=a.target_addr,
                          listen_base=a.listen_port, target_base=a.target_port, wind_enu=a.wind, gust_std=a.gust,
-                         gps_noise=a.gps_noise, rates_hz=tuple(a.rate), seed=a.seed)
+                         gps_noise=a.gps_noise, rates_hz=tuple(a.rate), motor_faults=tuple(a.motor_fail),
+                         seed=a.seed)
     except ValueError as e:
         field, _, why = str(e).partition(": ")
         p.error(f"argument {_OPTION_OF_FIELD.get(field, field)}: {why}")

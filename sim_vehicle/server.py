@@ -55,6 +55,8 @@ class SimConfig:
     gust_std: float = 0.0
     gps_noise: float = 0.0
     rates_hz: tuple[tuple[str, float], ...] = ()
+    # (vehicle index in this process, motor 1..4, sim time s, remaining thrust fraction 0..1)
+    motor_faults: tuple[tuple[int, int, float, float], ...] = ()
     physics_hz: float = 250.0
     autopilot_hz: float = 50.0
     seed: int = 0
@@ -104,6 +106,13 @@ class SimConfig:
                 bad("rates_hz", name, f"is not a stream ({', '.join(STREAM_NAMES)})")
             if not 0 <= hz <= self.physics_hz:
                 bad("rates_hz", (name, hz), f"rate must be in [0, {self.physics_hz:g}] Hz")
+        for fault in self.motor_faults:
+            if len(fault) != 4:
+                bad("motor_faults", fault, "must be VEHICLE,MOTOR,TIME[,HEALTH]")
+            v, motor, t_s, health = fault
+            if not (isinstance(v, int) and 0 <= v < self.count and isinstance(motor, int) and 1 <= motor <= 4
+                    and math.isfinite(t_s) and t_s >= 0 and 0 <= health <= 1):
+                bad("motor_faults", fault, f"needs vehicle 0..{self.count - 1}, motor 1..4, time >= 0, health in [0, 1]")
         if not 50 <= self.physics_hz <= 2000:
             bad("physics_hz", self.physics_hz, "must be in [50, 2000]")
         if not (1 <= self.autopilot_hz <= self.physics_hz):
@@ -175,6 +184,7 @@ class SimServer:
             self.autopilot.link_counters = [ep.counters for ep in self.endpoints]
         self._ap_every = max(1, round(c.physics_hz / c.autopilot_hz))
         self._sp, self._spin = self.autopilot.setpoints()
+        self._faults = sorted(c.motor_faults, key=lambda f: f[2])   # pending, earliest first
         self._stop = threading.Event()
         self.stats = LoopStats()
 
@@ -198,6 +208,10 @@ class SimServer:
                 ap.tick(f.t, f.dt * self._ap_every)
                 self._sp, self._spin = ap.setpoints()
                 self.controller.reset(~np.isnan(self._spin))
+            while self._faults and f.t >= self._faults[0][2]:
+                v, motor, _, health = self._faults.pop(0)
+                f.motor_health[v, motor - 1] = health
+                ap.text(v, f"Fault: motor {motor} at {100 * health:.0f}% thrust")
             cmd = self.controller.update(f.t, f, self._sp)
             cmd = np.where(np.isnan(self._spin)[:, None], cmd, self._spin[:, None])
             f.step(cmd)

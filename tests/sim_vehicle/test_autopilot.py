@@ -420,3 +420,13 @@ def test_px4_disarms_when_no_takeoff_after_arming():
     assert rig.ap.armed[0]
     rig.run(1.0)                                                          # COM_DISARM_PRFLT 10 s
     assert not rig.ap.armed[0]
+
+
+def test_motor_fault_at_sim_time():
+    rig = Rig("px4", motor_faults=((0, 3, 6.0, 0.0),))
+    rig.takeoff(3.0)
+    rig.run_until(lambda: rig.sim.fleet.t >= 6.1, 10.0)
+    assert rig.sim.fleet.motor_health[0].tolist() == [1.0, 1.0, 0.0, 1.0]
+    assert any("Fault: motor 3" in t for t in rig.texts())
+    rig.run(2.0)
+    assert rig.pos[2] > -2.0          # a quad on three motors cannot hold its altitude
