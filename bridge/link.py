@@ -201,7 +201,6 @@ class VehicleLink:
         self._att_hist: deque[tuple[float, float]] = deque(maxlen=_HISTORY)
         # telemetry cache (written by the receive thread under _cv)
         self._autopilot = "unknown"
-        self._base_mode = 0
         self._mode = "UNKNOWN"
         self._armed = False
         self._landed = "UNDEFINED"
@@ -289,7 +288,6 @@ class VehicleLink:
             except UnsupportedAutopilot as e:
                 self.strategy_error = e
                 self._event("unsupported", str(e))
-        self._base_mode = m.base_mode
         armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         if armed != self._armed:
             self._armed = armed
