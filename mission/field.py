@@ -9,7 +9,7 @@ Forces are accelerations on a unit-mass reference drone, ENU, force = -grad U:
   RHO_MIN so the force stays finite; inside (rho <= 0) an extra inside_gain * |rho| outward push
   (the paper's constant K_s potential inside gives no force, so it is not used). Above an
   obstacle's top (rho then measured to the top, see Obstacles.planar) the repulsion fades
-  linearly to zero at top + vertical_margin.
+  linearly to zero at top + vertical_margin / 2.
 - vertical virtual field (ours; the paper names it without a formula):
       F_z = vertical_gain * max_o [ w_h * w_v * w_a ]
       w_h = clip(1 - rho_fp / D_L, 0, 1)^2     rho_fp: planar distance to the obstacle's footprint
@@ -69,10 +69,12 @@ class Field:
         rc = np.maximum(rho, RHO_MIN)
         mag = np.where(rho < p.d_l, p.eta * (p.ko / rc - p.ko / p.d_l) * p.ko / rc ** 2, 0.0)
         mag = mag + np.where(rho <= 0.0, p.inside_gain * -np.minimum(rho, 0.0), 0.0)
-        # above the top the repulsion fades out linearly over vertical_margin (continuous at the
-        # top, zero at top + margin, where the vertical field also ends)
+        # above the top the repulsion fades out linearly (continuous at the top) and is gone at
+        # top + margin/2, below where the vertical field ends: a formation lifted over an obstacle
+        # is not held back by it
         above = q[:, 2:3] - self.obs.top(t)[None, :]
-        mag = mag * np.clip(1.0 - np.maximum(above, 0.0) / max(p.vertical_margin_m, 1e-9), 0.0, 1.0)
+        fade = 0.5 * max(p.vertical_margin_m, 1e-9)
+        mag = mag * np.clip(1.0 - np.maximum(above, 0.0) / fade, 0.0, 1.0)
         out[:, :2] = (mag[..., None] * pq.normal).sum(axis=1)
         return out, rho, pq.normal
 

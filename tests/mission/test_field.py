@@ -69,7 +69,7 @@ def test_vertical_field_near_ahead_below_top_only():
 
 def test_repulsion_above_top_fades_out():
     f = field(FieldParams(eta=100.0, vertical_margin_m=2.0), ELLIPSOID, n=3)
-    q = np.array([[21.0, 15.0, 29.9], [21.0, 15.0, 31.0], [21.0, 15.0, 32.5]])
+    q = np.array([[21.0, 15.0, 29.9], [21.0, 15.0, 30.5], [21.0, 15.0, 31.5]])
     rep = np.linalg.norm(f.repulsive(q, 0.0)[0], axis=1)
     assert rep[0] > rep[1] > 0 and rep[2] == 0.0
 
