@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import os
 import random
+import re
 import select
 import socket
 import subprocess
@@ -26,6 +27,10 @@ from pymavlink import mavutil
 READY_TIMEOUT_S = 15.0
 
 
+# sim-vehicle's startup line per vehicle
+_VEHICLE_LINE = re.compile(r"vehicle \d+: sysid (\d+) \S+ sends to [\d.]+:(\d+) listens on [\d.]+:(\d+)")
+
+
 @dataclass
 class SimProcess:
     base_port: int
@@ -33,11 +38,20 @@ class SimProcess:
     process: subprocess.Popen
     output: list[str]
 
-    def listen_port(self, i: int = 0) -> int:
-        return self.base_port + 40 + i
+    def _ports(self, i: int) -> tuple[int, int, int]:
+        """(sysid, send port, listen port) of the process's i-th vehicle, as it announced them
+        (so --instance / --target-port / --listen-port in extra are taken into account)."""
+        found = [m.groups() for m in map(_VEHICLE_LINE.match, self.output) if m]
+        return tuple(int(v) for v in found[i])
+
+    def sysid(self, i: int = 0) -> int:
+        return self._ports(i)[0]
 
     def send_port(self, i: int = 0) -> int:
-        return self.base_port + i
+        return self._ports(i)[1]
+
+    def listen_port(self, i: int = 0) -> int:
+        return self._ports(i)[2]
 
 
 def _ports_free(base: int, count: int) -> bool:
