@@ -39,7 +39,7 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # someone imported mavutil i
     mavutil.set_dialect(mavutil.current_dialect)
 mavlink = mavutil.mavlink
 
-_HISTORY = 256  # samples kept per vehicle (5 s at 50 Hz)
+_HISTORY = 4096  # samples kept per vehicle (80 s at 50 Hz): a coordinator lagging its vehicles still finds its instant
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
 _NAN3 = (math.nan, math.nan, math.nan)
 
@@ -59,6 +59,57 @@ class CommandError(LinkError):
 
 class LinkTimeout(LinkError):
     """A state the caller waited for was not reached in time."""
+
+
+class SampleRing:
+    """The last `size` samples (vehicle clock, values...) in a numpy ring, searchable by clock.
+
+    Clocks are kept non-decreasing: a sample older than the newest (a reordered datagram) is
+    dropped, and a clock that jumps back by more than 1 s (a reboot) restarts the ring.
+    """
+
+    def __init__(self, width: int, size: int = _HISTORY):
+        self._buf = np.full((size, width + 1), np.nan)
+        self._n = 0
+        self.dropped = 0
+
+    def append(self, clock: float, values) -> None:
+        size = len(self._buf)
+        if self._n:
+            newest = self._buf[(self._n - 1) % size, 0]
+            if clock < newest - 1.0:
+                self._n = 0            # reboot: the old clock means nothing any more
+            elif clock < newest:
+                self.dropped += 1
+                return
+        row = self._buf[self._n % size]
+        row[0] = clock
+        row[1:] = values
+        self._n += 1
+
+    def at(self, clock: float) -> np.ndarray | None:
+        """Copy of the latest row with row clock <= clock (1 us slack), or None."""
+        size, n, lim = len(self._buf), self._n, clock + 1e-6
+        if n == 0:
+            return None
+        if n <= size:
+            k = int(np.searchsorted(self._buf[:n, 0], lim, side="right")) - 1
+            return self._buf[k].copy() if k >= 0 else None
+        w = n % size               # oldest row; [0, w) holds the newest ones
+        if w and self._buf[0, 0] <= lim:
+            k = int(np.searchsorted(self._buf[:w, 0], lim, side="right")) - 1
+            return self._buf[k].copy()
+        k = int(np.searchsorted(self._buf[w:, 0], lim, side="right")) - 1
+        return self._buf[w + k].copy() if k >= 0 else None
+
+
+def sample_from(pos_hist: SampleRing, att_hist: SampleRing, clock_s: float):
+    """(pos_enu, vel_enu, tilt, sample clock) at clock_s from a link's two rings."""
+    pos = pos_hist.at(clock_s)
+    if pos is None:
+        return np.full(3, np.nan), np.full(3, np.nan), math.nan, math.nan
+    att = att_hist.at(clock_s)
+    return ned_to_enu(pos[1:4]), ned_to_enu(pos[4:7]), (float(att[1]) if att is not None else math.nan), float(pos[0])
 
 
 def _tilt(roll: float, pitch: float) -> float:
@@ -197,8 +248,8 @@ class VehicleLink:
         self._listeners: list[threading.Condition] = []
         self._last_seq: dict[int, int] = {}
         # recent samples by vehicle clock, so the fleet can sample every vehicle at one instant
-        self._pos_hist: deque[tuple[float, np.ndarray, np.ndarray]] = deque(maxlen=_HISTORY)
-        self._att_hist: deque[tuple[float, float]] = deque(maxlen=_HISTORY)
+        self._pos_hist = SampleRing(6)     # x y z vx vy vz NED
+        self._att_hist = SampleRing(1)     # tilt
         # telemetry cache (written by the receive thread under _cv)
         self._autopilot = "unknown"
         self._mode = "UNKNOWN"
@@ -302,11 +353,11 @@ class VehicleLink:
         self._pos_ned = np.array([m.x, m.y, m.z], dtype=float)
         self._vel_ned = np.array([m.vx, m.vy, m.vz], dtype=float)
         self._pos_clock = m.time_boot_ms * 1e-3
-        self._pos_hist.append((self._pos_clock, self._pos_ned, self._vel_ned))
+        self._pos_hist.append(self._pos_clock, (m.x, m.y, m.z, m.vx, m.vy, m.vz))
 
     def _on_attitude(self, m) -> None:
         self._att = (m.roll, m.pitch, m.yaw)
-        self._att_hist.append((m.time_boot_ms * 1e-3, _tilt(m.roll, m.pitch)))
+        self._att_hist.append(m.time_boot_ms * 1e-3, (_tilt(m.roll, m.pitch),))
 
     def _on_ext_state(self, m) -> None:
         landed = _LANDED.get(m.landed_state, "UNDEFINED")
@@ -389,13 +440,8 @@ class VehicleLink:
         The same rule as the tlog replay (1 us slack: clocks are whole milliseconds), so the
         live coordinator and a replay see identical data. NaNs if nothing that old is kept.
         """
-        lim = clock_s + 1e-6
         with self._cv:
-            pos = next((h for h in reversed(self._pos_hist) if h[0] <= lim), None)
-            att = next((h for h in reversed(self._att_hist) if h[0] <= lim), None)
-        if pos is None:
-            return np.full(3, np.nan), np.full(3, np.nan), math.nan, math.nan
-        return ned_to_enu(pos[1]), ned_to_enu(pos[2]), (att[1] if att else math.nan), pos[0]
+            return sample_from(self._pos_hist, self._att_hist, clock_s)
 
     @property
     def pos_clock_s(self) -> float:

@@ -42,8 +42,8 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from bridge.autopilots import AutopilotStrategy, UnsupportedAutopilot, strategy_for  # noqa: E402
 from bridge.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
-from bridge.link import (_HISTORY, CommandError, Event, LinkConfig, LinkError, LinkStats,  # noqa: E402
-                         LinkTimeout, Telemetry, _tilt, parse_datagram)
+from bridge.link import (CommandError, Event, LinkConfig, LinkError, LinkStats,  # noqa: E402
+                         LinkTimeout, SampleRing, Telemetry, _tilt, parse_datagram, sample_from)
 from bridge.tlog import TlogWriter  # noqa: E402
 
 # MAVSDK logs every STATUSTEXT and discovery at debug/info level to stdout; keep warnings and errors
@@ -99,8 +99,8 @@ class MavsdkLink:
         self._parser = mavlink.MAVLink(None)
         self._parser.robust_parsing = True
         self._last_seq: dict[tuple[int, int], int] = {}
-        self._pos_hist: deque = deque(maxlen=_HISTORY)
-        self._att_hist: deque = deque(maxlen=_HISTORY)
+        self._pos_hist = SampleRing(6)
+        self._att_hist = SampleRing(1)
         # cache
         self._mode, self._armed, self._landed = "UNKNOWN", False, "UNDEFINED"
         self._pos_ned, self._vel_ned = np.full(3, np.nan), np.full(3, np.nan)
@@ -301,13 +301,15 @@ class MavsdkLink:
         self._pos_ned = np.array([p.north_m, p.east_m, p.down_m], dtype=float)
         self._vel_ned = np.array([v.north_m_s, v.east_m_s, v.down_m_s], dtype=float)
         # stamped with the clock of the LOCAL_POSITION_NED the tap just passed to MAVSDK
-        self._pos_hist.append((self._pos_clock, self._pos_ned, self._vel_ned))
+        if math.isfinite(self._pos_clock):
+            self._pos_hist.append(self._pos_clock, (*self._pos_ned, *self._vel_ned))
 
     def _on_att(self, e) -> None:
         roll, pitch, yaw = (math.radians(e.roll_deg), math.radians(e.pitch_deg), math.radians(e.yaw_deg))
         self._att = (roll, pitch, yaw)
         clock = e.timestamp_us * 1e-6 if e.timestamp_us else self._clock
-        self._att_hist.append((clock, _tilt(roll, pitch)))
+        if math.isfinite(clock):
+            self._att_hist.append(clock, (_tilt(roll, pitch),))
 
     def _on_armed(self, armed: bool) -> None:
         if bool(armed) != self._armed:
@@ -351,13 +353,8 @@ class MavsdkLink:
                 last_heard=self._last_heard, lost=self._lost)
 
     def sample_at(self, clock_s: float):
-        lim = clock_s + 1e-6
         with self._cv:
-            pos = next((h for h in reversed(self._pos_hist) if h[0] <= lim), None)
-            att = next((h for h in reversed(self._att_hist) if h[0] <= lim), None)
-        if pos is None:
-            return np.full(3, np.nan), np.full(3, np.nan), math.nan, math.nan
-        return ned_to_enu(pos[1]), ned_to_enu(pos[2]), (att[1] if att else math.nan), pos[0]
+            return sample_from(self._pos_hist, self._att_hist, clock_s)
 
     def wait_until(self, pred, timeout_s: float, what: str) -> Telemetry:
         deadline = time.monotonic() + timeout_s

@@ -295,3 +295,19 @@ def test_heartbeat_timeout_marks_lost_then_regained():
             assert [e.name for e in link.events if e.name in ("lost", "regained")] == ["lost", "regained"]
         finally:
             fake.close()
+
+
+def test_sample_ring_lookup_wraparound_reorder_and_reboot():
+    from bridge.link import SampleRing
+    ring = SampleRing(1, size=8)
+    assert ring.at(1.0) is None
+    for k in range(20):                       # wraps: keeps k = 12..19, clocks 1.60 .. 1.95
+        ring.append(1.0 + 0.05 * k, (k,))
+    assert ring.at(1.6)[1] == 12
+    assert ring.at(1.625)[1] == 12 and ring.at(1.65)[1] == 13
+    assert ring.at(1.949)[1] == 18 and ring.at(1.951)[1] == 19 and ring.at(99.0)[1] == 19
+    assert ring.at(1.59) is None              # older than anything kept
+    ring.append(1.9, (-1,))                   # a reordered (older) sample is dropped
+    assert ring.dropped == 1 and ring.at(99.0)[1] == 19
+    ring.append(0.1, (7,))                    # the clock went back by > 1 s: a reboot
+    assert ring.at(0.1)[1] == 7 and ring.at(1.7) is not None and ring.at(1.7)[1] == 7
