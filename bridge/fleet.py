@@ -10,7 +10,9 @@ Time: each vehicle has its own clock (time_boot_ms). ``start_clock()`` records e
 clock t0_i; mission time for vehicle i is clock_i - t0_i. ``advance_to(t)`` returns once every
 healthy vehicle has reported a position with clock >= t0_i + t, and the state it returns samples
 each vehicle at exactly that instant (latest sample at or before it, the tlog replay's rule).
-No sleep stands in for vehicle time: it blocks on telemetry arriving.
+No sleep stands in for vehicle time: it blocks on telemetry arriving. A caller slower than the
+vehicles (they are already more than ``max_lag_s`` past t) gets their latest common instant
+instead, so it steers on fresh data; ``timing_stats()`` counts those jumps.
 
 Health: a vehicle is healthy while its heartbeat is not lost, its sample at the requested time
 is at most ``stale_s`` (vehicle seconds) old, and its telemetry is finite.
@@ -125,7 +127,7 @@ class LinkFleet:
 
     def __init__(self, links: Sequence[VehicleLinkLike], *, spawn_enu: np.ndarray | None = None,
                  home_lla: Sequence[float] | None = None, stale_s: float = 1.0,
-                 progress_timeout_s: float = 10.0, use_acc: bool = True):
+                 progress_timeout_s: float = 10.0, use_acc: bool = True, max_lag_s: float = 0.25):
         if not links:
             raise ValueError("LinkFleet needs at least one link")
         self.links = list(links)
@@ -144,6 +146,9 @@ class LinkFleet:
         self.stale_s = stale_s
         self.progress_timeout_s = progress_timeout_s
         self.use_acc = use_acc
+        self.max_lag_s = max_lag_s
+        self.lag_jumps = 0
+        self.max_lag_seen_s = 0.0
         self.origins_enu = np.zeros((self.n, 3)) if spawn_enu is None else spawn_enu.copy()
         self.t0_boot_s = np.full(self.n, np.nan)
         self._t = 0.0
@@ -265,7 +270,12 @@ class LinkFleet:
                 link.note("setpoint_error", str(e))
 
     def advance_to(self, t: float) -> FleetState:
-        """Block until every vehicle that is still alive reported a position at mission time t."""
+        """Block until every vehicle that is still alive reported a position at mission time t.
+
+        Returns the state at t, or (when the vehicles are already more than max_lag_s past t:
+        the caller is slower than the vehicles' clock) at their latest common instant; the
+        returned state's t says which.
+        """
         self._clock_ok()
         last_progress = time.monotonic()
         best = -math.inf
@@ -289,8 +299,21 @@ class LinkFleet:
                     raise LinkTimeout(f"vehicle clocks stopped before mission t={t:.3f} s "
                                       f"({names}: no new position for {self.progress_timeout_s:g} s)")
                 self._cv.wait(0.05)
+        # Every live vehicle is past t. If even the slowest is far past it, the coordinator is
+        # not keeping up with the vehicles: sample their latest common instant instead of old
+        # history, so it steers on fresh positions (the tlog and the replay are unaffected).
+        alive = [m for m, link in zip(mts, self.links) if not link.lost and lead - m <= self.stale_s]
+        common = min(alive) if alive else t
+        if common - t > self.max_lag_s:
+            self.lag_jumps += 1
+            self.max_lag_seen_s = max(self.max_lag_seen_s, common - t)
+            t = common
         self._t = t
         return self._sample(t)
+
+    def timing_stats(self) -> dict:
+        """How often advance_to found the vehicles ahead of the requested time by > max_lag_s."""
+        return {"lag_jumps": self.lag_jumps, "max_lag_s": self.max_lag_seen_s, "max_lag_allowed_s": self.max_lag_s}
 
     # ------------------------------------------------------------------ reporting
     def events(self) -> list[dict]:

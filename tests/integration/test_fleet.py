@@ -64,19 +64,19 @@ def test_fleet_flight_clock_and_tlog(sim_vehicle, tmp_path, backend, persona):
         start = fleet.state()
         assert start.healthy.all()
         assert np.allclose(start.pos[:, :2], spawns[:, :2], atol=0.1)
-        # the reference climbs to 2.5 m and slides 1 m north at 0.5 m/s
+        # the reference climbs to 2.5 m and slides 1 m north over 5 s, then holds
         goal = spawns + [0.0, 1.0, 2.5]
         period = 0.05
         t = 0.0
         state = start
-        for k in range(1, int(8.0 / period) + 1):
+        while t < 8.0:
             frac = np.clip(t / 5.0, 0.0, 1.0)
             ref = start.pos + frac * (goal - start.pos)
             vel = (goal - start.pos) / 5.0 if frac < 1.0 else np.zeros((2, 3))
             fleet.send(FleetSetpoint(pos=ref, vel=vel, acc=np.zeros((2, 3))))
-            t = k * period
-            state = fleet.advance_to(t)
-            assert state.t == pytest.approx(t)
+            state = fleet.advance_to(t + period)
+            assert state.t >= t + period - 1e-9      # later only if we lag the vehicles
+            t = state.t
             assert state.healthy.all()
         assert np.allclose(state.pos, goal, atol=0.25), state.pos
         # state is sampled at mission time t on every vehicle's own clock
