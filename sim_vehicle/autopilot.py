@@ -381,6 +381,12 @@ class Autopilot:
         with np.errstate(invalid="ignore"):
             climb = np.where(ext, (pos[:, 2] < -LAND_ALT_M) | (vel[:, 2] < -0.1) | (acc[:, 2] < -0.5),
                              self.goal[:, 2] < -LAND_ALT_M)
+        # at the ground and not asked to climb: stop chasing a horizontal target (a tilt demand on
+        # the ground rocks the vehicle and keeps the land detector from settling), as PX4 does
+        touching = (self.fleet.pos[:, 2] > -LAND_ALT_M) & ~climb
+        pos[touching, :2] = np.nan
+        vel[touching, :2] = 0.0
+        acc[touching, :2] = np.nan
         idle = self.landed & ~climb
         spin = np.where(~self.armed, 0.0, np.where(idle, IDLE_THROTTLE, np.nan))
         return SetpointBatch(pos=pos, vel=vel, acc=acc, yaw=yaw, yaw_rate=yaw_rate), spin

@@ -430,3 +430,18 @@ def test_motor_fault_at_sim_time():
     assert any("Fault: motor 3" in t for t in rig.texts())
     rig.run(2.0)
     assert rig.pos[2] > -2.0          # a quad on three motors cannot hold its altitude
+
+
+def test_land_while_moving_touches_down_and_disarms():
+    """LAND commanded low and fast: it touches down away from the land point; on the ground it
+    must not keep tilting towards that point (that rocked it and the land detector never settled)."""
+    rig = Rig("px4")
+    rig.takeoff(1.0)
+    dash = lambda r: r.setpoint(mask=3527, vel=(4.0, 0, 0))  # noqa: E731
+    rig.run(0.3, stream=dash)
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+    rig.run(2.0, stream=dash)
+    assert rig.sim.fleet.vel[0, 0] > 3.0
+    assert rig.cmd(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
+    rig.run_until(lambda: not rig.ap.armed[0], 12.0)
+    assert rig.pos[2] == 0.0
