@@ -113,6 +113,9 @@ class Coordinator:
     def step(self, t: float, state: FleetState) -> FleetSetpoint:
         idx = self._idx
         sc = self.scenario
+        if idx.size == 0:
+            nan = np.full((self.n, 3), np.nan)
+            return FleetSetpoint(pos=nan, vel=nan.copy(), acc=nan.copy())
         q, v = self.ref_pos[idx], self.ref_vel[idx]
         goals = self.goals[idx]
         meas = np.asarray(state.pos, dtype=float)[idx]

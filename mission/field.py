@@ -18,14 +18,19 @@ Forces are accelerations on a unit-mass reference drone, ENU, force = -grad U:
       w_a = clip(u_goal . u_to_obstacle, 0, 1)  only while the obstacle is ahead (horizontally)
   so a drone approaching an obstacle it cannot get around climbs over it, and the push stops
   once it is above top + margin or has passed.
-- local minima: a drone is stalled when its speed (averaged over ~stall_time_s, so an
-  oscillation about the minimum counts) < stall_speed, it is farther than
-  STALL_GOAL_DIST_M from its goal and its horizontal attraction and repulsion oppose (angle >
-  120 deg). Stalled for stall_time_s -> the vortex of its nearest obstacle switches on, with a
+- local minima: a drone is stalled when it has not come stall_speed * stall_time_s closer to its
+  goal within the last stall_time_s (an average speed of progress below stall_speed, so an
+  oscillation in front of the obstacle counts too), its velocity low-passed over stall_time_s is
+  below 2 stall_speed (sliding around an obstacle is progress too), it is farther than
+  STALL_GOAL_DIST_M from its
+  goal and its horizontal attraction and repulsion oppose (angle > 120 deg). Then the vortex of
+  its nearest obstacle switches on, with a
   direction chosen once for the whole formation: pass on the side away from the obstacle centre
   relative to the centroid->goal line; to the right (counter-clockwise around it seen from above) when
-  the obstacle is exactly on that line. Vortex force on every drone within D_L of that obstacle:
-  vortex_gain * (1 - rho/D_L) along the tangent. It switches off once no drone is within D_L.
+  the obstacle is exactly on that line. Vortex force on every drone within D_L of that obstacle
+  with the obstacle ahead (towards its goal): vortex_gain * (1 - rho/D_L) * ahead along the
+  tangent, ahead = clip(-n . u_goal, 0, 1). It switches off once no drone has it ahead, so a
+  formation that got around is not pushed on around it.
   Everything is a function of the state, so runs are deterministic.
 """
 from __future__ import annotations
@@ -45,7 +50,8 @@ class Field:
         self.p = params
         self.obs = obstacles
         self.stall_time = np.zeros(n)               # s each drone has been stalled (full index)
-        self.v_avg = np.zeros((n, 3))               # velocity averaged over ~stall_time_s
+        self.best_dist = np.full(n, np.inf)         # closest each drone has come to its goal
+        self.v_avg = np.zeros((n, 3))               # velocity low-passed over stall_time_s
         self.vortex = np.zeros(obstacles.n, int)    # per obstacle: 0 off, +1 / -1 direction
 
     def attractive(self, q: np.ndarray, goals: np.ndarray) -> np.ndarray:
@@ -114,22 +120,31 @@ class Field:
         a_xy, r_xy = f_att[:, :2], f_rep[:, :2]
         opposing = (a_xy * r_xy).sum(axis=1) < STALL_COS * np.linalg.norm(a_xy, axis=1) * np.linalg.norm(r_xy, axis=1)
         far = np.linalg.norm(q - goals, axis=1) > STALL_GOAL_DIST_M
-        # averaged velocity: a formation oscillating in front of an obstacle is stalled too
+        # progress: time since the drone last gained stall_speed * stall_time on its goal, so a
+        # formation oscillating in front of an obstacle (fast, but going nowhere) is stalled too
+        dist = np.linalg.norm(q - goals, axis=1)
+        gained = dist < self.best_dist[idx] - p.stall_speed_mps * p.stall_time_s
+        self.best_dist[idx] = np.where(gained, dist, self.best_dist[idx])
+        self.stall_time[idx] = np.where(gained, 0.0, self.stall_time[idx] + dt)
+        # ... and slow on average (sliding around an obstacle also makes little progress, but is
+        # not a stall)
         self.v_avg[idx] += (v - self.v_avg[idx]) * min(dt / max(p.stall_time_s, dt), 1.0)
-        slow = np.linalg.norm(self.v_avg[idx], axis=1) < p.stall_speed_mps
-        stalled = slow & far & opposing & near.any(axis=1)
-        self.stall_time[idx] = np.where(stalled, self.stall_time[idx] + dt, 0.0)
-        triggered = self.stall_time[idx] >= p.stall_time_s
+        slow = np.linalg.norm(self.v_avg[idx], axis=1) < 2.0 * p.stall_speed_mps
+        triggered = (self.stall_time[idx] >= p.stall_time_s) & slow & far & opposing & near.any(axis=1)
         if triggered.any():
             nearest = np.argmin(rho[triggered], axis=1)
             new = np.unique(nearest[self.vortex[nearest] == 0])
             if new.size:
                 self.vortex[new] = self._direction(q, goals, t, new)
-        self.vortex[~near.any(axis=0)] = 0
+        # ahead: the obstacle lies towards the drone's goal (-normal . goal direction > 0)
+        g = goals[:, :2] - q[:, :2]
+        u = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
+        ahead = np.clip(-(normal * u[:, None, :]).sum(axis=2), 0.0, 1.0) * near      # (N, O)
+        self.vortex[~(ahead > 0.1).any(axis=0)] = 0                  # passed (or left): release
         active = self.vortex != 0
         if active.any():
             tangent = np.stack([-normal[..., 1], normal[..., 0]], axis=2) * self.vortex[None, :, None]
-            w = np.where(near & active[None, :], np.clip(1.0 - rho / p.d_l, 0.0, 1.0), 0.0)
+            w = np.where(active[None, :], np.clip(1.0 - rho / p.d_l, 0.0, 1.0) * ahead, 0.0)
             f[:, :2] += p.vortex_gain * (w[..., None] * tangent).sum(axis=1)
         return f_goal, f
 
@@ -146,4 +161,5 @@ class Field:
         mask = np.ones(self.stall_time.size, bool)
         mask[idx] = False
         self.stall_time[mask] = 0.0
+        self.best_dist[mask] = np.inf
         self.v_avg[mask] = 0.0

@@ -104,8 +104,10 @@ def test_stall_on_the_line_triggers_a_deterministic_vortex():
 
 def test_no_vortex_when_moving_or_near_goal():
     f, q, goal = stalled_drone(STALL)
+    v = np.array([[1.0, 0.0, 0.0]])
+    q = q - [5.0, 0.0, 0.0]                                         # closing in at 1 m/s: progress
     for k in range(300):
-        f.force(q, np.array([[1.0, 0.0, 0.0]]), goal, 0.01 * k, 0.01, np.array([0]))
+        f.force(q + v * 0.01 * k, v, goal, 0.01 * k, 0.01, np.array([0]))
     assert f.vortex[0] == 0
     f2 = field(STALL, TALL)
     for k in range(300):

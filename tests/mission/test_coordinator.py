@@ -1,0 +1,164 @@
+"""The coordinator flying sim_vehicle's 6-DOF quadrotors in-process (issue 3 targets), its
+reconfiguration API, the mission loop and the in-process fleet."""
+from __future__ import annotations
+
+import dataclasses
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bridge.inproc import InProcessFleet
+from mission.config import load_scenario
+from mission.coordinator import Coordinator, make_controller
+from mission.formation import rigidity_report
+from mission.metrics import compute_metrics
+from mission.runner import FleetSetpoint, FleetState, fly_mission
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+# The tuned parameter set as measured here (no-ops once mission.config's tuned defaults match).
+TUNED = {"field.eta": 300.0, "field.vertical_gain": 4.0, "field.vertical_margin": 3.0,
+         "field.vortex_gain": 3.0, "limits.tilt_max": 0.15, "limits.jerk_max": 8.0}
+
+
+def scenario(name: str, **extra):
+    over = dict(TUNED) if name != "paper_triangle" else {}
+    over.update(extra)
+    return load_scenario(CONFIGS / f"{name}.yaml", over)
+
+
+@lru_cache(maxsize=None)
+def flight(name: str, extra: tuple = ()):
+    sc = scenario(name, **dict(extra))
+    fleet = InProcessFleet(sc)
+    ctrl = make_controller(sc, fleet.state().pos)
+    traj = fly_mission(sc, fleet, ctrl)
+    return traj, compute_metrics(traj, sc, ctrl.edges, ctrl.desired), ctrl
+
+
+def test_triangle_tuned_meets_the_targets():
+    _, m, _ = flight("triangle")
+    assert m["reached"] and m["settle_time_s"] <= 21.0
+    assert m["formation_error_max_m"] <= 0.08
+    assert m["min_clearance_m"] >= 0.5
+    assert m["max_tilt_rad"] <= 0.22
+    assert m["max_speed_mps"] <= 5.2
+
+
+def test_triangle_without_constraints_loses_the_shape():
+    _, m, ctrl = flight("triangle", (("constraints.enabled", False),))
+    assert ctrl.dynamics.edges.shape[0] == 0 and ctrl.edges.shape[0] == 3   # graph kept for metrics
+    assert m["formation_error_max_m"] > 1.0
+
+
+def test_paper_gains_run_to_completion_without_nan():
+    traj, m, _ = flight("paper_triangle")
+    assert np.all(np.isfinite(traj.pos)) and np.all(np.isfinite(traj.ref_pos))
+    assert traj.t[-1] >= scenario("paper_triangle").duration_s - 0.05 or m["reached"]
+
+
+def test_pentagon_meets_the_targets():
+    _, m, ctrl = flight("pentagon")
+    assert ctrl.edges.shape[0] == 9                                           # 3n - 6
+    assert m["reached"] and m["settle_time_s"] <= 25.0
+    assert m["min_clearance_m"] >= 0.5
+    assert m["formation_error_max_m"] <= 0.15
+
+
+def test_tall_cylinder_on_the_line_is_passed():
+    traj, m, _ = flight("cylinders")
+    assert m["reached"] and m["min_clearance_m"] >= 0.5
+    assert traj.pos[-1, :, 0].min() > 30.0                                   # beyond the cylinder at x = 20
+    assert traj.pos[:, :, 2].max() < 40.0                                    # around it, not over it
+
+
+def test_moving_obstacle_no_clearance_violation():
+    _, m, _ = flight("moving_obstacle")
+    assert m["min_clearance_m"] >= 0.5
+
+
+def test_deterministic_for_a_config_and_seed():
+    a, _, _ = flight("triangle", (("duration", 6.0),))
+    sc = scenario("triangle", duration=6.0)
+    fleet = InProcessFleet(sc)
+    b = fly_mission(sc, fleet, make_controller(sc, fleet.state().pos))
+    np.testing.assert_array_equal(a.pos, b.pos)
+    np.testing.assert_array_equal(a.ref_pos, b.ref_pos)
+
+
+def test_remove_vehicle_rebuilds_a_rigid_graph_and_closes_ranks():
+    sc = scenario("pentagon")
+    c = Coordinator(sc, np.asarray(sc.vehicles.spawn))
+    c.remove_vehicle(2)
+    assert not c.active[2] and 2 not in c.edges
+    keep = np.flatnonzero(c.active)
+    assert c.edges.shape == (6, 2)                                           # 3 * 4 - 6
+    assert rigidity_report(c.offsets[keep], np.searchsorted(keep, c.edges))["rigid"]
+    sides = np.linalg.norm(c.offsets[c.edges[:, 0]] - c.offsets[c.edges[:, 1]], axis=1)
+    np.testing.assert_allclose(c.desired, sides)
+    np.testing.assert_allclose(c.goals[keep].mean(axis=0), sc.target, atol=1e-9)
+    st = FleetState(t=0.0, pos=c.ref_pos.copy(), vel=np.zeros((5, 3)), tilt=np.zeros(5), healthy=np.ones(5, bool))
+    sp = c.step(0.0, st)
+    assert np.all(np.isnan(sp.pos[2])) and np.all(np.isfinite(sp.pos[keep]))
+    with pytest.raises(ValueError, match="out of range"):
+        c.remove_vehicle(9)
+
+
+class _Dropout(InProcessFleet):
+    """Vehicle 1's telemetry turns to NaN after 2 s (a dead link)."""
+
+    def state(self) -> FleetState:
+        st = super().state()
+        if st.t >= 2.0:
+            pos = st.pos.copy()
+            pos[1] = np.nan
+            return dataclasses.replace(st, pos=pos)
+        return st
+
+
+def test_lost_vehicle_is_dropped_and_the_rest_fly_on():
+    sc = scenario("triangle", duration=5.0)
+    fleet = _Dropout(sc)
+    ctrl = make_controller(sc, fleet.state().pos)
+    traj = fly_mission(sc, fleet, ctrl)
+    assert [e["vehicle"] for e in traj.events] == [1] and traj.events[0]["event"] == "lost"
+    assert not traj.active[-1, 1] and traj.active[-1, [0, 2]].all()
+    assert ctrl.edges.tolist() == [[0, 2]]
+    assert np.all(np.isfinite(traj.pos[-1, [0, 2]]))
+    assert traj.pos[-1, [0, 2], 2].min() > 3.0                               # still climbing
+
+
+def test_progress_callback_each_second():
+    sc = scenario("triangle", duration=3.0)
+    fleet = InProcessFleet(sc)
+    seen = []
+    fly_mission(sc, fleet, make_controller(sc, fleet.state().pos), progress=lambda t, msg: seen.append(t))
+    assert len(seen) == 3 and np.all(np.diff(seen) > 0.9)
+
+
+def test_inprocess_fleet_frames_and_ground_start():
+    sc = scenario("triangle", duration=5.0)
+    fleet = InProcessFleet(sc)
+    st = fleet.state()
+    np.testing.assert_allclose(st.pos, sc.vehicles.spawn)                    # on the ground at spawn
+    target = np.asarray(sc.vehicles.spawn) + [0.0, 2.0, 3.0]                  # 2 m north, 3 m up (ENU)
+    zeros = np.zeros((3, 3))
+    fleet.send(FleetSetpoint(pos=target, vel=zeros, acc=zeros))
+    st = fleet.advance_to(6.0)
+    assert abs(st.t - 6.0) < 1e-6
+    np.testing.assert_allclose(st.pos, target, atol=0.1)
+
+
+def test_bad_start_positions_are_rejected():
+    sc = scenario("triangle")
+    with pytest.raises(ValueError, match="start_pos"):
+        Coordinator(sc, np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="start_pos"):
+        Coordinator(sc, np.full((3, 3), np.nan))
+
+
+def test_make_controller_unknown_method():
+    sc = dataclasses.replace(scenario("triangle"), method="telepathy")
+    with pytest.raises(ValueError, match="telepathy"):
+        make_controller(sc, np.asarray(sc.vehicles.spawn))
