@@ -14,7 +14,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -143,7 +143,6 @@ class LoopStats:
     sim_s: float = 0.0
     rebases: int = 0
     handler_errors: int = 0
-    started: float = field(default_factory=time.monotonic)
 
     @property
     def real_time_factor(self) -> float:
@@ -242,7 +241,7 @@ class SimServer:
         dt = f.dt
         wall0, sim0 = time.monotonic(), f.t
         max_burst = max(1, int(0.05 / dt))   # at most 50 ms of sim per iteration between I/O
-        start = time.monotonic()
+        start, sim_start = time.monotonic(), f.t
         while not self._stop.is_set():
             now = time.monotonic()
             target = sim0 + c.speedup * (now - wall0) if math.isfinite(c.speedup) else f.t + max_burst * dt
@@ -255,7 +254,7 @@ class SimServer:
             wait = 0.0 if not math.isfinite(c.speedup) else max(0.0, (f.t + dt - target) / c.speedup)
             self.poll(wait)
             self.stats.wall_s = time.monotonic() - start
-            self.stats.sim_s = f.t
+            self.stats.sim_s = f.t - sim_start
 
     def stop(self) -> None:
         self._stop.set()
@@ -264,3 +263,9 @@ class SimServer:
         for ep in self.endpoints:
             ep.close()
         self._selector.close()
+
+    def __enter__(self) -> "SimServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
