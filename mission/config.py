@@ -209,13 +209,14 @@ _PAPER = {
                    jerk_max=1e6),
     "top": dict(dt=0.01),
 }
-# tuned: method.md's guidance for real limits (the coordinator engineer tunes these numbers).
+# tuned: method.md's guidance for real limits, tuned in the 6-DOF sim on the triangle scene. The
+# reference's tilt cap sits below the 0.22 rad target because the vehicles overshoot it a little.
 _TUNED = {
-    "field": dict(eps=1.0, kp=0.5, m=2.0, k=2.0, eta=100.0, ko=2.0, d_l=10.0, k_s=5.0,
-                  vertical_gain=2.0, vortex_gain=1.0),
+    "field": dict(eps=1.0, kp=0.5, m=2.0, k=2.0, eta=300.0, ko=2.0, d_l=10.0, k_s=5.0,
+                  vertical_gain=4.0, vertical_margin=3.0, vortex_gain=3.0),
     "constraints": dict(ks=1000.0, kd=100.0),
-    "limits": dict(max_speed=5.0, tilt_max=0.2, accel_z_min=-3.0, accel_z_max=5.0,
-                   min_separation=1.0),
+    "limits": dict(max_speed=5.0, tilt_max=0.15, accel_z_min=-3.0, accel_z_max=5.0,
+                   min_separation=1.0, jerk_max=8.0),
     "top": dict(dt=0.01),
 }
 _SETS = {"paper": _PAPER, "tuned": _TUNED}

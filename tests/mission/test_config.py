@@ -89,9 +89,9 @@ def test_triangle_uses_the_tuned_set_in_the_same_scene():
     assert s.param_set == "tuned"
     np.testing.assert_array_equal(s.vehicles.spawn, p.vehicles.spawn)
     assert (s.target, s.obstacles) == (p.target, p.obstacles)
-    assert (s.limits.max_speed_mps, s.limits.tilt_max_rad) == (5.0, 0.2)
+    assert (s.limits.max_speed_mps, s.limits.tilt_max_rad) == (5.0, 0.15)
     assert (s.limits.accel_z_min_mps2, s.limits.accel_z_max_mps2) == (-3.0, 5.0)
-    assert s.field.vertical_gain > 0 and s.field.eta == 100.0
+    assert s.field.vertical_gain > 0 and s.field.eta == 300.0
     assert (s.constraints.ks, s.constraints.kd) == (1000.0, 100.0)
 
 
