@@ -88,6 +88,7 @@ def _rate(text: str) -> tuple[str, float]:
 _OPTION_OF_FIELD = {"count": "--count", "persona": "--persona", "base_port": "--base-port", "instance": "--instance",
                     "speedup": "--speedup", "home": "--home", "spawns_enu": "--spawn", "signing_key": "--signing-key",
                     "gcs_sysid": "--gcs-sysid", "listen_base": "--listen-port", "target_base": "--target-port",
+                    "listen_addr": "--listen-addr", "target_addr": "--target-addr",
                     "wind_enu": "--wind", "gust_std": "--gust", "gps_noise": "--gps-noise", "rates_hz": "--rate",
                     "motor_faults": "--motor-fail", "seed": "--seed"}
 

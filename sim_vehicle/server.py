@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import selectors
+import socket
 import sys
 import threading
 import time
@@ -70,6 +71,11 @@ class SimConfig:
             bad("persona", self.persona, f"must be one of {', '.join(PERSONAS)}")
         if not isinstance(self.instance, int) or not 0 <= self.instance or self.instance + self.count > 250:
             bad("instance", self.instance, "must be >= 0 with instance + count <= 250 (system ids 1..250)")
+        for name in ("listen_addr", "target_addr"):
+            try:
+                socket.inet_aton(getattr(self, name))
+            except (OSError, TypeError):
+                bad(name, getattr(self, name), "must be an IPv4 address like 127.0.0.1")
         lb = self.listen_base if self.listen_base is not None else self.base_port + LISTEN_OFFSET
         tb = self.target_base if self.target_base is not None else self.base_port
         for name, port in (("base_port", self.base_port), ("listen_base", lb), ("target_base", tb)):

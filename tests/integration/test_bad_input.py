@@ -160,6 +160,7 @@ def test_signing_rejects_unsigned_and_wrong_key(sim_vehicle):
     (["--home", "95,0,0"], "--home"), (["--persona", "inav"], "--persona"), (["--count", "100"], "--listen-port"),
     (["--gcs-sysid", "300"], "--gcs-sysid"), (["--spawn", "1,2,nan"], "--spawn"), (["--rate", "FOO=3"], "--rate"),
     (["--wind", "50,0,0"], "--wind"), (["--instance", "249", "--count", "2"], "--instance"),
+    (["--target-addr", "nowhere"], "--target-addr"), (["--motor-fail", "0,7,1"], "--motor-fail"),
 ])
 def test_bad_cli_arguments_one_line_naming_the_option(args, option, capsys):
     with pytest.raises(SystemExit) as exit_info:
