@@ -21,7 +21,9 @@ Everything is in the scenario's common ENU frame.
 Leash: the metrics are on measured positions, so the reference must not run away from vehicles
 that cannot follow (wind, a weak motor). A reference drone farther than LEASH_DEADBAND_M from its
 measured vehicle gets a pull back, LEASH_GAIN * (|e| - deadband) along -e; inside the deadband
-the leash is off, so with good tracking the reference dynamics are exactly the method's.
+the leash is off, so with good tracking the reference dynamics are exactly the method's. As a
+last resort the reference is clamped to LEASH_MAX_M of its vehicle (the paper parameter set
+commands far more than a quadrotor can fly; without the clamp its reference runs away).
 
 With constraints disabled the reference drones fly the field independently (drag only); `edges`
 and `desired` still describe the formation graph, so formation error stays measurable.
@@ -41,6 +43,7 @@ from mission.runner import FleetSetpoint, FleetState
 
 LEASH_DEADBAND_M = 1.0
 LEASH_GAIN = 4.0          # 1/s^2
+LEASH_MAX_M = 3.0         # hard limit: the reference is kept within this of its measured vehicle
 
 
 class Coordinator:
@@ -149,6 +152,7 @@ class Coordinator:
             v_new = limit_speed(v + acc * self.dt, lim)
             acc = (v_new - v) / self.dt
             q, v = enforce_separation(q + v_new * self.dt, v_new, lim.min_separation_m)
+        q, v = self._hard_leash(q, v, meas, follow)
         self._a_ext[idx] = a_ext_prev
         self.ref_pos[idx], self.ref_vel[idx], self.ref_acc[idx] = q, v, acc
         pos = np.full((self.n, 3), np.nan)
@@ -156,6 +160,21 @@ class Coordinator:
         acc_out = np.full((self.n, 3), np.nan)
         pos[idx], vel[idx], acc_out[idx] = q, v, acc
         return FleetSetpoint(pos=pos, vel=vel, acc=acc_out)
+
+    @staticmethod
+    def _hard_leash(q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray):
+        """Clamp the reference to LEASH_MAX_M of its vehicle, dropping the velocity that would
+        take it farther (only reached when a vehicle cannot fly what it is sent)."""
+        e = np.where(follow[:, None], q - np.nan_to_num(meas), 0.0)
+        dist = np.linalg.norm(e, axis=1)
+        out = dist > LEASH_MAX_M
+        if not out.any():
+            return q, v
+        u = e[out] / dist[out, None]
+        q, v = q.copy(), v.copy()
+        q[out] = np.nan_to_num(meas)[out] + LEASH_MAX_M * u
+        v[out] -= np.maximum((v[out] * u).sum(axis=1), 0.0)[:, None] * u
+        return q, v
 
     @staticmethod
     def _leash(q: np.ndarray, meas: np.ndarray, follow: np.ndarray) -> np.ndarray:
