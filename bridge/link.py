@@ -851,13 +851,16 @@ class MavConnection:
         tick = min(0.05, 0.5 / self.cfg.keepalive_hz)
         while self._running:
             try:
-                self._poll(tick)
+                drained = self._poll(tick)
             except Exception:  # a broken datagram must never kill the receive thread
                 self.bad_frames += 1
+                drained = False
             now = time.monotonic()
             for link in list(self._links.values()):
                 link._keepalive(now)
-            if now >= next_check:
+            # Judge heartbeat loss only with nothing left queued: after this thread was starved
+            # of CPU the socket buffer still holds the heartbeats it has not read yet.
+            if drained and now >= next_check:
                 next_check = now + 0.1
                 for link in list(self._links.values()):
                     link._check_lost(now)
@@ -866,28 +869,33 @@ class MavConnection:
                 self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
                                                     0, 0, mavlink.MAV_STATE_ACTIVE))
 
-    def _poll(self, timeout: float) -> None:
+    def _poll(self, timeout: float) -> bool:
+        """Receive what is queued (waiting up to timeout); True if nothing is left queued."""
         if self._udp:
             sock = self._conn.port
             r, _, _ = select.select([sock], [], [], timeout)
             if not r:
-                return
-            for _ in range(256):  # drain what is queued, then let keepalives run
+                return True
+            for _ in range(256):  # at most this many, then let keepalives run
                 try:
                     data, addr = sock.recvfrom(65535)
                 except (BlockingIOError, InterruptedError):
-                    return
+                    return True
                 except OSError:
-                    return  # e.g. ECONNREFUSED on udpout before the peer is up
+                    return True  # e.g. ECONNREFUSED on udpout before the peer is up
                 self._feed(data, addr)
-        else:
+            return False
+        msg = self._conn.recv_msg()
+        if msg is None:
+            self._conn.select(timeout)
+            return True
+        self._dispatch(msg, None)
+        for _ in range(256):
             msg = self._conn.recv_msg()
             if msg is None:
-                self._conn.select(timeout)
-                return
+                return True
             self._dispatch(msg, None)
-            while (msg := self._conn.recv_msg()) is not None:
-                self._dispatch(msg, None)
+        return False
 
     def _feed(self, data: bytes, addr) -> None:
         msgs = parse_datagram(self.mav, data)

@@ -207,20 +207,24 @@ class MavsdkLink:
                 r, _, _ = select.select([self._sock], [], [], 0.05)
             except (OSError, ValueError):
                 return  # socket closed
+            drained = True
             if r:
-                try:
-                    data, addr = self._sock.recvfrom(65535)
-                except (BlockingIOError, InterruptedError):
-                    data = b""
-                except OSError:
-                    return
-                if data:
+                for _ in range(256):  # what is queued, a bounded batch at a time
+                    try:
+                        data, addr = self._sock.recvfrom(65535)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError:
+                        return
                     if self._udpin:
                         self._peer = addr  # answer whoever the vehicle talks from
                     self._tap_frames(data)
                     self._drone._mavsdk.pass_received_raw_bytes(data)
+                else:
+                    drained = False
             now = time.monotonic()
-            if now >= next_check:
+            # loss is judged only with nothing queued (a starved thread has unread heartbeats)
+            if drained and now >= next_check:
                 next_check = now + 0.1
                 self._check_lost(now)
 
