@@ -180,12 +180,17 @@ class Autopilot:
     def mode_name(self, i: int) -> str:
         return self.persona.mode_name(Mode(self.mode[i]))
 
+    def _heading(self, i: int) -> float:
+        """Vehicle i's yaw (rad, NED) from its quaternion, without converting the whole fleet."""
+        w, x, y, z = self.fleet.quat[i]
+        return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
     def _hold_here(self, i: int):
         pos = self.fleet.pos[i]
         self.tgt[i] = pos if not self.landed[i] else (pos[0], pos[1], 0.0)
         self.goal[i] = self.tgt[i]
         self.speed[i] = 0.0
-        self.hold_yaw[i] = self.fleet.euler()[i, 2]
+        self.hold_yaw[i] = self._heading(i)
 
     def _enter_mode(self, i: int, mode: Mode):
         self.mode[i] = int(mode)
@@ -464,7 +469,7 @@ class Autopilot:
                 (use.yaw_rate and not (math.isfinite(yaw_rate) and abs(yaw_rate) <= MAX_YAW_RATE)):
             self._reject_setpoint(i, f"yaw {yaw} / yaw_rate {yaw_rate} invalid")
             return
-        heading = float(self.fleet.euler()[i, 2])
+        heading = self._heading(i)
         if rule.rotate:
             v, a = _yaw_rotate(v, heading), _yaw_rotate(a, heading)
             if use.pos and rule.pos_offset:
@@ -715,7 +720,7 @@ class Autopilot:
                 self.commands_rejected[i], c.rx_unknown if c else 0]
         errs = [min(int(e), 65535) for e in errs]
         return mav.MAVLink_sys_status_message(present, present, health, 200, int(self.voltage[i] * 1000),
-                                              int(self.current_a[i] * 100), int(self.remaining[i] * 100),
+                                              int(self.current_a[i] * 100), int(round(self.remaining[i] * 100)),
                                               0, *errs)
 
     def _msg_extended_sys_state(self, i):
@@ -756,7 +761,7 @@ class Autopilot:
         cells = [cell_mv] * CELLS + [65535] * (10 - CELLS)
         return mav.MAVLink_battery_status_message(0, mav.MAV_BATTERY_FUNCTION_ALL, mav.MAV_BATTERY_TYPE_LIPO, 32767,
                                                   cells, int(self.current_a[i] * 100), int(self.consumed_mah[i]), -1,
-                                                  int(self.remaining[i] * 100))
+                                                  int(round(self.remaining[i] * 100)))
 
     def _msg_home_position(self, i):
         h = self.vehicle_home_lla[i]
