@@ -220,6 +220,7 @@ class LinkFleet:
         self.t0_boot_s = np.array([t.pos_clock_s for t in tels])
         self._t = 0.0
         for link in self.links:
+            link.stats.max_setpoint_gap_s = 0.0  # measured from here: set-up pauses are not gaps
             link.note("mission_start")
 
     # ------------------------------------------------------------------ Fleet protocol
