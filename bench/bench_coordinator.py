@@ -2,7 +2,9 @@
 drones in a grid formation with 10 obstacles. Run by hand: python bench/bench_coordinator.py.
 
 Aims (issue 3): <= 0.1 ms, 0.5 ms, 5 ms. The reference formation is fed back as the measured
-state (no physics), so only the coordinator is timed.
+state (no physics), so only the coordinator is timed. Both wall time (perf_counter) and this
+thread's CPU time (thread_time) are reported: on a shared machine the CPU time is the figure
+that does not depend on the other processes.
 """
 from __future__ import annotations
 
@@ -38,20 +40,21 @@ def grid_scenario(n: int) -> Scenario:
                     duration_s=60.0)
 
 
-def bench(n: int, steps: int) -> float:
+def bench(n: int, steps: int) -> tuple[float, float]:
     sc = grid_scenario(n)
     coord = Coordinator(sc, sc.vehicles.spawn)
     healthy = np.ones(n, bool)
     tilt = np.zeros(n)
-    times = []
+    wall, cpu = [], []
     period = 1.0 / sc.rate_hz
     for k in range(steps):
         t = k * period
         state = FleetState(t=t, pos=coord.ref_pos.copy(), vel=coord.ref_vel.copy(), tilt=tilt, healthy=healthy)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         coord.step(t, state)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    return float(np.median(wall) * 1e3), float(np.median(cpu) * 1e3)
 
 
 def main() -> None:
@@ -61,9 +64,9 @@ def main() -> None:
     args = ap.parse_args()
     aims = {10: 0.1, 100: 0.5, 1000: 5.0}
     for n in args.sizes:
-        ms = bench(n, args.steps if n < 1000 else max(args.steps // 4, 20))
+        wall, cpu = bench(n, args.steps if n < 1000 else max(args.steps // 4, 20))
         aim = aims.get(n)
-        print(f"{n:5d} drones, 10 obstacles: median coordinator step {ms:8.3f} ms"
+        print(f"{n:5d} drones, 10 obstacles: median coordinator step {wall:8.3f} ms wall, {cpu:8.3f} ms CPU"
               + (f"  (aim {aim} ms)" if aim else ""))
 
 

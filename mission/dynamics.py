@@ -27,8 +27,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 DENSE_MAX_DOF = 60        # 3N up to this: dense Cholesky beats sparse LU overhead
-REFINE_ITERS = 6
-REFINE_TOL = 1e-10
+REFINE_ITERS = 2         # more than this and the cached factor is stale: refactor
+REFINE_TOL = 1e-9
 
 
 def _block_ids(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -120,7 +120,8 @@ class ConstraintDynamics:
                 if np.linalg.norm(r) <= REFINE_TOL * scale:
                     return x
                 x = x + self._lu.solve(r)
-        self._lu = spla.splu(a.tocsc(), permc_spec="COLAMD")
+        # symmetric matrix: minimum degree on A^T + A keeps the fill (and the solve) smallest
+        self._lu = spla.splu(a.tocsc(), permc_spec="MMD_AT_PLUS_A")
         return self._lu.solve(rhs)
 
     def split_step(self, q: np.ndarray, v: np.ndarray, f_ext: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -45,6 +45,8 @@ class Obstacles:
         self.velocity0 = velocity        # (O, 3)
         self.waypoints = waypoints       # per obstacle: (K, 4) array or None
         self.n = kind.shape[0]
+        self._pose_t = None               # cache: centres at the last queried time
+        self._pose = None
 
     @classmethod
     def from_specs(cls, specs: tuple[ObstacleSpec, ...]) -> "Obstacles":
@@ -80,12 +82,14 @@ class Obstacles:
 
     # ---- poses -------------------------------------------------------------------------------
     def centers(self, t: float) -> np.ndarray:
-        """(O, 3) centre (cylinder: base centre) at time t."""
-        c = self.center0 + self.velocity0 * t
-        for i, wp in enumerate(self.waypoints):
-            if wp is not None:
-                c[i] = [np.interp(t, wp[:, 0], wp[:, k]) for k in (1, 2, 3)]
-        return c
+        """(O, 3) centre (cylinder: base centre) at time t (a fresh array)."""
+        if self._pose_t != t:
+            c = self.center0 + self.velocity0 * t
+            for i, wp in enumerate(self.waypoints):
+                if wp is not None:
+                    c[i] = [np.interp(t, wp[:, 0], wp[:, k]) for k in (1, 2, 3)]
+            self._pose_t, self._pose = t, c       # every query of one field evaluation shares t
+        return self._pose.copy()
 
     def velocities(self, t: float) -> np.ndarray:
         """(O, 3) obstacle velocity at time t (waypoint legs: the leg's slope; 0 past the ends)."""

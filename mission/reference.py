@@ -22,6 +22,7 @@ G = 9.80665
 # it only shifts how much of the tilt budget goes to holding speed.
 VEHICLE_DRAG_PER_S = 0.2
 SEPARATION_RANGE = 2.0
+DENSE_PAIRS_MAX_N = 48     # below this, all pairs beat building a k-d tree
 SPEED_APPROACH_GAIN = 3.0  # 1/s: the speed approaches max_speed with a 1/3 s time constant     # the soft separation term acts within this many min_separations
 
 
@@ -123,8 +124,15 @@ def _cross(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def close_pairs(q: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pairs (K, 2) closer than radius, their offsets q_i - q_j (K, 3) and distances (K,)."""
-    if q.shape[0] < 2 or radius <= 0:
+    n = q.shape[0]
+    if n < 2 or radius <= 0:
         return np.zeros((0, 2), int), np.zeros((0, 3)), np.zeros(0)
+    if n <= DENSE_PAIRS_MAX_N:
+        i, j = np.triu_indices(n, k=1)
+        diff = q[i] - q[j]
+        dist = np.sqrt((diff ** 2).sum(axis=1))
+        close = dist < radius
+        return np.stack([i[close], j[close]], axis=1), diff[close], dist[close]
     pairs = cKDTree(q).query_pairs(radius, output_type="ndarray")
     diff = q[pairs[:, 0]] - q[pairs[:, 1]] if pairs.size else np.zeros((0, 3))
     return pairs.reshape(-1, 2), diff, np.linalg.norm(diff, axis=1)
