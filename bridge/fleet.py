@@ -55,6 +55,7 @@ class VehicleLinkLike(Protocol):
     def arm(self, timeout_s: float = 5.0) -> None: ...
     def land(self) -> None: ...
     def hold_here(self) -> None: ...
+    def reset_setpoint_gap(self) -> None: ...
     def note(self, name: str, detail: str = "") -> None: ...
 
 
@@ -220,7 +221,7 @@ class LinkFleet:
         self.t0_boot_s = np.array([t.pos_clock_s for t in tels])
         self._t = 0.0
         for link in self.links:
-            link.stats.max_setpoint_gap_s = 0.0  # measured from here: set-up pauses are not gaps
+            link.reset_setpoint_gap()  # measured from here: set-up pauses are not gaps
             link.note("mission_start")
 
     # ------------------------------------------------------------------ Fleet protocol
