@@ -641,6 +641,9 @@ class Autopilot:
                     raise ValueError(f"PARAM_SET from sysid {src} ignored")
                 if name == self.persona.sysid_param:
                     raise ValueError(f"{name} is read only here")
+                if self.persona.bytewise and m.param_type != self.params.defs[k].mav_type:
+                    # bytewise encoding: the float field's bits mean different things per type
+                    raise ValueError(f"{name}: param_type {m.param_type}, expected {self.params.defs[k].mav_type}")
                 value = decode_value(m.param_value, self.params.defs[k], self.persona.bytewise)
                 self.params.set(i, name, value)
                 self._apply_limits()

@@ -150,6 +150,9 @@ def test_param_set_over_mavlink_changes_limits_and_uses_bytewise_ints():
     echo = [m for _, m in rig.out if m.get_type() == "PARAM_VALUE"][0]
     assert echo.param_type == mav.MAV_PARAM_TYPE_INT32 and struct.pack("<f", echo.param_value) == struct.pack("<i", 4)
     assert rig.ap.params.get(0, "COM_OBL_RC_ACT") == 4
+    # an int parameter sent as REAL32 would be read bit-for-bit as garbage: refused, value kept
+    rig.feed(mav.MAVLink_param_set_message(1, 1, b"COM_OBL_RC_ACT", 3.0, mav.MAV_PARAM_TYPE_REAL32))
+    assert rig.ap.params.get(0, "COM_OBL_RC_ACT") == 4 and rig.ap.commands_rejected[0] == 1
     rig.out.clear()
     rig.feed(mav.MAVLink_param_request_list_message(1, 1))
     assert len([m for _, m in rig.out if m.get_type() == "PARAM_VALUE"]) == len(PX4.params)
