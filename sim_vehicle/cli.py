@@ -111,22 +111,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="vehicle i sends to BASE+K+i and listens on BASE+40+K+i (default 14540)")
     p.add_argument("--instance", type=_int_range(0, 249), default=0, help="first instance number K (sysid K+1)")
     p.add_argument("--speedup", type=_speedup, default=1.0, help="sim time / wall time (default 1; inf = max)")
-    p.add_argument("--home", type=_floats(3, "LAT,LON,ALT"), default=PX4_SITL_HOME, help="shared home LAT,LON,ALT")
-    p.add_argument("--spawn", type=_floats(3, "X,Y,Z (ENU metres)"), action="append", default=[],
+    p.add_argument("--home", type=_floats(3, "LAT,LON,ALT"), default=PX4_SITL_HOME, metavar="LAT,LON,ALT",
+                   help="shared home, degrees and metres AMSL (default PX4 SITL's)")
+    p.add_argument("--spawn", type=_floats(3, "X,Y,Z (ENU metres)"), action="append", default=[], metavar="X,Y,Z",
                    help="spawn X,Y,Z in ENU metres from home, once per vehicle (default: 2 m apart along east)")
-    p.add_argument("--signing-key", type=_key, help="MAVLink 2 signing secret, 64 hex characters")
+    p.add_argument("--signing-key", type=_key, metavar="HEX", help="MAVLink 2 signing secret, 64 hex characters")
     p.add_argument("--gcs-sysid", type=_int_range(1, 255), help="accept commands/setpoints only from this system id")
     p.add_argument("--listen-addr", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for all)")
     p.add_argument("--target-addr", default="127.0.0.1", help="address telemetry is sent to (default 127.0.0.1)")
-    p.add_argument("--listen-port", type=_int_range(1, 65535), help="first listen port (default BASE+40)")
-    p.add_argument("--target-port", type=_int_range(1, 65535), help="first send port (default BASE)")
-    p.add_argument("--wind", type=_floats(3, "E,N,U (m/s)"), default=(0.0, 0.0, 0.0), help="constant wind E,N,U m/s")
+    p.add_argument("--listen-port", type=_int_range(1, 65535), help="listen port base instead of BASE+40 (vehicle K+i: PORT+K+i)")
+    p.add_argument("--target-port", type=_int_range(1, 65535), help="send port base instead of BASE (vehicle K+i: PORT+K+i)")
+    p.add_argument("--wind", type=_floats(3, "E,N,U (m/s)"), default=(0.0, 0.0, 0.0), metavar="E,N,U",
+                   help="constant wind, m/s")
     p.add_argument("--gust", type=_nonneg(10.0), default=0.0, help="gust standard deviation, m/s")
     p.add_argument("--gps-noise", type=_nonneg(50.0), default=0.0, help="telemetry position noise std, m")
     p.add_argument("--motor-fail", type=_motor_fault, action="append", default=[], metavar="V,M,T[,H]",
                    help="fault: vehicle V's (0-based in this process) motor M (1-4) drops to thrust fraction H "
                         "(default 0) at sim time T s; repeatable")
-    p.add_argument("--rate", type=_rate, action="append", default=[], help="stream rate NAME=HZ (e.g. ATTITUDE=50)")
+    p.add_argument("--rate", type=_rate, action="append", default=[], metavar="NAME=HZ",
+                   help="stream rate in sim-time Hz, e.g. ATTITUDE=50 (0 = off); repeatable")
     p.add_argument("--seed", type=_int_range(0, 2**31 - 1), default=0, help="random seed (gusts, noise)")
     return p
 
