@@ -123,6 +123,7 @@ class Coordinator:
         goals = self.goals[idx]
         meas = np.asarray(state.pos, dtype=float)[idx]
         follow = np.asarray(state.healthy, dtype=bool)[idx] & np.all(np.isfinite(meas), axis=1)
+        meas = np.where(follow[:, None], meas, 0.0)     # rows not followed are masked below
         coupled = self.dynamics.edges.shape[0] > 0
         lim = sc.limits
         a_ext_prev = self._a_ext[idx]
@@ -165,20 +166,20 @@ class Coordinator:
     def _hard_leash(q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray):
         """Clamp the reference to LEASH_MAX_M of its vehicle, dropping the velocity that would
         take it farther (only reached when a vehicle cannot fly what it is sent)."""
-        e = np.where(follow[:, None], q - np.nan_to_num(meas), 0.0)
+        e = np.where(follow[:, None], q - meas, 0.0)
         dist = np.linalg.norm(e, axis=1)
         out = dist > LEASH_MAX_M
         if not out.any():
             return q, v
         u = e[out] / dist[out, None]
         q, v = q.copy(), v.copy()
-        q[out] = np.nan_to_num(meas)[out] + LEASH_MAX_M * u
+        q[out] = meas[out] + LEASH_MAX_M * u
         v[out] -= np.maximum((v[out] * u).sum(axis=1), 0.0)[:, None] * u
         return q, v
 
     @staticmethod
     def _leash(q: np.ndarray, meas: np.ndarray, follow: np.ndarray) -> np.ndarray:
-        e = np.where(follow[:, None], q - np.nan_to_num(meas), 0.0)
+        e = np.where(follow[:, None], q - meas, 0.0)
         dist = np.linalg.norm(e, axis=1)
         pull = LEASH_GAIN * np.maximum(dist - LEASH_DEADBAND_M, 0.0) / np.maximum(dist, 1e-9)
         return -pull[:, None] * e

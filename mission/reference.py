@@ -108,8 +108,8 @@ def remove_rotation(q: np.ndarray, a: np.ndarray) -> np.ndarray:
     da = a - a.mean(axis=0)
     inertia = np.eye(3) * (r ** 2).sum() - r.T @ r
     torque = _cross(r, da).sum(axis=0)
-    w = np.linalg.eigvalsh(inertia)
-    if w[0] <= 1e-9 * max(w[-1], 1e-12):
+    # collinear (or single) points: the inertia tensor is singular (det ~ 0 against trace^3)
+    if abs(np.linalg.det(inertia)) <= 1e-9 * max(np.trace(inertia), 1e-12) ** 3:
         return a
     alpha = np.linalg.solve(inertia, torque)
     return a - _cross(np.broadcast_to(alpha, r.shape), r)

@@ -17,15 +17,9 @@ from mission.metrics import compute_metrics
 from mission.runner import FleetSetpoint, FleetState, fly_mission
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-# The tuned parameter set as measured here (no-ops once mission.config's tuned defaults match).
-TUNED = {"field.eta": 300.0, "field.vertical_gain": 4.0, "field.vertical_margin": 3.0,
-         "field.vortex_gain": 3.0, "limits.tilt_max": 0.15, "limits.jerk_max": 8.0}
-
-
 def scenario(name: str, **extra):
-    over = dict(TUNED) if name != "paper_triangle" else {}
-    over.update(extra)
-    return load_scenario(CONFIGS / f"{name}.yaml", over)
+    """A shipped config as is (its parameter set), plus test overrides."""
+    return load_scenario(CONFIGS / f"{name}.yaml", extra or None)
 
 
 @lru_cache(maxsize=None)
