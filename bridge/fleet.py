@@ -216,7 +216,10 @@ class LinkFleet:
 
     def start_clock(self) -> None:
         """Mission time 0 = every vehicle's latest position clock now."""
-        tels = [lk.wait_until(lambda t: math.isfinite(t.pos_clock_s), 5.0, "a local position")
+        # a position and an attitude sample both at or before the start instant
+        tels = [lk.wait_until(lambda t, lk=lk: math.isfinite(t.pos_clock_s)
+                              and math.isfinite(lk.sample_at(t.pos_clock_s)[2]), 5.0,
+                              "a local position and an attitude")
                 for lk in self.links]
         self.t0_boot_s = np.array([t.pos_clock_s for t in tels])
         self._t = 0.0
