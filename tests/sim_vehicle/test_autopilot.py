@@ -448,3 +448,37 @@ def test_land_while_moving_touches_down_and_disarms():
     assert rig.cmd(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
     rig.run_until(lambda: not rig.ap.armed[0], 12.0)
     assert rig.pos[2] == 0.0
+
+
+@pytest.mark.parametrize("persona", ["px4", "ardupilot"])
+def test_random_messages_never_raise(persona):
+    """Seeded fuzz: every handled message type with random fields; handle() must not raise and
+    every command still gets exactly one ACK (Rig.cmd asserts it)."""
+    rng = np.random.default_rng(7)
+    rig = Rig(persona)
+    specials = [NAN, math.inf, -math.inf, 0.0, -1.0, 1.0, 21196.0, 1e30, -1e30, 4.0, 6.0]
+
+    def num():
+        return float(rng.choice(specials)) if rng.random() < 0.5 else float(rng.normal(0, 1e3))
+
+    cmds = [400, 22, 21, 20, 17, 176, 511, 512, 520, 410, 183, 0, 65535]
+    names = [p.name.encode() for p in rig.ap.params.defs] + [b"NOPE", b"", b"\xff\xfe"]
+    for _ in range(400):
+        kind = rng.integers(0, 6)
+        if kind == 0:
+            rig.cmd(int(rng.choice(cmds)), *[num() for _ in range(7)])
+        elif kind == 1:
+            rig.setpoint(mask=int(rng.integers(0, 4096)), pos=(num(), num(), num()), vel=(num(), num(), num()),
+                         acc=(num(), num(), num()), yaw=num(), frame=int(rng.choice([1, 7, 8, 9, 0, 21])))
+        elif kind == 2:
+            rig.feed(mav.MAVLink_param_set_message(1, 1, rng.choice(names), num(), int(rng.integers(0, 11))))
+        elif kind == 3:
+            rig.feed(mav.MAVLink_set_mode_message(1, int(rng.integers(0, 256)), int(rng.integers(0, 2**32))))
+        elif kind == 4:
+            rig.feed(mav.MAVLink_request_data_stream_message(1, 1, int(rng.integers(0, 256)),
+                                                             int(rng.integers(0, 65536)), int(rng.integers(0, 2))))
+        else:
+            rig.feed(mav.MAVLink_param_request_read_message(1, 1, rng.choice(names), int(rng.integers(-2, 40))))
+        if rng.random() < 0.1:
+            rig.sim.step(5, streams=True)
+    assert np.all(np.isfinite(rig.sim.fleet.pos))
