@@ -91,18 +91,6 @@ class Obstacles:
             self._pose_t, self._pose = t, c       # every query of one field evaluation shares t
         return self._pose.copy()
 
-    def velocities(self, t: float) -> np.ndarray:
-        """(O, 3) obstacle velocity at time t (waypoint legs: the leg's slope; 0 past the ends)."""
-        v = self.velocity0.copy()
-        for i, wp in enumerate(self.waypoints):
-            if wp is not None:
-                k = np.searchsorted(wp[:, 0], t, side="right") - 1
-                if 0 <= k < wp.shape[0] - 1:
-                    v[i] = (wp[k + 1, 1:] - wp[k, 1:]) / (wp[k + 1, 0] - wp[k, 0])
-                else:
-                    v[i] = 0.0
-        return v
-
     def top(self, t: float) -> np.ndarray:
         """(O,) altitude of each obstacle's top, m."""
         c = self.centers(t)

@@ -100,7 +100,6 @@ def test_moving_poses_velocity_and_waypoints():
     np.testing.assert_allclose(obs.centers(4.0), [[4.0, -2.0, 0.0], [4.0, 0.0, 0.0]])
     np.testing.assert_allclose(obs.centers(15.0)[1], [10.0, 5.0, 0.0])
     np.testing.assert_allclose(obs.centers(99.0)[1], [10.0, 10.0, 0.0])
-    np.testing.assert_allclose(obs.velocities(15.0), [[1.0, -0.5, 0.0], [0.0, 1.0, 0.0]])
     d = obs.distance(np.array([[4.0, -2.0, 5.0]]), 4.0)
     np.testing.assert_allclose(d[0], [3.0, 1.0])
 
