@@ -68,6 +68,9 @@ async def fly(base_port: int):
         await wait_until(lambda: _landed_state_is(tel, LandedState.IN_AIR), "landed state IN_AIR")
 
         await offboard.set_position_ned(PositionNedYaw(0.0, 0.0, -5.0, 0.0))
+        # the simulator wants a stream (>= 2 Hz) before OFFBOARD, stricter than PX4's single recent
+        # setpoint; MAVSDK resends on its own wall-clock 20 Hz timer, so give it a few periods
+        await asyncio.sleep(0.3)
         await offboard.start()
         await wait_until(lambda: mode_is(FlightMode.OFFBOARD), "OFFBOARD")
         await offboard.set_position_ned(PositionNedYaw(4.0, 0.0, -5.0, 0.0))
