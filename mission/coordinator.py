@@ -3,11 +3,12 @@
 Each call to `step` (one coordinator period 1/rate_hz) integrates the reference (virtual)
 formation in sub-steps of scenario.dt_s:
 
-    f   = speed_governor(cap(attraction + vertical + separation + leash - drag v)
-                         + repulsion + vortex)
-    v+  = constraint-dynamics step (linearly implicit, mission.dynamics)
-          split by linearity into a_corr (constraint spring + damping) and a_ext (response to f);
-          the rigid-rotation part of a_ext is removed (goals are world-fixed slot offsets)
+    f_goal  = speed_governor(cap(attraction + vertical + separation + leash - drag v))
+    f_avoid = repulsion + vortex
+    v+  = constraint-dynamics step (linearly implicit, mission.dynamics), split by linearity into
+          a_corr (constraint spring + damping) and the responses a_goal, a_avoid to the forces;
+          the rigid-rotation part of a_avoid is removed (one member's repulsion must not pitch
+          the formation); a_ext = a_goal + a_avoid
     a_ext *= the largest scales in [0, 1] (horizontal, vertical) that keep every vehicle's
           a_corr + a_ext inside its caps (one pair for the whole formation), then rate-limited
           (jerk_max, again one fraction for all)
@@ -44,6 +45,11 @@ from mission.runner import FleetSetpoint, FleetState
 LEASH_DEADBAND_M = 1.0
 LEASH_GAIN = 4.0          # 1/s^2
 LEASH_MAX_M = 3.0         # hard limit: the reference is kept within this of its measured vehicle
+# After a reconfiguration the constraint lengths move from the current distances to the new
+# desired ones on a trapezoidal profile (rate and its change limited), so the survivors close
+# ranks smoothly: the stiff constraints turn any step in a length into a jolt.
+RECONFIG_RATE_MPS = 0.5
+RECONFIG_ACCEL_MPS2 = 0.25
 
 
 class Coordinator:
@@ -71,7 +77,7 @@ class Coordinator:
         self._rebuild(scenario.constraints.edges, scenario.constraints.explicit_edges)
 
     # ---- formation graph ---------------------------------------------------------------------
-    def _rebuild(self, mode: str, explicit=()) -> None:
+    def _rebuild(self, mode: str, explicit=(), from_current: bool = False) -> None:
         idx = np.flatnonzero(self.active)
         c = self.scenario.constraints
         # The formation graph exists (for the metrics) even when its constraints are disabled.
@@ -81,10 +87,27 @@ class Coordinator:
         self._idx = idx
         used = local if c.enabled else np.zeros((0, 2), int)
         # drag is applied (explicitly, it is not stiff) with the field force, before the caps
-        self.dynamics = ConstraintDynamics(idx.size, used, self.desired[:used.shape[0]], c.ks, c.kd)
+        start = self.desired[:used.shape[0]]
+        if from_current and used.shape[0]:
+            start = np.linalg.norm(self.ref_pos[self.edges[:, 0]] - self.ref_pos[self.edges[:, 1]], axis=1)
+        self.dynamics = ConstraintDynamics(idx.size, used, start, c.ks, c.kd)
+        self._length_rate = np.zeros(used.shape[0]) if from_current and used.shape[0] else None
+
+    def _ramp_lengths(self, period: float) -> None:
+        """Move the constraint lengths towards `desired` (trapezoidal profile, see RECONFIG_*)."""
+        gap = self.desired - self.dynamics.desired
+        want = np.sign(gap) * np.minimum(RECONFIG_RATE_MPS, np.sqrt(2.0 * RECONFIG_ACCEL_MPS2 * np.abs(gap)))
+        self._length_rate += np.clip(want - self._length_rate, -RECONFIG_ACCEL_MPS2 * period,
+                                     RECONFIG_ACCEL_MPS2 * period)
+        step = self._length_rate * period
+        # never step past the target
+        self.dynamics.desired = np.where(np.abs(step) >= np.abs(gap), self.desired, self.dynamics.desired + step)
+        if np.array_equal(self.dynamics.desired, self.desired):
+            self._length_rate = None
 
     def remove_vehicle(self, i: int) -> None:
-        """Reconfigure without vehicle i: new slots, a new rigid edge set, new desired distances."""
+        """Reconfigure without vehicle i: new slots, a new rigid edge set, new desired distances
+        (`desired`; the constraints reach them at RECONFIG_RATE_MPS from the current distances)."""
         if not (0 <= i < self.n):
             raise ValueError(f"remove_vehicle: index {i} out of range for {self.n} vehicles")
         if not self.active[i]:
@@ -110,7 +133,7 @@ class Coordinator:
                 mode = "auto-rigid" if keep.size >= 3 else "all-pairs"
         elif mode == "auto-rigid" and keep.size < 3:
             mode = "all-pairs"
-        self._rebuild(mode, explicit)
+        self._rebuild(mode, explicit, from_current=True)
 
     # ---- one coordinator period --------------------------------------------------------------
     def step(self, t: float, state: FleetState) -> FleetSetpoint:
@@ -125,6 +148,8 @@ class Coordinator:
         follow = np.asarray(state.healthy, dtype=bool)[idx] & np.all(np.isfinite(meas), axis=1)
         meas = np.where(follow[:, None], meas, 0.0)     # rows not followed are masked below
         coupled = self.dynamics.edges.shape[0] > 0
+        if coupled and self._length_rate is not None:
+            self._ramp_lengths(1.0 / sc.rate_hz)
         lim = sc.limits
         a_ext_prev = self._a_ext[idx]
         for k in range(self.n_sub):
@@ -135,12 +160,14 @@ class Coordinator:
             # Goal seeking is capped per vehicle to what it can fly (the quadratic attraction
             # is tens of m/s^2 far out); avoidance stays whole so that, spread over a rigid
             # formation, one member's repulsion still outweighs the others' capped pull.
-            f = speed_governor(limit_acceleration(f_goal, v, lim) + f_avoid, v, lim)
-            a_corr, a_ext = self.dynamics.split_step(q, v, f, self.dt)
+            f_goal = speed_governor(limit_acceleration(f_goal, v, lim), v, lim)
+            a_corr, (a_goal, a_avoid) = self.dynamics.split_step(q, v, np.stack([f_goal, f_avoid]), self.dt)
             if coupled:
-                # Goals are slot offsets fixed in the world: a rigid rotation of the formation
-                # (a torque from one member's repulsion pitching a flat formation) is never wanted.
-                a_ext = remove_rotation(q, a_ext)
+                # One member's repulsion would pitch or yaw the whole formation about its centroid:
+                # the avoidance response keeps no rigid rotation (goal seeking keeps it, as that
+                # turns the formation onto its world-fixed slots).
+                a_avoid = remove_rotation(q, a_avoid)
+            a_ext = a_goal + a_avoid
             # Limits act on the response to the external forces only, as one scale pair (and one
             # rate-limit fraction) for the whole formation: that keeps the motion constraint-
             # consistent (J dv = 0), and the constraint correction is never weakened or delayed.

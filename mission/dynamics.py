@@ -130,22 +130,26 @@ class ConstraintDynamics:
         a_corr = (A^-1 (v - dt Ks J^T rho) - v) / dt   constraint correction (spring + damping)
         a_ext  = A^-1 f                                 the constraint-consistent response to f
         so a caller can scale the response to external forces (limits) without weakening the
-        constraint correction. One factorisation, two right-hand sides.
+        constraint correction. f_ext may be (N, 3) or a stack (K, N, 3) of separate forces (a_ext
+        then (K, N, 3)); one factorisation, 1 + K right-hand sides.
         """
+        f_ext = np.asarray(f_ext, dtype=float)
         if self.edges.shape[0] == 0:
             a_ext = f_ext / (1.0 + dt * self.drag)
             return -self.drag * v / (1.0 + dt * self.drag), a_ext
+        forces = f_ext.reshape(-1, 3 * self.n).T                      # (3N, K)
         if self._dense:
             u = 2.0 * (q[self.edges[:, 0]] - q[self.edges[:, 1]])
             jt_rho = (self._incidence @ (u * self.residual(q)[:, None])).ravel()
-            rhs = np.stack([v.ravel() - dt * self.ks * jt_rho, dt * f_ext.ravel()], axis=1)
+            rhs = np.column_stack([v.ravel() - dt * self.ks * jt_rho, dt * forces])
             sol = scipy.linalg.cho_solve(scipy.linalg.cho_factor(self._dense_system(u, dt), check_finite=False),
                                          rhs, check_finite=False)
         else:
             j = self.jacobian(q)
-            rhs = np.stack([v.ravel() - dt * self.ks * (j.T @ self.residual(q)), dt * f_ext.ravel()], axis=1)
+            rhs = np.column_stack([v.ravel() - dt * self.ks * (j.T @ self.residual(q)), dt * forces])
             sol = self._solve(self._system(q, dt), rhs)
-        return (sol[:, 0].reshape(-1, 3) - v) / dt, sol[:, 1].reshape(-1, 3) / dt
+        a_ext = (sol[:, 1:].T / dt).reshape(f_ext.shape)
+        return (sol[:, 0].reshape(-1, 3) - v) / dt, a_ext
 
     def step(self, q: np.ndarray, v: np.ndarray, f_ext: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """One linearly-implicit step (module docstring): returns (q+, v+), both (N, 3)."""
