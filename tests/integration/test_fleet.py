@@ -120,3 +120,97 @@ def test_engage_failure_lists_each_vehicle(sim_vehicle):
             link.set_mode("AUTO.LAND")
         with pytest.raises(FleetError, match=r"arm failed for 2 vehicle\(s\): vehicle 1: .*DENIED.*vehicle 2: .*DENIED"):
             fleet.arm_all()
+
+
+class _ScriptedLink:
+    """A link whose vehicle clock and positions the test sets by hand (no network)."""
+
+    def __init__(self, sysid, origin_pos):
+        import threading
+        from bridge.link import LinkStats, SampleRing
+        self.sysid, self.name, self.events, self.stats = sysid, f"vehicle {sysid}", [], LinkStats()
+        self.pos_clock_s, self.lost = float("nan"), False
+        self._pos, self._att = SampleRing(6), SampleRing(1)
+        self._p = np.asarray(origin_pos, dtype=float)
+        self._cvs = []
+        self.sent = []
+        self._lock = threading.Lock()
+
+    def tick(self, clock, dz=0.0):
+        with self._lock:
+            self._pos.append(clock, (*(self._p + [0, 0, -dz]), 0, 0, 0))   # NED sample
+            self._att.append(clock, (0.01,))
+            self.pos_clock_s = clock
+        for cv in self._cvs:
+            with cv:
+                cv.notify_all()
+
+    def sample_at(self, clock_s):
+        from bridge.link import sample_from
+        with self._lock:
+            return sample_from(self._pos, self._att, clock_s)
+
+    def add_listener(self, cv):
+        self._cvs.append(cv)
+
+    def telemetry(self):
+        return type("T", (), {"pos_clock_s": self.pos_clock_s})()
+
+    def wait_until(self, pred, timeout_s, what):
+        return self.telemetry()
+
+    def note(self, name, detail=""):
+        self.events.append(type("E", (), {"t_wall": 0.0, "clock_s": self.pos_clock_s, "sysid": self.sysid,
+                                          "name": name, "detail": detail})())
+
+    def send_setpoint(self, pos_enu=None, vel_enu=None, acc_enu=None, yaw=None):
+        self.sent.append((np.asarray(pos_enu), vel_enu, acc_enu))
+
+    def reset_setpoint_gap(self):
+        self.stats.max_setpoint_gap_s = 0.0
+
+    def close(self):
+        self.lost = True
+
+
+def test_fleet_clock_lag_jump_and_stale_vehicle_without_network():
+    import threading
+    links = [_ScriptedLink(1, [0, 0, 0]), _ScriptedLink(2, [0, 0, 0])]
+    for lk, boot in zip(links, (10.0, 250.0)):      # different boot clocks
+        lk.tick(boot)
+    fleet = LinkFleet(links, spawn_enu=np.array([[0.0, 0, 0], [3.0, 0, 0]]), stale_s=1.0, max_lag_s=0.25,
+                      progress_timeout_s=5.0)
+    fleet.start_clock()
+    assert np.allclose(fleet.t0_boot_s, [10.0, 250.0])
+
+    def run_vehicles(until, both=True):
+        for k in range(1, int(until / 0.02) + 1):
+            links[0].tick(10.0 + 0.02 * k, dz=0.1 * k)
+            if both:
+                links[1].tick(250.0 + 0.02 * k)
+
+    feeder = threading.Thread(target=run_vehicles, args=(0.5,))
+    feeder.start()
+    state = fleet.advance_to(0.1)                   # waits for both clocks to reach mission t = 0.1
+    feeder.join()
+    assert state.t >= 0.1 and state.healthy.all()
+    assert np.allclose(state.pos[1], [3.0, 0.0, 0.0])   # common frame = local + spawn origin
+    # the vehicles are now at t = 0.5: asking for 0.12 is > max_lag_s behind -> latest common instant
+    jumps = fleet.timing_stats()["lag_jumps"]      # the feeder may have outrun the first wait too
+    state = fleet.advance_to(0.12)
+    assert state.t == pytest.approx(0.5) and fleet.timing_stats()["lag_jumps"] == jumps + 1
+    assert state.pos[0, 2] == pytest.approx(0.1 * 25)
+    # vehicle 2 stops talking: after stale_s of the others' clock it is no longer waited for
+    feeder = threading.Thread(target=lambda: [links[0].tick(10.5 + 0.02 * k) for k in range(1, 101)])
+    feeder.start()
+    state = fleet.advance_to(2.0)
+    feeder.join()
+    assert list(state.healthy) == [True, False]
+    assert any(e["event"] == "unhealthy" and e["sysid"] == 2 for e in fleet.events())
+    # NaN rows are not commanded; positions go out in each vehicle's local frame
+    fleet.send(FleetSetpoint(pos=np.array([[1.0, 1, 1], [np.nan] * 3]), vel=np.zeros((2, 3)), acc=np.zeros((2, 3))))
+    assert len(links[1].sent) == 0 and np.allclose(links[0].sent[-1][0], [1.0, 1, 1])
+    with pytest.raises(ValueError, match=r"FleetSetpoint.pos must have shape \(2, 3\)"):
+        fleet.send(FleetSetpoint(pos=np.zeros((3, 3)), vel=np.zeros((3, 3)), acc=np.zeros((3, 3))))
+    fleet.close()
+    assert all(lk.lost for lk in links)
