@@ -123,6 +123,34 @@ def test_lost_vehicle_is_dropped_and_the_rest_fly_on():
     assert traj.pos[-1, [0, 2], 2].min() > 3.0                               # still climbing
 
 
+class _PentagonLoss(InProcessFleet):
+    """Pentagon vehicle 2 goes silent at 8 s."""
+
+    def state(self) -> FleetState:
+        st = super().state()
+        if st.t >= 8.0:
+            pos = st.pos.copy()
+            pos[2] = np.nan
+            return dataclasses.replace(st, pos=pos)
+        return st
+
+
+def test_pentagon_loses_a_vehicle_survivors_close_ranks_and_arrive():
+    sc = scenario("pentagon")
+    fleet = _PentagonLoss(sc)
+    ctrl = make_controller(sc, fleet.state().pos)
+    traj = fly_mission(sc, fleet, ctrl)
+    keep = np.flatnonzero(ctrl.active)
+    assert keep.tolist() == [0, 1, 3, 4]
+    assert np.linalg.norm(traj.pos[-1, keep] - ctrl.goals[keep], axis=1).max() < 0.5
+    final = traj.pos[-1, ctrl.edges[:, 0]] - traj.pos[-1, ctrl.edges[:, 1]]
+    np.testing.assert_allclose(np.linalg.norm(final, axis=1), ctrl.desired, atol=0.05)
+    after = traj.t >= 8.0
+    p = traj.pos[after][:, keep]
+    gaps = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1)[:, *np.triu_indices(4, 1)]
+    assert gaps.min() >= sc.limits.min_separation_m
+
+
 def test_progress_callback_each_second():
     sc = scenario("triangle", duration=3.0)
     fleet = InProcessFleet(sc)
