@@ -139,13 +139,14 @@ class LinkConfig:
     command_timeout_s: float = 1.0            # per attempt
     command_retries: int = 3                  # resends after the first attempt
     stream_rate_hz: float = 50.0              # LOCAL_POSITION_NED / ATTITUDE rate we ask for
-    keepalive_hz: float = 20.0                # resend the last setpoint this often when idle
+    keepalive_hz: float = 20.0                # resend the last setpoint this often when idle (wall) ...
+    keepalive_vehicle_hz: float = 5.0         # ... and at least this often in vehicle time (sim speedup)
     gcs_heartbeat_hz: float = 1.0
 
     def __post_init__(self):
         if self.signing_key is not None and len(self.signing_key) != 32:
             raise ValueError(f"signing_key must be 32 bytes, got {len(self.signing_key)}")
-        for name in ("heartbeat_timeout_s", "command_timeout_s", "stream_rate_hz", "keepalive_hz",
+        for name in ("heartbeat_timeout_s", "command_timeout_s", "stream_rate_hz", "keepalive_hz", "keepalive_vehicle_hz",
                      "gcs_heartbeat_hz"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -265,6 +266,8 @@ class VehicleLink:
         self._home_local = np.full(3, np.nan)
         self._clock = math.nan
         self._pos_clock = math.nan
+        self._rate_anchor = (math.nan, math.nan)   # (wall, vehicle clock) where the rate window starts
+        self._clock_rate = 1.0
         self._last_heard = math.nan
         self._last_hb = math.nan
         self._lost = False
@@ -311,7 +314,9 @@ class VehicleLink:
                 c = tb * 1e-3
                 if math.isfinite(self._clock) and c < self._clock - 1.0:
                     self._event("reboot", f"clock went back from {self._clock:.1f} s to {c:.1f} s")
+                    self._rate_anchor = (now, c)
                 self._clock = c
+                self._update_clock_rate(now, c)
             handler = _HANDLERS.get(mtype)
             if handler is not None:
                 handler(self, msg)
@@ -323,6 +328,17 @@ class VehicleLink:
         for cv in self._listeners:
             with cv:
                 cv.notify_all()
+
+    def _update_clock_rate(self, now: float, clock: float) -> None:
+        """Vehicle seconds per wall second (the sim speedup), measured over >= 2 s windows."""
+        wall0, clock0 = self._rate_anchor
+        if not math.isfinite(wall0):
+            self._rate_anchor = (now, clock)
+        elif now - wall0 >= 2.0:
+            rate = (clock - clock0) / (now - wall0)
+            if rate > 0:
+                self._clock_rate = max(1.0, rate)   # never resend slower than keepalive_hz
+            self._rate_anchor = (now, clock)
 
     def _on_heartbeat(self, m) -> None:
         if m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
@@ -730,7 +746,11 @@ class VehicleLink:
 
     def _keepalive(self, now: float) -> None:
         sp = self._sp
-        if sp is not None and now - self._sp_last_wall >= 1.0 / self.cfg.keepalive_hz:
+        if sp is None:
+            return
+        # a vehicle running K x faster than wall time needs K x the wall rate to see the same
+        period = min(1.0 / self.cfg.keepalive_hz, 1.0 / (self.cfg.keepalive_vehicle_hz * self._clock_rate))
+        if now - self._sp_last_wall >= period:
             self.stats.keepalives += 1
             self._send_sp(sp)
 
@@ -854,7 +874,7 @@ class MavConnection:
     def _run(self) -> None:
         next_hb = 0.0
         next_check = 0.0
-        tick = min(0.05, 0.5 / self.cfg.keepalive_hz)
+        tick = min(0.05, 0.5 / self.cfg.keepalive_hz)  # select timeout: fine enough for keepalives
         while self._running:
             try:
                 drained = self._poll(tick)
