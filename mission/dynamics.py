@@ -26,9 +26,9 @@ import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-DENSE_MAX_DOF = 60        # 3N up to this: dense Cholesky beats sparse LU overhead
-REFINE_ITERS = 2         # more than this and the cached factor is stale: refactor
-REFINE_TOL = 1e-9
+DENSE_MAX_DOF = 150       # 3N up to this: dense Cholesky beats sparse LU overhead (measured)
+REFINE_ITERS = 6         # refinement sweeps (one cached-LU solve each) before refactoring
+REFINE_TOL = 1e-8
 
 
 def _block_ids(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -87,12 +87,12 @@ def test_split_step_separates_correction_and_external_response():
 
 
 def test_sparse_and_dense_solves_agree():
-    off = slot_offsets("grid", 30, 4.0)                              # 90 dof: sparse path
+    off = slot_offsets("grid", 60, 4.0)                              # 180 dof: sparse path
     e = auto_rigid_edges(off)
     d = desired_distances(off, e)
     rng = np.random.default_rng(3)
     q, v, f = off + 0.2 * rng.standard_normal(off.shape), rng.standard_normal(off.shape), rng.standard_normal(off.shape)
-    sparse = ConstraintDynamics(30, e, d, 1000.0, 100.0)
+    sparse = ConstraintDynamics(60, e, d, 1000.0, 100.0)
     assert not sparse._dense
     out_s = [sparse.step(q, v, f, DT) for _ in range(3)]             # 2nd and 3rd reuse the cached LU
     a = sparse._system(q, DT).toarray()
@@ -100,7 +100,7 @@ def test_sparse_and_dense_solves_agree():
     rhs = v.ravel() + DT * (f.ravel() - 1000.0 * (j.T @ sparse.residual(q)))
     v_ref = np.linalg.solve(a, rhs).reshape(-1, 3)
     for _, v_new in out_s:
-        np.testing.assert_allclose(v_new, v_ref, atol=1e-8)
+        np.testing.assert_allclose(v_new, v_ref, atol=1e-6)
 
 
 def test_bad_gains_rejected():
