@@ -17,6 +17,9 @@ from mission.trajectory import Trajectory
 # Recording continues this long after every vehicle is within goal tolerance, so settle time
 # ("within tolerance from then on") is meaningful.
 SETTLE_HOLD_S = 3.0
+# A vehicle unhealthy (no/non-finite telemetry) this long is lost: the formation reconfigures
+# without it. Before that it is only not followed (a telemetry glitch is not a loss).
+LOST_AFTER_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -72,13 +75,14 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller,
     """Fly until duration_s, or SETTLE_HOLD_S after every active vehicle is within tolerance.
 
     One cycle per 1/rate_hz of vehicle time: read state, controller step (timed), send, advance.
-    A vehicle whose telemetry turns non-finite/unhealthy is removed from the formation once
-    (controller.remove_vehicle) and recorded as an event.
+    A vehicle whose telemetry is non-finite/unhealthy is not followed; after LOST_AFTER_S of that
+    it is removed from the formation (controller.remove_vehicle), recorded as a "lost" event.
     """
     period = 1.0 / scenario.rate_hz
     goals = np.asarray(scenario.goals, dtype=float)
     n = fleet.n
     active = np.ones(n, dtype=bool)
+    unhealthy_since = np.full(n, np.nan)
     ts, pos, vel, tilt, act, ref, step_ms, events = [], [], [], [], [], [], [], []
     has_ref = hasattr(controller, "ref_pos")
     state = sanitize(fleet.state())
@@ -88,7 +92,9 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller,
     k = 0
     while True:
         t = state.t - t0
-        lost = active & ~state.healthy
+        bad = active & ~state.healthy
+        unhealthy_since = np.where(bad, np.where(np.isnan(unhealthy_since), t, unhealthy_since), np.nan)
+        lost = bad & (t - unhealthy_since >= LOST_AFTER_S - 1e-9)
         for i in np.flatnonzero(lost):
             controller.remove_vehicle(int(i))
             events.append({"t": float(t), "vehicle": int(i), "event": "lost"})

@@ -117,10 +117,32 @@ def test_lost_vehicle_is_dropped_and_the_rest_fly_on():
     ctrl = make_controller(sc, fleet.state().pos)
     traj = fly_mission(sc, fleet, ctrl)
     assert [e["vehicle"] for e in traj.events] == [1] and traj.events[0]["event"] == "lost"
+    assert abs(traj.events[0]["t"] - 3.0) < 0.03                             # after LOST_AFTER_S
     assert not traj.active[-1, 1] and traj.active[-1, [0, 2]].all()
     assert ctrl.edges.tolist() == [[0, 2]]
     assert np.all(np.isfinite(traj.pos[-1, [0, 2]]))
     assert traj.pos[-1, [0, 2], 2].min() > 3.0                               # still climbing
+
+
+class _Glitch(InProcessFleet):
+    """Vehicle 1 reports NaN for 0.2 s (a telemetry glitch, not a loss)."""
+
+    def state(self) -> FleetState:
+        st = super().state()
+        if 2.0 <= st.t < 2.2:
+            pos = st.pos.copy()
+            pos[1] = np.nan
+            return dataclasses.replace(st, pos=pos)
+        return st
+
+
+def test_telemetry_glitch_is_not_a_loss():
+    sc = scenario("triangle", duration=4.0)
+    fleet = _Glitch(sc)
+    ctrl = make_controller(sc, fleet.state().pos)
+    traj = fly_mission(sc, fleet, ctrl)
+    assert traj.events == () and ctrl.active.all() and ctrl.edges.shape == (3, 2)
+    assert np.all(np.isfinite(traj.pos[-1]))
 
 
 class _PentagonLoss(InProcessFleet):
