@@ -102,9 +102,49 @@ def cmd_run(args) -> int:
     else:
         from mission.live import run_live
         report = run_live(scenario, out_dir, speedup=args.speedup, backend=args.backend,
-                          overrides=_overrides(args), progress=Progress(scenario.duration_s, scenario.name))
+                          overrides=_overrides(args), progress=Progress(scenario.duration_s, scenario.name),
+                          link_faults=_impairment(args) if args.link_faults else None)
     _print_summary(report, out_dir)
     return 0 if report.get("reached") else 3
+
+
+def _impairment(args):
+    from bridge.fault_proxy import Impairment
+    outages = tuple((float(a), float(b)) for a, b in (o.split("+") for o in (args.outage or [])))
+    try:
+        return Impairment(loss=args.loss, latency_s=args.latency, jitter_s=args.jitter,
+                          duplicate=args.duplicate, reorder=args.reorder, outages=outages)
+    except ValueError as e:
+        field, _, why = str(e).partition(": ")
+        flag = {"latency_s": "latency", "jitter_s": "jitter"}.get(field, field)
+        raise SystemExit(f"formation: error: --{flag}: {why}")
+
+
+def cmd_fault_proxy(args) -> int:
+    from bridge.fault_proxy import FaultProxy, Route
+    routes = [Route(args.listen_base + i, ("127.0.0.1", args.forward_base + i)) for i in range(args.count)]
+    proxy = FaultProxy(routes, uplink=_impairment(args), time_scale=args.time_scale, seed=args.seed)
+    for r in routes:
+        print(f"  relaying udp 127.0.0.1:{r.listen_port} <-> 127.0.0.1:{r.forward[1]}", flush=True)
+    try:
+        proxy.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stats = proxy.stats()
+        proxy.stop()
+        print(json.dumps(stats, indent=2))
+    return 0
+
+
+def _fault_args(sp) -> None:
+    sp.add_argument("--loss", type=float, default=0.0, help="drop probability per datagram")
+    sp.add_argument("--latency", type=float, default=0.0, help="one-way delay [s, vehicle time]")
+    sp.add_argument("--jitter", type=float, default=0.0, help="+/- uniform jitter on the delay [s]")
+    sp.add_argument("--duplicate", type=float, default=0.0, help="duplication probability")
+    sp.add_argument("--reorder", type=float, default=0.0, help="probability a datagram is held back (reordered)")
+    sp.add_argument("--outage", action="append", metavar="START+DURATION",
+                    help="100 %% loss window in seconds after start, e.g. 10+3 (repeatable)")
 
 
 def cmd_fly(args) -> int:
@@ -197,7 +237,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--speedup", type=float, default=1.0, help="sim time / wall time for the spawned vehicles")
     r.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink", help="link implementation")
     r.add_argument("--base-port", type=int, help="UDP base port of the spawned vehicles (default: the config's sim.base_port)")
+    r.add_argument("--link-faults", action="store_true",
+                   help="put a fault proxy between vehicles and coordinator (see --loss/--latency/...)")
+    _fault_args(r)
     r.set_defaults(func=cmd_run)
+
+    fp = sub.add_parser("fault-proxy", help="relay UDP between vehicles and a ground station, badly on purpose")
+    fp.add_argument("--count", type=int, default=1, help="number of vehicle links to relay")
+    fp.add_argument("--listen-base", type=int, required=True,
+                    help="vehicles send here (sim-vehicle --target-port); link i uses LISTEN_BASE+i")
+    fp.add_argument("--forward-base", type=int, default=14540, help="the ground station's ports (link i: +i)")
+    fp.add_argument("--time-scale", type=float, default=1.0, help="sim speedup: delays are in vehicle seconds")
+    fp.add_argument("--seed", type=int, default=0)
+    _fault_args(fp)
+    fp.set_defaults(func=cmd_fault_proxy)
 
     f = sub.add_parser("fly", help="fly a scenario with vehicles that are already running (nothing is spawned)")
     scenario_args(f)

@@ -8,6 +8,7 @@ so `formation replay DIR/flight.tlog` gives the same numbers. Ctrl-C lands the v
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import sys
 import time
@@ -15,14 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge.fault_proxy import FaultProxy, Impairment, Route
 from bridge.fleet import LinkFleet, open_links
 from bridge.link import LinkConfig
 from bridge.tlog import TlogWriter, direction_of, read_tlog
 from mission.assembly import plan_assembly
 from mission.config import Scenario
 from mission.coordinator import make_controller
-from mission.launcher import SimVehicles
+from mission.launcher import PX4_LISTEN_OFFSET, SimVehicles
 from mission.outputs import write_outputs
+from mission.report import write_json_atomic
 from mission.replay import FlightMeta, meta_path_for, trajectory_from_tlog
 from mission.runner import FleetSetpoint, fly_mission
 
@@ -150,11 +153,29 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
 
 
 def run_live(scenario: Scenario, out_dir: Path, *, speedup: float, backend: str, overrides: dict,
-             progress=None) -> dict:
-    """`formation run`: start the built-in vehicles the scenario asks for and fly it over UDP."""
-    with SimVehicles(scenario, speedup) as sims:
-        _say(f"started {scenario.vehicles.count} simulated {scenario.sim.persona} vehicle(s) "
-             f"in {len(sims.procs)} process(es), speedup {speedup:g}")
+             progress=None, link_faults: Impairment | None = None) -> dict:
+    """`formation run`: start the built-in vehicles the scenario asks for and fly it over UDP.
+
+    With ``link_faults`` a FaultProxy sits between the vehicles and the coordinator: the vehicles
+    send to a port range above theirs, the proxy relays (impaired, in both directions) to the
+    usual ports, and the coordinator is unchanged."""
+    n, base = scenario.vehicles.count, scenario.sim.base_port
+    proxy_base = base + 2 * max(PX4_LISTEN_OFFSET, n)
+    extra = ("--target-port", str(proxy_base)) if link_faults is not None else ()
+    with contextlib.ExitStack() as stack:
+        sims = stack.enter_context(SimVehicles(scenario, speedup, extra_args=extra))
+        _say(f"started {n} simulated {scenario.sim.persona} vehicle(s) in {len(sims.procs)} process(es), "
+             f"speedup {speedup:g}")
+        proxy = None
+        if link_faults is not None:
+            routes = [Route(proxy_base + i, ("127.0.0.1", base + i)) for i in range(n)]
+            proxy = stack.enter_context(FaultProxy(routes, uplink=link_faults, time_scale=speedup,
+                                                   seed=scenario.seed))
+            _say(f"fault proxy on ports {proxy_base}..{proxy_base + n - 1}: {link_faults}")
         urls = sorted({e.url for e in sims.endpoints()}, key=lambda u: int(u.rsplit(':', 1)[1]))
-        return fly_over_links(scenario, out_dir, urls, spawned=True, speedup=speedup, backend=backend,
-                              overrides=overrides, progress=progress)
+        report = fly_over_links(scenario, out_dir, urls, spawned=True, speedup=speedup, backend=backend,
+                                overrides=overrides, progress=progress)
+        if proxy is not None:
+            report["fault_proxy"] = {"impairment": dataclasses.asdict(link_faults), "routes": proxy.stats()}
+            write_json_atomic(out_dir / "report.json", report)
+        return report
