@@ -40,10 +40,6 @@ class InProcessFleet:
         self._sp = SetpointBatch(pos=np.zeros((self.n, 3)), vel=nan3, acc=nan3.copy(),
                                  yaw=np.zeros(self.n), yaw_rate=np.full(self.n, np.nan))
 
-    @property
-    def t(self) -> float:
-        return self.quads.t
-
     def state(self) -> FleetState:
         q = self.quads
         return FleetState(t=q.t, pos=self.spawn + ned_to_enu(q.pos), vel=ned_to_enu(q.vel),
