@@ -147,6 +147,7 @@ class Autopilot:
         self.last_gcs_hb = np.full(n, -np.inf)
         self.gcs_lost = np.zeros(n, bool)
 
+        self.setpoints_changed = False          # a new external setpoint since the last setpoints()
         self.link_counters: list | None = None   # the server's per-vehicle LinkCounters, if any
         self.setpoints_rejected = np.zeros(n, int)
         self.commands_rejected = np.zeros(n, int)
@@ -375,6 +376,7 @@ class Autopilot:
 
     def setpoints(self) -> tuple[SetpointBatch, np.ndarray]:
         """Controller setpoints and (n,) motor override (NaN = use the controller's output)."""
+        self.setpoints_changed = False
         ext = (self.armed & self.ext_active & ~self.taking_off
                & ((self.mode == Mode.OFFBOARD) | (self.mode == Mode.GUIDED)))
         e3 = ext[:, None]
@@ -483,6 +485,7 @@ class Autopilot:
         self.ext_yaw[i], self.ext_yaw_rate[i] = yaw, yaw_rate
         self.ext_prev_t[i], self.ext_t[i] = self.ext_t[i], self.t
         self.ext_no_pos[i] = not use.pos
+        self.setpoints_changed = True
         if self.mode[i] == Mode.GUIDED and self.armed[i] and not self.taking_off[i] \
                 and (self.flying[i] or not self.persona.setpoints_need_takeoff):
             self.ext_active[i] = True

@@ -213,6 +213,9 @@ class SimServer:
                 ap.tick(f.t, f.dt * self._ap_every)
                 self._sp, self._spin = ap.setpoints()
                 self.controller.reset(~np.isnan(self._spin))
+            elif ap.setpoints_changed:
+                # an offboard/guided setpoint arrived: fly it from this step, not the next tick
+                self._sp, self._spin = ap.setpoints()
             while self._faults and f.t >= self._faults[0][2]:
                 v, motor, _, health = self._faults.pop(0)
                 f.motor_health[v, motor - 1] = health
