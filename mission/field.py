@@ -102,8 +102,9 @@ class Field:
     def force(self, q: np.ndarray, v: np.ndarray, goals: np.ndarray, t: float, dt: float,
               idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Field accelerations at reference positions q, velocities v, as two (N_active, 3) parts:
-        (attractive + vertical, repulsive + vortex), i.e. (goal seeking, obstacle avoidance), so
-        the coordinator can cap the first to what a vehicle can fly and keep the second whole.
+        (attractive, repulsive + vertical + vortex), i.e. (goal seeking, obstacle avoidance), so
+        the coordinator can cap the first to what a vehicle can fly and keep the second whole
+        (and keep one member's avoidance from pitching the formation).
 
         idx: full vehicle indices of the rows (stall timers are kept per vehicle); advances
         the stall timers by dt and switches vortices on/off (module docstring).
@@ -111,8 +112,8 @@ class Field:
         p = self.p
         f_att = self.attractive(q, goals)
         f_rep, rho, normal = self.repulsive(q, t)
-        f_goal = f_att + self.vertical(q, goals, t)
-        f = f_rep
+        f_goal = f_att
+        f = f_rep + self.vertical(q, goals, t)
         if self.obs.n == 0 or p.vortex_gain == 0.0:
             return f_goal, f
         near = rho < p.d_l                                            # (N, O)
