@@ -16,9 +16,6 @@ from sim_vehicle.controller import CascadedController, FlightLimits, SetpointBat
 from sim_vehicle.physics import QuadFleet, Wind
 
 PHYSICS_DT = 1.0 / 250.0
-# The autopilot's own velocity limits sit above the reference's speed cap, so the onboard
-# controller never clips a feasible reference (PX4 users raise MPC_Z_VEL_MAX_* likewise).
-VEL_LIMIT_MARGIN = 1.5
 
 
 class InProcessFleet:
@@ -30,10 +27,10 @@ class InProcessFleet:
         wind = Wind(mean_ned_mps=tuple(enu_to_ned(np.asarray(scenario.sim.wind_enu_mps, dtype=float))),
                     gust_std_mps=scenario.sim.gust_std_mps)
         self.quads = QuadFleet(self.n, dt=PHYSICS_DT, wind=wind, seed=scenario.seed)
-        v_max = min(VEL_LIMIT_MARGIN * scenario.limits.max_speed_mps + 1.0, 50.0)
-        lim = FlightLimits.default(self.n)
-        lim = FlightLimits(xy_vel_max=np.maximum(lim.xy_vel_max, v_max), z_vel_max_up=np.full(self.n, v_max),
-                           z_vel_max_dn=np.full(self.n, v_max), tilt_max=lim.tilt_max)
+        # the same onboard limits `formation run` sets on the vehicles by parameter
+        xy, up, dn = scenario.limits.onboard_velocity_limits()
+        lim = FlightLimits(xy_vel_max=np.full(self.n, xy), z_vel_max_up=np.full(self.n, up),
+                           z_vel_max_dn=np.full(self.n, dn), tilt_max=FlightLimits.default(self.n).tilt_max)
         self.ctrl = CascadedController(self.n, limits=lim)
         nan3 = np.full((self.n, 3), np.nan)
         # hold the spawn point (local origin) until the first setpoint

@@ -107,6 +107,13 @@ class LimitParams:
     drag_per_s: float = 1.5        # linear drag of the reference model (f / m), 1/s
     jerk_max_mps3: float = 8.0     # reference external-acceleration rate limit (vehicles lag a step)
 
+    def onboard_velocity_limits(self) -> tuple[float, float, float]:
+        """(horizontal, climb, descent) m/s for the vehicles' own controllers (PX4 MPC_XY_VEL_MAX,
+        MPC_Z_VEL_MAX_UP/DN): above the reference's cap so the onboard controller never clips a
+        feasible reference, within PX4's parameter ranges (20, 8, 4 m/s)."""
+        v = 1.5 * self.max_speed_mps + 1.0
+        return min(v, 20.0), min(v, 8.0), min(v, 4.0)
+
 
 @dataclass(frozen=True)
 class FormationSpec:

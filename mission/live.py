@@ -54,6 +54,18 @@ def setpoint_timing(tlog: Path, sysids: list[int], speedup: float) -> dict:
     return out
 
 
+def _apply_onboard_limits(fleet: LinkFleet, scenario: Scenario) -> None:
+    """Raise the vehicles' own velocity limits above the reference's (as `--fast` does), so the
+    autopilot never clips a reference the coordinator already made feasible."""
+    xy, up, dn = scenario.limits.onboard_velocity_limits()
+    for link in fleet.links:
+        if not hasattr(link, "set_param"):  # the MAVSDK link has no parameter access
+            link.note("params_skipped", "onboard velocity limits left at the autopilot's values")
+            continue
+        for name, value in link.strategy.velocity_limit_params(xy, up, dn).items():
+            link.set_param(name, value)
+
+
 def _assemble(fleet: LinkFleet, scenario: Scenario, altitude_m: float, layer_spacing_m: float,
               timeout_s: float) -> Scenario:
     """Fly the vehicles onto the scenario's start slots; returns the scenario with slots permuted so
@@ -99,6 +111,7 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
         try:
             fleet.wait_ready(rate_hz=max(link_cfg.stream_rate_hz, scenario.rate_hz))
             fleet.align()
+            _apply_onboard_limits(fleet, scenario)
             _say("vehicles ready; engaging (arm + offboard/guided)")
             fleet.engage(takeoff_alt_m=2.0)
             if assemble_alt_m is not None:

@@ -27,6 +27,10 @@ class ArduCopterStrategy(AutopilotStrategy):
     setpoint_parts = frozenset({(True, False, False), (False, True, False), (True, True, False),
                                 (True, True, True)})
     setpoint_loss = "position targets are held; velocity/acceleration targets stop after GUID_TIMEOUT"
+
+    def velocity_limit_params(self, xy_mps: float, up_mps: float, down_mps: float) -> dict[str, float]:
+        # Copter's WPNAV speeds are in cm/s
+        return {"WPNAV_SPEED": 100.0 * xy_mps, "WPNAV_SPEED_UP": 100.0 * up_mps, "WPNAV_SPEED_DN": 100.0 * down_mps}
     takeoff_tolerance = 0.9   # take-off done at this fraction of the commanded altitude
 
     def decode_mode(self, base_mode: int, custom_mode: int) -> str:

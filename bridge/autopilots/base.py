@@ -82,6 +82,10 @@ class AutopilotStrategy(ABC):
 
     # ---- parameters ----------------------------------------------------------------------
     @abstractmethod
+    def velocity_limit_params(self, xy_mps: float, up_mps: float, down_mps: float) -> dict[str, float]:
+        """The dialect's parameters (name -> wire value) for its onboard velocity limits."""
+
+    @abstractmethod
     def encode_param(self, value: float, param_type: int) -> float:
         """A parameter value as the float that goes into PARAM_SET.param_value."""
 

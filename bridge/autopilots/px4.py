@@ -40,6 +40,9 @@ class PX4Strategy(AutopilotStrategy):
     setpoint_parts = frozenset({(True, False, False), (False, True, False), (False, False, True),
                                 (True, True, False), (True, True, True)})
     setpoint_loss = "after COM_OF_LOSS_T without setpoints: failsafe per COM_OBL_RC_ACT (hold, then land)"
+
+    def velocity_limit_params(self, xy_mps: float, up_mps: float, down_mps: float) -> dict[str, float]:
+        return {"MPC_XY_VEL_MAX": xy_mps, "MPC_Z_VEL_MAX_UP": up_mps, "MPC_Z_VEL_MAX_DN": down_mps}
     # PX4 wants the stream running for a while before it accepts OFFBOARD (vehicle seconds).
     offboard_prestream_s = 1.0
 
