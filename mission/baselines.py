@@ -86,7 +86,7 @@ class _Baseline(Coordinator):
         q, v, a = self.ref_pos[idx], self.ref_vel[idx], self.ref_acc[idx]
         meas = np.asarray(state.pos, dtype=float)[idx]
         follow = np.asarray(state.healthy, dtype=bool)[idx] & np.all(np.isfinite(meas), axis=1)
-        for k in range(self.n_sub):
+        for k in range(self._substeps(t)):
             q, v, a = self._substep(t + k * self.dt, q, v, a, meas, follow)
         self.ref_pos[idx], self.ref_vel[idx], self.ref_acc[idx] = q, v, a
         pos[idx], vel[idx], acc[idx] = q, v, a

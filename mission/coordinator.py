@@ -50,6 +50,9 @@ LEASH_MAX_M = 3.0         # hard limit: the reference is kept within this of its
 # ranks smoothly: the stiff constraints turn any step in a length into a jolt.
 RECONFIG_RATE_MPS = 0.5
 RECONFIG_ACCEL_MPS2 = 0.25
+# A ground station that falls behind its vehicles (load, a slow link) skips cycles; the reference
+# then catches up on vehicle time, at most this many periods at once so a long stall is not replayed.
+MAX_CATCHUP_PERIODS = 5
 
 
 class Coordinator:
@@ -73,8 +76,15 @@ class Coordinator:
         self._a_ext = np.zeros((n, 3))    # last limited response to the external forces
         self.n_sub = max(1, int(round(1.0 / (scenario.rate_hz * scenario.dt_s))))
         self.dt = 1.0 / (scenario.rate_hz * self.n_sub)   # sub-steps tile the period exactly
-        self._t = 0.0
+        self._t: float | None = None     # vehicle time the reference was last integrated to
         self._rebuild(scenario.constraints.edges, scenario.constraints.explicit_edges)
+
+    def _substeps(self, t: float) -> int:
+        """Sub-steps that bring the reference to vehicle time t: one period per call at the
+        coordinator rate, more when cycles were skipped (the reference keeps vehicle time)."""
+        elapsed = 1.0 / self.scenario.rate_hz if self._t is None else t - self._t
+        self._t = t
+        return int(np.clip(round(elapsed / self.dt), 1, MAX_CATCHUP_PERIODS * self.n_sub))
 
     # ---- formation graph ---------------------------------------------------------------------
     def _rebuild(self, mode: str, explicit=(), from_current: bool = False) -> None:
@@ -148,11 +158,12 @@ class Coordinator:
         follow = np.asarray(state.healthy, dtype=bool)[idx] & np.all(np.isfinite(meas), axis=1)
         meas = np.where(follow[:, None], meas, 0.0)     # rows not followed are masked below
         coupled = self.dynamics.edges.shape[0] > 0
+        n_steps = self._substeps(t)
         if coupled and self._length_rate is not None:
-            self._ramp_lengths(1.0 / sc.rate_hz)
+            self._ramp_lengths(n_steps * self.dt)
         lim = sc.limits
         a_ext_prev = self._a_ext[idx]
-        for k in range(self.n_sub):
+        for k in range(n_steps):
             ts = t + k * self.dt
             f_goal, f_avoid = self.field.force(q, v, goals, ts, self.dt, idx)
             f_goal += separation_force(q, lim.min_separation_m, sc.field.separation_gain)

@@ -123,6 +123,8 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller,
             break
         k += 1
         state = sanitize(fleet.advance_to(t0 + k * period))
+        # a fleet that had to jump ahead (the coordinator lagged its vehicles) skips the missed ticks
+        k = max(k, int(np.floor((state.t - t0) / period + 1e-6)))
     return Trajectory(t=np.array(ts), pos=np.array(pos), vel=np.array(vel), tilt=np.array(tilt),
                       active=np.array(act), ref_pos=np.array(ref) if has_ref else None,
                       step_ms=np.array(step_ms), events=tuple(events))
