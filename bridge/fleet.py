@@ -34,6 +34,10 @@ from bridge.tlog import TlogWriter
 from mission.runner import FleetSetpoint, FleetState
 
 
+# Longest a setpoint is moved forward to meet the vehicle's clock (latency compensation).
+MAX_LEAD_S = 0.25
+
+
 class VehicleLinkLike(Protocol):
     """What the fleet needs from a link (bridge.link.VehicleLink, bridge.mavsdk_link.MavsdkLink)."""
     sysid: int
@@ -45,6 +49,7 @@ class VehicleLinkLike(Protocol):
     lost: bool
 
     def telemetry(self) -> Telemetry: ...
+    def clock_now(self) -> float: ...
     def sample_at(self, clock_s: float) -> tuple[np.ndarray, np.ndarray, float, float]: ...
     def add_listener(self, cv: threading.Condition) -> None: ...
     def wait_heartbeat(self, timeout_s: float): ...
@@ -269,6 +274,15 @@ class LinkFleet:
                 continue  # NaN row: do not command this vehicle
             v = vel[i] if np.all(np.isfinite(vel[i])) else None
             a = acc[i] if self.use_acc and v is not None and np.all(np.isfinite(acc[i])) else None
+            if v is not None:
+                # Latency compensation: the setpoint is for mission time self._t, but the vehicle
+                # is already further on its clock (our compute + the link); move the setpoint along
+                # its own feed-forward to the vehicle's estimated now.
+                age = float(np.clip(link.clock_now() - (self.t0_boot_s[i] + self._t), 0.0, MAX_LEAD_S))
+                if age > 0:
+                    a_ff = a if a is not None else np.zeros(3)
+                    local[i] = local[i] + (v + 0.5 * a_ff * age) * age
+                    v = v + a_ff * age
             try:
                 link.send_setpoint(pos_enu=local[i], vel_enu=v, acc_enu=a)
             except LinkError as e:  # one vehicle's link trouble must not stop the others

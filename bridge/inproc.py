@@ -48,7 +48,10 @@ class InProcessFleet:
         pos = np.where(given[:, None], enu_to_ned(np.nan_to_num(sp.pos) - self.spawn), self._sp.pos)
         vel = np.where(given[:, None], enu_to_ned(sp.vel), self._sp.vel)
         acc = np.where(given[:, None], enu_to_ned(sp.acc), self._sp.acc)
-        self._sp = SetpointBatch(pos=pos, vel=vel, acc=acc, yaw=self._sp.yaw, yaw_rate=self._sp.yaw_rate)
+        stamp = np.where(given, self.quads.t, self._sp.stamp if self._sp.stamp is not None else np.nan)
+        # stamped like the MAVLink vehicles' setpoints (carried along the feed-forward between cycles)
+        self._sp = SetpointBatch(pos=pos, vel=vel, acc=acc, yaw=self._sp.yaw, yaw_rate=self._sp.yaw_rate,
+                                 stamp=stamp)
 
     def advance_to(self, t: float) -> FleetState:
         q = self.quads

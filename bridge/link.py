@@ -155,6 +155,34 @@ class LinkConfig:
             raise ValueError(f"LinkConfig.command_retries must be >= 0, got {self.command_retries}")
 
 
+class ClockRate:
+    """A vehicle's clock against wall time: its rate (vehicle s per wall s, the sim speedup; 1 for
+    a real vehicle), measured over >= 2 s windows, and an estimate of its value now."""
+
+    def __init__(self):
+        self.rate = 1.0
+        self._anchor = (math.nan, math.nan)      # (wall, clock) where the rate window starts
+        self._last = (math.nan, math.nan)        # (wall, clock) of the latest message
+
+    def restart(self, now: float, clock: float) -> None:
+        self._anchor = (now, clock)
+
+    def update(self, now: float, clock: float) -> None:
+        self._last = (now, clock)
+        wall0, clock0 = self._anchor
+        if not math.isfinite(wall0):
+            self._anchor = (now, clock)
+        elif now - wall0 >= 2.0:
+            rate = (clock - clock0) / (now - wall0)
+            if rate > 0:
+                self.rate = max(1.0, rate)   # never resend slower than keepalive_hz
+            self._anchor = (now, clock)
+
+    def estimate(self, now: float) -> float:
+        wall, clock = self._last
+        return clock + (now - wall) * self.rate
+
+
 @dataclass(frozen=True)
 class Telemetry:
     """A snapshot of one vehicle. NaN = not heard yet. Local frame = the vehicle's own origin."""
@@ -266,8 +294,7 @@ class VehicleLink:
         self._home_local = np.full(3, np.nan)
         self._clock = math.nan
         self._pos_clock = math.nan
-        self._rate_anchor = (math.nan, math.nan)   # (wall, vehicle clock) where the rate window starts
-        self._clock_rate = 1.0
+        self._rate = ClockRate()
         self._last_heard = math.nan
         self._last_hb = math.nan
         self._lost = False
@@ -314,9 +341,9 @@ class VehicleLink:
                 c = tb * 1e-3
                 if math.isfinite(self._clock) and c < self._clock - 1.0:
                     self._event("reboot", f"clock went back from {self._clock:.1f} s to {c:.1f} s")
-                    self._rate_anchor = (now, c)
+                    self._rate.restart(now, c)
                 self._clock = c
-                self._update_clock_rate(now, c)
+                self._rate.update(now, c)
             handler = _HANDLERS.get(mtype)
             if handler is not None:
                 handler(self, msg)
@@ -329,16 +356,10 @@ class VehicleLink:
             with cv:
                 cv.notify_all()
 
-    def _update_clock_rate(self, now: float, clock: float) -> None:
-        """Vehicle seconds per wall second (the sim speedup), measured over >= 2 s windows."""
-        wall0, clock0 = self._rate_anchor
-        if not math.isfinite(wall0):
-            self._rate_anchor = (now, clock)
-        elif now - wall0 >= 2.0:
-            rate = (clock - clock0) / (now - wall0)
-            if rate > 0:
-                self._clock_rate = max(1.0, rate)   # never resend slower than keepalive_hz
-            self._rate_anchor = (now, clock)
+    def clock_now(self) -> float:
+        """Estimate of the vehicle's clock at this instant (NaN before its first message)."""
+        with self._cv:
+            return self._rate.estimate(time.monotonic())
 
     def _on_heartbeat(self, m) -> None:
         if m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
@@ -749,7 +770,7 @@ class VehicleLink:
         if sp is None:
             return
         # a vehicle running K x faster than wall time needs K x the wall rate to see the same
-        period = min(1.0 / self.cfg.keepalive_hz, 1.0 / (self.cfg.keepalive_vehicle_hz * self._clock_rate))
+        period = min(1.0 / self.cfg.keepalive_hz, 1.0 / (self.cfg.keepalive_vehicle_hz * self._rate.rate))
         if now - self._sp_last_wall >= period:
             self.stats.keepalives += 1
             self._send_sp(sp)

@@ -42,7 +42,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from bridge.autopilots import AutopilotStrategy, UnsupportedAutopilot, strategy_for  # noqa: E402
 from bridge.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
-from bridge.link import (CommandError, Event, LinkConfig, LinkError, LinkStats,  # noqa: E402
+from bridge.link import (ClockRate, CommandError, Event, LinkConfig, LinkError, LinkStats,  # noqa: E402
                          LinkTimeout, SampleRing, Telemetry, _tilt, parse_datagram, sample_from)
 from bridge.tlog import TlogWriter  # noqa: E402
 
@@ -110,6 +110,7 @@ class MavsdkLink:
         self._global, self._home = np.full(3, np.nan), np.full(3, np.nan)
         self._home_local = np.full(3, np.nan)
         self._clock = self._pos_clock = self._last_heard = self._last_hb = math.nan
+        self._rate = ClockRate()
         self._lost = False
         self._has_sp = False
         self._sp_stream_clock0 = math.nan
@@ -257,6 +258,7 @@ class MavsdkLink:
         tb = getattr(m, "time_boot_ms", None)
         if tb is not None:
             self._clock = tb * 1e-3
+            self._rate.update(self._last_heard, self._clock)
         if mtype == "LOCAL_POSITION_NED":
             self._pos_clock = tb * 1e-3
         elif mtype == "HEARTBEAT" and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
@@ -341,6 +343,11 @@ class MavsdkLink:
     # ------------------------------------------------------------------ state (same as VehicleLink)
     def add_listener(self, cv: threading.Condition) -> None:
         self._listeners.append(cv)
+
+    def clock_now(self) -> float:
+        """Estimate of the vehicle's clock at this instant (NaN before its first message)."""
+        with self._cv:
+            return self._rate.estimate(time.monotonic())
 
     def telemetry(self) -> Telemetry:
         with self._cv:

@@ -106,8 +106,10 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
     with TlogWriter(tlog_path) as tlog:
         _say(f"connecting to {n} vehicle(s) on {', '.join(endpoints[:3])}{' ...' if len(endpoints) > 3 else ''}")
         links = open_links(endpoints, n, backend=backend, cfg=link_cfg, tlog=tlog)
+        # A coordinator more than two cycles behind its vehicles steers on their latest instant
+        # instead of replaying the backlog: stale setpoints would reach the vehicles in a burst.
         fleet = LinkFleet(links, spawn_enu=scenario.vehicles.spawn if spawned else None,
-                          home_lla=scenario.sim.home)
+                          home_lla=scenario.sim.home, max_lag_s=2.0 / scenario.rate_hz)
         try:
             fleet.wait_ready(rate_hz=max(link_cfg.stream_rate_hz, scenario.rate_hz))
             fleet.align()

@@ -396,7 +396,11 @@ class Autopilot:
         acc[touching, :2] = np.nan
         idle = self.landed & ~climb
         spin = np.where(~self.armed, 0.0, np.where(idle, IDLE_THROTTLE, np.nan))
-        return SetpointBatch(pos=pos, vel=vel, acc=acc, yaw=yaw, yaw_rate=yaw_rate), spin
+        # A streamed setpoint is carried along its feed-forward until the next one arrives (the
+        # controller caps that at 0.5 s), so a ground station's jitter - magnified by sim speedup -
+        # does not turn into a position sawtooth and tilt spikes.
+        stamp = np.where(ext, self.ext_t, np.nan)
+        return SetpointBatch(pos=pos, vel=vel, acc=acc, yaw=yaw, yaw_rate=yaw_rate, stamp=stamp), spin
 
     # ------------------------------------------------------------ input ----
     def text(self, i: int, text: str, severity: int = mav.MAV_SEVERITY_WARNING, key: str | None = None):

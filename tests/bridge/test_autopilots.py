@@ -239,10 +239,10 @@ def test_demux_by_sysid_and_bad_frames_counted(rig):
     # garbage and a frame with a broken CRC from vehicle 3's address
     good = M.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(fake.mavs[3])
     bad = good[:-2] + bytes([good[-2] ^ 0xFF, good[-1]])
+    before = l3.stats.received   # read before sending: the heartbeat may arrive at once
     fake.sock.sendto(bad, fake.dest)
     fake.sock.sendto(os.urandom(40), fake.dest)
     fake.heartbeat(3)
-    before = l3.stats.received
     l3.wait_until(lambda t: l3.stats.received > before, 2.0, "the next heartbeat")
     assert l3.stats.bad + l4.stats.bad + conn.bad_frames >= 1
     # commands reach only the addressed vehicle

@@ -156,6 +156,9 @@ class _ScriptedLink:
     def telemetry(self):
         return type("T", (), {"pos_clock_s": self.pos_clock_s})()
 
+    def clock_now(self):
+        return self.pos_clock_s   # the scripted vehicle's clock stands still between ticks
+
     def wait_until(self, pred, timeout_s, what):
         return self.telemetry()
 
