@@ -276,13 +276,13 @@ class LinkFleet:
             a = acc[i] if self.use_acc and v is not None and np.all(np.isfinite(acc[i])) else None
             if v is not None:
                 # Latency compensation: the setpoint is for mission time self._t, but the vehicle
-                # is already further on its clock (our compute + the link); move the setpoint along
-                # its own feed-forward to the vehicle's estimated now.
+                # is already further on its clock (our compute + the link); move the position along
+                # its own feed-forward to the vehicle's estimated now. The velocity stays: moved by
+                # the acceleration too it could pass the coordinator's speed cap.
                 age = float(np.clip(link.clock_now() - (self.t0_boot_s[i] + self._t), 0.0, MAX_LEAD_S))
                 if age > 0:
                     a_ff = a if a is not None else np.zeros(3)
                     local[i] = local[i] + (v + 0.5 * a_ff * age) * age
-                    v = v + a_ff * age
             try:
                 link.send_setpoint(pos_enu=local[i], vel_enu=v, acc_enu=a)
             except LinkError as e:  # one vehicle's link trouble must not stop the others
