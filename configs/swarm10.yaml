@@ -17,7 +17,7 @@ obstacles:
   - {type: hemisphere, center: [25, 25, 0], radius: 6.0}
   - {type: cylinder, center: [38, 20, 0], radius: 2.0, height: 30}
   - {type: ellipsoid, center: [14, 34, 0], radii: [4, 4, 25]}
-rate_hz: 50
+rate_hz: 20
 dt: 0.01
 duration: 60
 seed: 0
