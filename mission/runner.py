@@ -60,11 +60,18 @@ class Controller(Protocol):
     def remove_vehicle(self, i: int) -> None: ...
 
 
+# Telemetry beyond these is garbage, not a vehicle: it is treated as unhealthy, never followed.
+PLAUSIBLE_POS_M = 1e5
+PLAUSIBLE_SPEED_MPS = 100.0
+
+
 def sanitize(state: FleetState) -> FleetState:
-    """Mark vehicles with non-finite telemetry unhealthy (their rows are then ignored)."""
-    finite = (np.all(np.isfinite(state.pos), axis=1) & np.all(np.isfinite(state.vel), axis=1)
-              & np.isfinite(state.tilt))
-    healthy = np.asarray(state.healthy, dtype=bool) & finite
+    """Mark vehicles with non-finite or implausible telemetry unhealthy (their rows are ignored)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        plausible = (np.all(np.abs(state.pos) < PLAUSIBLE_POS_M, axis=1)
+                     & (np.linalg.norm(state.vel, axis=1) < PLAUSIBLE_SPEED_MPS)
+                     & (np.abs(state.tilt) <= np.pi))
+    healthy = np.asarray(state.healthy, dtype=bool) & plausible
     if np.array_equal(healthy, state.healthy):
         return state
     return FleetState(t=state.t, pos=state.pos, vel=state.vel, tilt=state.tilt, healthy=healthy)
