@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import signal
+import stat
 import sys
 
 from sim_vehicle.personas import PERSONAS
@@ -76,6 +78,24 @@ def _key(text: str) -> bytes:
         raise argparse.ArgumentTypeError("is not hexadecimal") from None
 
 
+def _key_file(path: str) -> bytes:
+    """The secret from a file holding 64 hex characters (contents never echoed in errors)."""
+    try:
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode) or st.st_size > 1024:
+            raise argparse.ArgumentTypeError(f"{path!r} must be a regular file of at most 1 KiB")
+        with open(path, encoding="ascii") as f:
+            text = f.read().strip()
+    except (OSError, UnicodeDecodeError) as e:
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else "not ASCII text"
+        raise argparse.ArgumentTypeError(f"cannot read {path!r}: {reason}") from None
+    if len(text) != 64 or any(c not in "0123456789abcdefABCDEF" for c in text):
+        raise argparse.ArgumentTypeError(f"{path!r} must hold 64 hex characters (32 bytes); contents not shown")
+    if st.st_mode & 0o077:
+        print(f"sim-vehicle: warning: key file {path!r} is readable by other users (chmod 600)", file=sys.stderr)
+    return bytes.fromhex(text)
+
+
 def _rate(text: str) -> tuple[str, float]:
     name, _, hz = text.partition("=")
     try:
@@ -115,7 +135,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="shared home, degrees and metres AMSL (default PX4 SITL's)")
     p.add_argument("--spawn", type=_floats(3, "X,Y,Z (ENU metres)"), action="append", default=[], metavar="X,Y,Z",
                    help="spawn X,Y,Z in ENU metres from home, once per vehicle (default: 2 m apart along east)")
-    p.add_argument("--signing-key", type=_key, metavar="HEX", help="MAVLink 2 signing secret, 64 hex characters")
+    key = p.add_mutually_exclusive_group()
+    key.add_argument("--signing-key", type=_key, metavar="HEX", help="MAVLink 2 signing secret, 64 hex characters")
+    key.add_argument("--signing-key-file", type=_key_file, metavar="PATH",
+                     help="read the signing secret (64 hex characters) from a file, so it is not on the "
+                          "command line (visible in ps)")
     p.add_argument("--gcs-sysid", type=_int_range(1, 255), help="accept commands/setpoints only from this system id")
     p.add_argument("--listen-addr", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for all)")
     p.add_argument("--target-addr", default="127.0.0.1", help="address telemetry is sent to (default 127.0.0.1)")
@@ -151,9 +175,10 @@ def config_from_args(argv=None) -> SimConfig:
     a = p.parse_args(_attach_vectors(sys.argv[1:] if argv is None else list(argv)))
     if a.spawn and len(a.spawn) != a.count:
         p.error(f"argument --spawn: given {len(a.spawn)} times, --count is {a.count}")
+    key = a.signing_key if a.signing_key is not None else a.signing_key_file
     try:
         return SimConfig(count=a.count, persona=a.persona, base_port=a.base_port, instance=a.instance,
-                         speedup=a.speedup, home=a.home, spawns_enu=tuple(a.spawn), signing_key=a.signing_key,
+                         speedup=a.speedup, home=a.home, spawns_enu=tuple(a.spawn), signing_key=key,
                          gcs_sysid=a.gcs_sysid, listen_addr=a.listen_addr, target_addr=a.target_addr,
                          listen_base=a.listen_port, target_base=a.target_port, wind_enu=a.wind, gust_std=a.gust,
                          gps_noise=a.gps_noise, rates_hz=tuple(a.rate), motor_faults=tuple(a.motor_fail),
