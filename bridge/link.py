@@ -183,6 +183,50 @@ class ClockRate:
         return clock + (now - wall) * self.rate
 
 
+class LinkWaits:
+    """What both link implementations (pymavlink here, MAVSDK in bridge.mavsdk_link) share: waiting
+    on the telemetry cache, the vehicle clock estimate, the last STATUSTEXT for error messages.
+    Needs ``_cv``, ``telemetry()``, ``strategy``/``strategy_error``, ``statustext``, ``_rate``,
+    ``name`` and ``endpoint_url``."""
+
+    def wait_until(self, pred: Callable[[Telemetry], bool], timeout_s: float, what: str) -> Telemetry:
+        """Block until pred(telemetry) holds; LinkTimeout naming ``what`` and the vehicle state."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while True:
+                tel = self.telemetry()
+                if pred(tel):
+                    return tel
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise LinkTimeout(f"{self.name}: {what} not reached within {timeout_s:g} s "
+                                      f"(mode {tel.mode}, armed {tel.armed}, landed {tel.landed_state}, "
+                                      f"z_enu {tel.pos_enu[2]:.2f} m{self._last_text()})")
+                self._cv.wait(min(left, 0.1))
+
+    def wait_heartbeat(self, timeout_s: float) -> AutopilotStrategy:
+        """Wait for the first autopilot HEARTBEAT; UnsupportedAutopilot if we cannot fly it."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while self.strategy is None:
+                if self.strategy_error is not None:
+                    raise self.strategy_error
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise LinkTimeout(f"{self.name}: no HEARTBEAT within {timeout_s:g} s on {self.endpoint_url}")
+                self._cv.wait(min(left, 0.1))
+            return self.strategy
+
+    def clock_now(self) -> float:
+        """Estimate of the vehicle's clock at this instant (NaN before its first message)."""
+        with self._cv:
+            return self._rate.estimate(time.monotonic())
+
+    def _last_text(self, since: float = -math.inf) -> str:
+        texts = [t for (ts, _, t) in list(self.statustext) if ts >= since]
+        return f"; vehicle said: {texts[-1]!r}" if texts else ""
+
+
 @dataclass(frozen=True)
 class Telemetry:
     """A snapshot of one vehicle. NaN = not heard yet. Local frame = the vehicle's own origin."""
@@ -256,7 +300,7 @@ class _Setpoint:
     yaw: float = 0.0
 
 
-class VehicleLink:
+class VehicleLink(LinkWaits):
     """One vehicle behind a MavConnection. Create with ``MavConnection.vehicle(sysid)``."""
 
     def __init__(self, conn: "MavConnection", sysid: int):
@@ -306,6 +350,10 @@ class VehicleLink:
         self._t0 = time.monotonic()
 
     # ------------------------------------------------------------------ receive side
+    @property
+    def endpoint_url(self) -> str:
+        return self.conn.url
+
     def _event(self, name: str, detail: str = "") -> None:
         self.events.append(Event(time.time(), self._clock, self.sysid, name, detail))
 
@@ -355,11 +403,6 @@ class VehicleLink:
         for cv in self._listeners:
             with cv:
                 cv.notify_all()
-
-    def clock_now(self) -> float:
-        """Estimate of the vehicle's clock at this instant (NaN before its first message)."""
-        with self._cv:
-            return self._rate.estimate(time.monotonic())
 
     def _on_heartbeat(self, m) -> None:
         if m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
@@ -494,44 +537,12 @@ class VehicleLink:
         """True while a setpoint stream is kept alive for this vehicle."""
         return self._sp is not None
 
-    def wait_until(self, pred: Callable[[Telemetry], bool], timeout_s: float, what: str) -> Telemetry:
-        """Block until pred(telemetry) holds; LinkTimeout naming ``what`` and the vehicle state."""
-        deadline = time.monotonic() + timeout_s
-        with self._cv:
-            while True:
-                tel = self.telemetry()
-                if pred(tel):
-                    return tel
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise LinkTimeout(f"{self.name}: {what} not reached within {timeout_s:g} s "
-                                      f"(mode {tel.mode}, armed {tel.armed}, landed {tel.landed_state}, "
-                                      f"z_enu {tel.pos_enu[2]:.2f} m{self._last_text()})")
-                self._cv.wait(min(left, 0.1))
-
-    def wait_heartbeat(self, timeout_s: float) -> AutopilotStrategy:
-        """Wait for the first autopilot HEARTBEAT; UnsupportedAutopilot if we cannot fly it."""
-        deadline = time.monotonic() + timeout_s
-        with self._cv:
-            while self.strategy is None:
-                if self.strategy_error is not None:
-                    raise self.strategy_error
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise LinkTimeout(f"{self.name}: no HEARTBEAT within {timeout_s:g} s on {self.conn.url}")
-                self._cv.wait(min(left, 0.1))
-            return self.strategy
-
     def _require_strategy(self) -> AutopilotStrategy:
         if self.strategy is None:
             if self.strategy_error is not None:
                 raise self.strategy_error
             raise LinkError(f"{self.name}: no HEARTBEAT heard yet, autopilot unknown")
         return self.strategy
-
-    def _last_text(self, since: float = -math.inf) -> str:
-        texts = [t for (ts, _, t) in list(self.statustext) if ts >= since]
-        return f"; vehicle said: {texts[-1]!r}" if texts else ""
 
     # ------------------------------------------------------------------ sending
     @property

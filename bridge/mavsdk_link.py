@@ -42,7 +42,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from bridge.autopilots import AutopilotStrategy, UnsupportedAutopilot, strategy_for  # noqa: E402
 from bridge.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
-from bridge.link import (ClockRate, CommandError, Event, LinkConfig, LinkError, LinkStats,  # noqa: E402
+from bridge.link import (ClockRate, CommandError, Event, LinkWaits, LinkConfig, LinkError, LinkStats,  # noqa: E402
                          LinkTimeout, SampleRing, Telemetry, _tilt, parse_datagram, sample_from)
 from bridge.tlog import TlogWriter  # noqa: E402
 
@@ -66,7 +66,7 @@ def parse_udp_url(url: str) -> tuple[str, tuple[str, int]]:
     return kind, (host, int(port))
 
 
-class MavsdkLink:
+class MavsdkLink(LinkWaits):
     """One vehicle over MAVSDK (see the module doc)."""
 
     backend = "mavsdk"
@@ -341,13 +341,12 @@ class MavsdkLink:
         self._home = np.array([h.latitude_deg, h.longitude_deg, h.absolute_altitude_m], dtype=float)
 
     # ------------------------------------------------------------------ state (same as VehicleLink)
+    @property
+    def endpoint_url(self) -> str:
+        return self.url
+
     def add_listener(self, cv: threading.Condition) -> None:
         self._listeners.append(cv)
-
-    def clock_now(self) -> float:
-        """Estimate of the vehicle's clock at this instant (NaN before its first message)."""
-        with self._cv:
-            return self._rate.estimate(time.monotonic())
 
     def telemetry(self) -> Telemetry:
         with self._cv:
@@ -367,32 +366,6 @@ class MavsdkLink:
         with self._cv:
             return sample_from(self._pos_hist, self._att_hist, clock_s)
 
-    def wait_until(self, pred, timeout_s: float, what: str) -> Telemetry:
-        deadline = time.monotonic() + timeout_s
-        with self._cv:
-            while True:
-                tel = self.telemetry()
-                if pred(tel):
-                    return tel
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise LinkTimeout(f"{self.name}: {what} not reached within {timeout_s:g} s "
-                                      f"(mode {tel.mode}, armed {tel.armed}, landed {tel.landed_state}, "
-                                      f"z_enu {tel.pos_enu[2]:.2f} m{self._last_text()})")
-                self._cv.wait(min(left, 0.1))
-
-    def wait_heartbeat(self, timeout_s: float) -> AutopilotStrategy:
-        deadline = time.monotonic() + timeout_s
-        with self._cv:
-            while self.strategy is None:
-                if self.strategy_error is not None:
-                    raise self.strategy_error
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise LinkTimeout(f"{self.name}: no HEARTBEAT within {timeout_s:g} s on {self.url}")
-                self._cv.wait(min(left, 0.1))
-            return self.strategy
-
     def request_streams(self, rate_hz: float | None = None) -> list[str]:
         """Rates were set when the link opened; a different rate is asked through MAVSDK."""
         if rate_hz is None or rate_hz == self.cfg.stream_rate_hz:
@@ -405,10 +378,6 @@ class MavsdkLink:
                 refused.append(f"{name}: {e}")
                 self.note("stream_refused", refused[-1])
         return refused
-
-    def _last_text(self, since: float = -math.inf) -> str:
-        texts = [t for (ts, _, t) in list(self.statustext) if ts >= since]
-        return f"; vehicle said: {texts[-1]!r}" if texts else ""
 
     @property
     def pos_clock_s(self) -> float:
