@@ -31,6 +31,16 @@ class ArduCopterStrategy(AutopilotStrategy):
     def velocity_limit_params(self, xy_mps: float, up_mps: float, down_mps: float) -> dict[str, float]:
         # Copter's WPNAV speeds are in cm/s
         return {"WPNAV_SPEED": 100.0 * xy_mps, "WPNAV_SPEED_UP": 100.0 * up_mps, "WPNAV_SPEED_DN": 100.0 * down_mps}
+
+    # FENCE_ACTION: 0 report, 1 RTL, 2 land, 3 SmartRTL, 4 brake, 5 SmartRTL or land
+    _FENCE_ACTIONS = {"hold": 4, "land": 2}
+
+    def fence_params(self, max_alt_m: float, max_dist_m: float, action: str) -> dict[str, float]:
+        # Copter's ranges: FENCE_ALT_MAX 10-1000 m, FENCE_RADIUS 30-10000 m; enable last
+        return {"FENCE_ACTION": self._FENCE_ACTIONS[action],
+                "FENCE_ALT_MAX": min(max(max_alt_m, 10.0), 1000.0),
+                "FENCE_RADIUS": min(max(max_dist_m, 30.0), 10000.0),
+                "FENCE_ENABLE": 1}
     takeoff_tolerance = 0.9   # take-off done at this fraction of the commanded altitude
 
     def decode_mode(self, base_mode: int, custom_mode: int) -> str:

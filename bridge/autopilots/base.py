@@ -86,6 +86,12 @@ class AutopilotStrategy(ABC):
         """The dialect's parameters (name -> wire value) for its onboard velocity limits."""
 
     @abstractmethod
+    def fence_params(self, max_alt_m: float, max_dist_m: float, action: str) -> dict[str, float]:
+        """The dialect's parameters (name -> value, in the order to set them) for its own geofence:
+        max altitude above its home, max horizontal distance from its home, and the breach action
+        ("hold" | "land"). Values are clipped into the dialect's parameter ranges."""
+
+    @abstractmethod
     def encode_param(self, value: float, param_type: int) -> float:
         """A parameter value as the float that goes into PARAM_SET.param_value."""
 

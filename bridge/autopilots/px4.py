@@ -43,6 +43,16 @@ class PX4Strategy(AutopilotStrategy):
 
     def velocity_limit_params(self, xy_mps: float, up_mps: float, down_mps: float) -> dict[str, float]:
         return {"MPC_XY_VEL_MAX": xy_mps, "MPC_Z_VEL_MAX_UP": up_mps, "MPC_Z_VEL_MAX_DN": down_mps}
+
+    # GF_ACTION: 0 none, 1 warning, 2 hold, 3 return, 4 terminate, 5 land
+    _FENCE_ACTIONS = {"hold": 2, "land": 5}
+
+    def fence_params(self, max_alt_m: float, max_dist_m: float, action: str) -> dict[str, float]:
+        # 0 would switch a limit off: keep at least 0.1 m; PX4's ranges end at 1000 m / 10 km
+        return {"GF_ACTION": self._FENCE_ACTIONS[action],
+                "GF_MAX_VER_DIST": min(max(max_alt_m, 0.1), 1000.0),
+                "GF_MAX_HOR_DIST": min(max(max_dist_m, 0.1), 10000.0)}
+
     # PX4 wants the stream running for a while before it accepts OFFBOARD (vehicle seconds).
     offboard_prestream_s = 1.0
 
