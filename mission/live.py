@@ -5,6 +5,11 @@ the ground; ArduPilot: GUIDED + NAV_TAKEOFF) -> [fly: assemble onto the start sl
 -> land -> wait disarmed. Every message in and out goes to DIR/flight.tlog; DIR/flight.json is
 the sidecar replay needs. The report's flight metrics are computed from the tlog (mission.replay),
 so `formation replay DIR/flight.tlog` gives the same numbers. Ctrl-C lands the vehicles first.
+
+Security and fence come from the scenario: with ``security`` every link signs (MAVLink 2 signing,
+LinkConfig.signing_key; the key is never logged), with ``geofence`` each vehicle's own fence is
+set by parameter (PX4 GF_*, ArduPilot FENCE_*) before it is engaged, and every setpoint the
+coordinator sends (assembly included) is clamped into the fence (mission.geofence).
 """
 from __future__ import annotations
 
@@ -23,6 +28,7 @@ from bridge.tlog import TlogWriter, direction_of, read_tlog
 from mission.assembly import plan_assembly
 from mission.config import Scenario
 from mission.coordinator import make_controller
+from mission.geofence import Geofence, SetpointFence
 from mission.launcher import PX4_LISTEN_OFFSET, SimVehicles
 from mission.outputs import write_outputs
 from mission.report import write_json_atomic
@@ -66,6 +72,23 @@ def _apply_onboard_limits(fleet: LinkFleet, scenario: Scenario) -> None:
             link.set_param(name, value)
 
 
+def _apply_fence(fleet: LinkFleet, scenario: Scenario) -> None:
+    """Set each vehicle's own geofence from the scenario (a backstop that contains the fence the
+    coordinator clamps to: see Geofence.onboard_limits)."""
+    fence = Geofence.from_spec(scenario.geofence)
+    if fence is None:
+        return
+    alt, dist = fence.onboard_limits(fleet.origins_enu)
+    for i, link in enumerate(fleet.links):
+        if not hasattr(link, "set_param"):  # the MAVSDK link has no parameter access
+            link.note("params_skipped", "onboard geofence not set: the coordinator's clamp only")
+            continue
+        params = link.strategy.fence_params(float(alt[i]), float(dist[i]), fence.action)
+        for name, value in params.items():
+            link.set_param(name, value)
+        link.note("geofence", ", ".join(f"{k}={v:g}" for k, v in params.items()))
+
+
 def _assemble(fleet: LinkFleet, scenario: Scenario, altitude_m: float, layer_spacing_m: float,
               timeout_s: float) -> Scenario:
     """Fly the vehicles onto the scenario's start slots; returns the scenario with slots permuted so
@@ -76,7 +99,10 @@ def _assemble(fleet: LinkFleet, scenario: Scenario, altitude_m: float, layer_spa
                          layer_spacing_m=layer_spacing_m)
     _say(f"assembly: vehicle -> slot {plan.slot_of_vehicle.tolist()}")
     zero = np.zeros((fleet.n, 3))
+    fence = SetpointFence.from_scenario(scenario)
     for k, waypoints in enumerate(plan.phases):
+        if fence is not None:   # the assembly's waypoints obey the fence too
+            waypoints = fence.apply(FleetSetpoint(pos=waypoints, vel=zero, acc=zero), 0.0, []).pos
         t_start = wall = time.monotonic()
         t = state.t
         while True:
@@ -103,6 +129,8 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
     out_dir.mkdir(parents=True, exist_ok=True)
     tlog_path = out_dir / "flight.tlog"
     n = scenario.vehicles.count
+    if scenario.security.signing_key is not None and link_cfg.signing_key is None:
+        link_cfg = dataclasses.replace(link_cfg, signing_key=scenario.security.signing_key)
     with TlogWriter(tlog_path) as tlog:
         _say(f"connecting to {n} vehicle(s) on {', '.join(endpoints[:3])}{' ...' if len(endpoints) > 3 else ''}")
         links = open_links(endpoints, n, backend=backend, cfg=link_cfg, tlog=tlog)
@@ -114,6 +142,7 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
             fleet.wait_ready(rate_hz=max(link_cfg.stream_rate_hz, scenario.rate_hz))
             fleet.align()
             _apply_onboard_limits(fleet, scenario)
+            _apply_fence(fleet, scenario)
             _say("vehicles ready; engaging (arm + offboard/guided)")
             fleet.engage(takeoff_alt_m=2.0)
             if assemble_alt_m is not None:
@@ -141,8 +170,9 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
             fleet.wait_disarmed(timeout_s=max(60.0, 120.0 / speedup))
             _say("all vehicles landed and disarmed")
             t_end = float(live.t[-1]) if live is not None else float(fleet.state().t)
-            meta = dataclasses.replace(meta, t_end_s=t_end, events=fleet.events(),
-                                       step_ms=(live.step_ms.tolist() if live is not None else []))
+            meta = dataclasses.replace(meta, t_end_s=t_end, events=fleet.events() + list(live.events if live else ()),
+                                       step_ms=(live.step_ms.tolist() if live is not None else []),
+                                       segments=[seg.as_dict() for seg in (live.segments if live else ())])
             meta.save(meta_path_for(tlog_path))
             link_stats = fleet.link_stats()
         finally:

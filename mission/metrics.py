@@ -13,7 +13,7 @@ import numpy as np
 
 from mission.config import Scenario
 from mission.obstacles import Obstacles
-from mission.trajectory import Trajectory
+from mission.trajectory import FormationSegment, Trajectory
 
 
 def _pair_indices(n: int) -> np.ndarray:
@@ -37,37 +37,56 @@ def _masked_mean(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
         return np.where(count > 0, total / np.maximum(count, 1), np.nan)
 
 
-def time_series(traj: Trajectory, scenario: Scenario, edges: np.ndarray, desired: np.ndarray) -> dict:
-    """Per-sample series the report and the plots share: formation error, clearance, separation, tilt."""
-    edges = np.asarray(edges, dtype=int).reshape(-1, 2)
-    desired = np.asarray(desired, dtype=float).reshape(-1)
-    active = traj.active
-    edge_active = active[:, edges[:, 0]] & active[:, edges[:, 1]] if len(edges) else np.zeros((len(traj.t), 0), bool)
-    edge_err = _edge_errors(traj.pos, edges, desired)
-    formation_error = _masked_mean(edge_err, edge_active)
+def _segments(traj: Trajectory, scenario: Scenario, edges, desired) -> list[tuple[np.ndarray, FormationSegment]]:
+    """(row mask, segment) pairs covering the flight: the recorded formation changes, or the
+    scenario's goals with the given edges throughout."""
+    segs = list(traj.segments) or [FormationSegment(
+        t_s=float(traj.t[0]) if len(traj.t) else 0.0, goals=np.asarray(scenario.goals, dtype=float),
+        edges=np.asarray(edges, dtype=int).reshape(-1, 2), desired=np.asarray(desired, dtype=float).reshape(-1))]
+    starts = [seg.t_s for seg in segs[1:]] + [np.inf]
+    rows = [(traj.t >= (seg.t_s if k else -np.inf)) & (traj.t < end) for k, (seg, end) in enumerate(zip(segs, starts))]
+    return list(zip(rows, segs))
 
-    n = traj.n_vehicles
+
+def time_series(traj: Trajectory, scenario: Scenario, edges: np.ndarray, desired: np.ndarray) -> dict:
+    """Per-sample series the report and the plots share: formation error, clearance, separation,
+    tilt, distance to goal; each sample judged against the formation valid at its time."""
+    n_t, n = len(traj.t), traj.n_vehicles
+    active = traj.active
+    formation_error = np.full(n_t, np.nan)
+    formation_error_paper = np.zeros(n_t)
+    worst_pair_error = np.zeros(n_t)
+    goals = np.zeros((n_t, n, 3))
     pairs = _pair_indices(n)
-    offsets = scenario.formation.offsets
+    for rows, seg in _segments(traj, scenario, edges, desired):
+        if not rows.any():
+            continue
+        pos, act = traj.pos[rows], active[rows]
+        goals[rows] = seg.goals
+        if len(seg.edges):
+            edge_active = act[:, seg.edges[:, 0]] & act[:, seg.edges[:, 1]]
+            edge_err = _edge_errors(pos, seg.edges, seg.desired)
+            formation_error[rows] = _masked_mean(edge_err, edge_active)
+            formation_error_paper[rows] = np.where(edge_active, edge_err, 0.0).sum(axis=1) / max(n, 1)
+        if len(pairs):
+            pair_desired = np.linalg.norm(seg.goals[pairs[:, 0]] - seg.goals[pairs[:, 1]], axis=-1)
+            pair_active = act[:, pairs[:, 0]] & act[:, pairs[:, 1]]
+            pair_dist = np.linalg.norm(pos[:, pairs[:, 0]] - pos[:, pairs[:, 1]], axis=-1)
+            worst_pair_error[rows] = np.where(pair_active, np.abs(pair_dist - pair_desired[None, :]), 0.0).max(axis=1)
     if len(pairs):
-        pair_desired = np.linalg.norm(offsets[pairs[:, 0]] - offsets[pairs[:, 1]], axis=-1)
         pair_active = active[:, pairs[:, 0]] & active[:, pairs[:, 1]]
         pair_dist = np.linalg.norm(traj.pos[:, pairs[:, 0]] - traj.pos[:, pairs[:, 1]], axis=-1)
-        pair_err = np.where(pair_active, np.abs(pair_dist - pair_desired[None, :]), np.nan)
         separation = np.where(pair_active, pair_dist, np.inf).min(axis=1)
-        worst_pair_error = np.nanmax(np.where(np.isnan(pair_err), -np.inf, pair_err), axis=1)
     else:
-        separation = np.full(len(traj.t), np.inf)
-        worst_pair_error = np.zeros(len(traj.t))
+        separation = np.full(n_t, np.inf)
 
     obstacles = Obstacles.from_specs(scenario.obstacles)
     clearance = np.stack([obstacles.surface_distance(p, t) for t, p in zip(traj.t, traj.pos)]) \
-        if len(traj.t) else np.zeros((0, n))
+        if n_t else np.zeros((0, n))
     clearance = np.where(active, clearance, np.inf)
     tilt = np.where(active, traj.tilt, 0.0)
-    dist_to_goal = np.linalg.norm(traj.pos - scenario.goals[None], axis=-1)
-    return dict(t=traj.t, formation_error=formation_error,
-                formation_error_paper=np.where(edge_active, edge_err, 0.0).sum(axis=1) / max(n, 1),
+    dist_to_goal = np.linalg.norm(traj.pos - goals, axis=-1)
+    return dict(t=traj.t, formation_error=formation_error, formation_error_paper=formation_error_paper,
                 worst_pair_error=worst_pair_error, clearance=clearance, separation=separation,
                 tilt=tilt, dist_to_goal=np.where(active, dist_to_goal, 0.0))
 

@@ -22,7 +22,7 @@ from bridge.fleet import origin_from_global
 from bridge.frames import ned_to_enu
 from bridge.tlog import direction_of, read_tlog
 from mission.report import write_json_atomic
-from mission.trajectory import Trajectory
+from mission.trajectory import FormationSegment, Trajectory
 
 # A vehicle whose newest sample is older than this (mission time) is not counted as flying.
 STALE_S = 1.0
@@ -41,6 +41,7 @@ class FlightMeta:
     t_end_s: float | None = None            # mission time the flight ended (None: crashed mid-flight)
     events: list[dict] = field(default_factory=list)
     step_ms: list[float] = field(default_factory=list)
+    segments: list[dict] = field(default_factory=list)   # FormationSegment.as_dict() per change
 
     def save(self, path: str | Path) -> None:
         write_json_atomic(path, asdict(self))
@@ -146,7 +147,8 @@ def trajectory_from_telemetry(telemetry: dict, meta: FlightMeta) -> Trajectory:
     # Metrics skip inactive rows; keep the arrays finite for the plots.
     pos = np.where(ok[..., None], pos, np.nan)
     return Trajectory(t=ticks, pos=pos, vel=np.nan_to_num(vel), tilt=np.nan_to_num(tilt), active=active,
-                      step_ms=np.asarray(meta.step_ms, dtype=float), events=tuple(meta.events))
+                      step_ms=np.asarray(meta.step_ms, dtype=float), events=tuple(meta.events),
+                      segments=tuple(FormationSegment.from_dict(d) for d in meta.segments))
 
 
 def trajectory_from_tlog(tlog: str | Path, meta: FlightMeta) -> Trajectory:

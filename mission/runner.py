@@ -12,7 +12,8 @@ from typing import Callable, Protocol
 import numpy as np
 
 from mission.config import Scenario
-from mission.trajectory import Trajectory
+from mission.geofence import SetpointFence
+from mission.trajectory import FormationSegment, Trajectory
 
 # Recording continues this long after every vehicle is within goal tolerance, so settle time
 # ("within tolerance from then on") is meaningful.
@@ -91,7 +92,9 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller,
     active = np.ones(n, dtype=bool)
     unhealthy_since = np.full(n, np.nan)
     ts, pos, vel, tilt, act, ref, step_ms, events = [], [], [], [], [], [], [], []
+    segments: list[FormationSegment] = []
     has_ref = hasattr(controller, "ref_pos")
+    fence = SetpointFence.from_scenario(scenario)   # None without a geofence: nothing is clamped
     state = sanitize(fleet.state())
     t0 = state.t
     settled_since = None
@@ -108,9 +111,17 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller,
         active &= ~lost
         if hasattr(controller, "goals"):
             goals = np.asarray(controller.goals, dtype=float)
+        if not segments or not (np.array_equal(goals, segments[-1].goals)
+                                and np.array_equal(controller.edges, segments[-1].edges)
+                                and np.array_equal(controller.desired, segments[-1].desired)):
+            segments.append(FormationSegment(t_s=float(t), goals=goals.copy(),
+                                             edges=np.array(controller.edges, dtype=int).reshape(-1, 2),
+                                             desired=np.array(controller.desired, dtype=float).reshape(-1)))
         rel = FleetState(t=t, pos=state.pos, vel=state.vel, tilt=state.tilt, healthy=state.healthy)
         c0 = time.perf_counter()
         sp = controller.step(t, rel)
+        if fence is not None:   # no setpoint leaves the fence; the first clamp per vehicle is an event
+            sp = fence.apply(sp, t, events)
         step_ms.append((time.perf_counter() - c0) * 1e3)
         fleet.send(sp)
         ts.append(t)
@@ -134,4 +145,4 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller,
         k = max(k, int(np.floor((state.t - t0) / period + 1e-6)))
     return Trajectory(t=np.array(ts), pos=np.array(pos), vel=np.array(vel), tilt=np.array(tilt),
                       active=np.array(act), ref_pos=np.array(ref) if has_ref else None,
-                      step_ms=np.array(step_ms), events=tuple(events))
+                      step_ms=np.array(step_ms), events=tuple(events), segments=tuple(segments))

@@ -10,6 +10,26 @@ import numpy as np
 
 
 @dataclass(frozen=True)
+class FormationSegment:
+    """The formation a flight was judged against from time t_s on (it changes when a vehicle is
+    lost and the rest reconfigure): each vehicle's goal and the constraint edges."""
+    t_s: float
+    goals: np.ndarray              # (N, 3) ENU goal per vehicle (rows of dropped vehicles unused)
+    edges: np.ndarray              # (E, 2) constraint edges
+    desired: np.ndarray            # (E,) desired edge lengths, m
+
+    def as_dict(self) -> dict:
+        return {"t_s": self.t_s, "goals": self.goals.tolist(), "edges": self.edges.tolist(),
+                "desired": self.desired.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FormationSegment":
+        return cls(t_s=float(d["t_s"]), goals=np.asarray(d["goals"], dtype=float).reshape(-1, 3),
+                   edges=np.asarray(d["edges"], dtype=int).reshape(-1, 2),
+                   desired=np.asarray(d["desired"], dtype=float).reshape(-1))
+
+
+@dataclass(frozen=True)
 class Trajectory:
     t: np.ndarray                  # (T,) s, vehicle clock, from mission start
     pos: np.ndarray                # (T, N, 3) measured ENU m in the common frame
@@ -19,6 +39,7 @@ class Trajectory:
     ref_pos: np.ndarray | None = None          # (T, N, 3) the coordinator's reference, if known
     step_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))   # coordinator step durations
     events: tuple[dict, ...] = ()              # {"t": s, "vehicle": i, "event": str}
+    segments: tuple[FormationSegment, ...] = ()  # formation changes; empty = the scenario's throughout
 
     def __post_init__(self):
         n_t = self.t.shape[0]
