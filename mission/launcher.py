@@ -5,13 +5,19 @@ system id i+1), ``vehicles_per_process`` to a process, each process told its fir
 PX4's layout only holds 40 vehicles (vehicle 40 would send to vehicle 0's listen port), so larger
 fleets listen from base+N on instead; the coordinator answers the address it hears from, so it
 never needs the listen ports.
+
+With a signing key in the scenario (``security``), the key reaches the processes through a file
+only (``--signing-key-file``, mode 0600 in a private temporary directory, removed when the
+vehicles stop): never on a command line, which anyone can read in ``ps``.
 """
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass
 
 from mission.config import Scenario
@@ -46,6 +52,21 @@ class SimVehicles:
         self.base_port = scenario.sim.base_port if base_port is None else base_port
         self.extra_args = tuple(extra_args)
         self.procs: list[subprocess.Popen] = []
+        self._key_dir: str | None = None
+        self.key_file: str | None = None
+
+    def _write_key_file(self) -> str | None:
+        key = self.scenario.security.signing_key
+        if key is None:
+            return None
+        if self.key_file is None:
+            self._key_dir = tempfile.mkdtemp(prefix="formation-key-")      # 0700
+            path = os.path.join(self._key_dir, "signing.key")
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+            with os.fdopen(fd, "w", encoding="ascii") as f:
+                f.write(key.hex() + "\n")
+            self.key_file = path
+        return self.key_file
 
     def commands(self) -> list[list[str]]:
         sim, n = self.scenario.sim, self.scenario.vehicles.count
@@ -64,6 +85,8 @@ class SimVehicles:
                 cmd += ["--wind", _fmt(sim.wind_enu_mps)]
             if sim.gust_std_mps > 0:
                 cmd += ["--gust", f"{sim.gust_std_mps:g}"]
+            if self.scenario.security.signing_key is not None:
+                cmd += ["--signing-key-file", self._write_key_file()]
             cmds.append(cmd + list(self.extra_args))
         return cmds
 
@@ -71,11 +94,15 @@ class SimVehicles:
         return vehicle_endpoints(self.base_port, self.scenario.vehicles.count)
 
     def start(self) -> "SimVehicles":
-        for cmd in self.commands():
-            # Own process group: a Ctrl-C in the terminal reaches the coordinator, which lands the
-            # vehicles first and only then stops the simulators.
-            self.procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                               start_new_session=True))
+        try:
+            for cmd in self.commands():
+                # Own process group: a Ctrl-C in the terminal reaches the coordinator, which lands the
+                # vehicles first and only then stops the simulators.
+                self.procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                                   start_new_session=True))
+        except BaseException:
+            self.stop()
+            raise
         return self
 
     def check_alive(self) -> None:
@@ -97,6 +124,9 @@ class SimVehicles:
             if p.stderr:
                 p.stderr.close()
         self.procs.clear()
+        if self._key_dir is not None:
+            shutil.rmtree(self._key_dir, ignore_errors=True)
+            self._key_dir = self.key_file = None
 
     def __enter__(self):
         return self.start()
