@@ -8,7 +8,9 @@ overshoots its setpoint a little still stays inside the fence the vehicle itself
 Everything is vectorised over the (N, 3) rows of a fleet's setpoints; a row of NaN (a vehicle
 not commanded) passes through untouched. A clamped setpoint also loses the outward part of its
 velocity / acceleration feed-forward (an outward feed-forward would carry the vehicle past the
-clamped position).
+clamped position). Given the vehicles' measured velocities, a vehicle heading for the boundary
+gets its braking distance added to the margin, so it starts braking in time (a reference that
+climbs at full speed into a ceiling would otherwise carry the vehicle ~1-2 m through it).
 
 The vehicles' own fences (PX4 GF_*, ArduPilot FENCE_*) are circles about each vehicle's home and a
 ceiling above it: ``onboard_limits`` gives those per vehicle so that they contain the scenario's
@@ -23,7 +25,9 @@ import numpy as np
 
 from mission.config import GeofenceSpec, Scenario
 
-FENCE_MARGIN_M = 1.0       # setpoints stay this far inside the fence
+FENCE_MARGIN_M = 1.0       # setpoints stay this far inside the fence ...
+BRAKE_MPS2 = 2.0           # ... plus the braking distance v^2 / (2 BRAKE_MPS2) of a vehicle's
+                           # measured speed towards the boundary (it cannot stop on the spot)
 _POLY_ITERATIONS = 6       # alternating projections (disc <-> polygon; concave corners)
 _EPS = 1e-9
 
@@ -95,14 +99,14 @@ class Geofence:
         return ok
 
     # ------------------------------------------------------------------ clamping
-    def _clamp_disc(self, xy: np.ndarray) -> np.ndarray:
-        r_max = max(self.max_distance_m - self.margin_m, 0.0)
+    def _clamp_disc(self, xy: np.ndarray, margin: np.ndarray) -> np.ndarray:
+        r_max = np.maximum(self.max_distance_m - margin, 0.0)
         r = np.hypot(xy[:, 0], xy[:, 1])
         scale = np.where(r > r_max, r_max / np.maximum(r, _EPS), 1.0)
         return xy * scale[:, None]
 
-    def _clamp_polygon(self, xy: np.ndarray) -> np.ndarray:
-        m = self.margin_m
+    def _clamp_polygon(self, xy: np.ndarray, margin: np.ndarray) -> np.ndarray:
+        m = margin
         q, dist, normal = nearest_on_boundary(xy, self.polygon)
         inside = points_in_polygon(xy, self.polygon)
         bad = ~inside | (dist < m)
@@ -110,7 +114,7 @@ class Geofence:
             return xy
         out = xy.copy()
         p = xy[bad]
-        q, dist, normal, inside = q[bad], dist[bad], normal[bad], inside[bad]
+        q, dist, normal, inside, m = q[bad], dist[bad], normal[bad], inside[bad], m[bad][:, None]
         # move to margin m inside from the nearest boundary point: along (p - q) when p is inside,
         # (q - p) when outside, the edge's inward normal when p is on the boundary
         u = np.where(inside[:, None], p - q, q - p)
@@ -119,23 +123,43 @@ class Geofence:
         out[bad] = q + m * u
         return out
 
-    def clamp_positions(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _margins(self, pos: np.ndarray, vel_meas: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """(vertical, horizontal) margin per row: margin_m plus the braking distance of the
+        measured speed towards the ceiling / away from home (NaN or no velocity: none)."""
+        n = len(pos)
+        base = np.full(n, self.margin_m)
+        if vel_meas is None:
+            return base, base.copy()
+        v = np.nan_to_num(np.asarray(vel_meas, dtype=float).reshape(-1, 3), nan=0.0, posinf=0.0, neginf=0.0)
+        up = np.maximum(v[:, 2], 0.0)
+        r = np.hypot(pos[:, 0], pos[:, 1])
+        radial = np.where(r > 1e-9, (v[:, 0] * pos[:, 0] + v[:, 1] * pos[:, 1]) / np.maximum(r, 1e-9),
+                          np.hypot(v[:, 0], v[:, 1]))
+        if self.polygon is not None:       # towards the nearest polygon edge
+            _, _, inward = nearest_on_boundary(pos[:, :2], self.polygon)
+            radial = np.maximum(radial, -np.sum(v[:, :2] * inward, axis=1))
+        out = np.maximum(radial, 0.0)
+        return base + up ** 2 / (2 * BRAKE_MPS2), base + out ** 2 / (2 * BRAKE_MPS2)
+
+    def clamp_positions(self, pos: np.ndarray, vel_meas: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Setpoint positions (N, 3) moved margin_m inside the fence; returns (clamped, moved mask).
 
-        Rows already inside (by the margin) and NaN rows are returned unchanged."""
+        With ``vel_meas`` (the vehicles' measured velocities) the margin grows by each vehicle's
+        braking distance towards the boundary. Rows already inside and NaN rows are unchanged."""
         pos = np.asarray(pos, dtype=float).reshape(-1, 3)
         out = pos.copy()
         fin = np.all(np.isfinite(pos), axis=1)
         if not fin.any():
             return out, np.zeros(len(pos), bool)
         p = pos[fin].copy()
-        p[:, 2] = np.minimum(p[:, 2], self.max_altitude_m - self.margin_m)
-        xy = self._clamp_disc(p[:, :2])
+        m_up, m_out = self._margins(p, None if vel_meas is None else np.asarray(vel_meas).reshape(-1, 3)[fin])
+        p[:, 2] = np.minimum(p[:, 2], self.max_altitude_m - m_up)
+        xy = self._clamp_disc(p[:, :2], m_out)
         if self.polygon is not None:
             for _ in range(_POLY_ITERATIONS):
-                xy = self._clamp_disc(self._clamp_polygon(xy))
+                xy = self._clamp_disc(self._clamp_polygon(xy, m_out), m_out)
                 if self.contains(np.column_stack([xy, np.zeros(len(xy))]),
-                                 margin_m=self.margin_m, tol=1e-6).all():
+                                 margin_m=float(m_out.min()), tol=1e-6).all():
                     break
         p[:, :2] = xy
         out[fin] = p
@@ -143,12 +167,13 @@ class Geofence:
         moved[fin] = np.any(np.abs(p - pos[fin]) > 1e-9, axis=1)
         return out, moved
 
-    def clamp(self, pos: np.ndarray, vel: np.ndarray | None = None, acc: np.ndarray | None = None):
+    def clamp(self, pos: np.ndarray, vel: np.ndarray | None = None, acc: np.ndarray | None = None,
+              vel_meas: np.ndarray | None = None):
         """Clamp positions and drop the outward part of the feed-forward of the moved rows.
 
         Returns (pos, vel, acc, moved) with the same shapes as given (vel/acc None -> None)."""
         pos = np.asarray(pos, dtype=float).reshape(-1, 3)
-        new_pos, moved = self.clamp_positions(pos)
+        new_pos, moved = self.clamp_positions(pos, vel_meas)
         shift = new_pos - pos                                  # points inward for moved rows
         down = moved & (shift[:, 2] < 0)
         h = np.where(moved[:, None], shift[:, :2], 0.0)
@@ -185,9 +210,10 @@ class SetpointFence:
         fence = Geofence.from_spec(scenario.geofence)
         return None if fence is None else cls(fence)
 
-    def apply(self, sp, t: float, events: list):
-        """A FleetSetpoint inside the fence; appends an event the first time a vehicle is clamped."""
-        pos, vel, acc, moved = self.fence.clamp(sp.pos, sp.vel, sp.acc)
+    def apply(self, sp, t: float, events: list, vel_meas: np.ndarray | None = None):
+        """A FleetSetpoint inside the fence; appends an event the first time a vehicle is clamped.
+        ``vel_meas``: the vehicles' measured velocities (braking distance added to the margin)."""
+        pos, vel, acc, moved = self.fence.clamp(sp.pos, sp.vel, sp.acc, vel_meas)
         if not moved.any():
             return sp
         self.clamps += int(moved.sum())

@@ -121,7 +121,7 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller,
         c0 = time.perf_counter()
         sp = controller.step(t, rel)
         if fence is not None:   # no setpoint leaves the fence; the first clamp per vehicle is an event
-            sp = fence.apply(sp, t, events)
+            sp = fence.apply(sp, t, events, vel_meas=rel.vel)
         step_ms.append((time.perf_counter() - c0) * 1e3)
         fleet.send(sp)
         ts.append(t)
