@@ -140,7 +140,7 @@ def trajectory_from_telemetry(telemetry: dict, meta: FlightMeta) -> Trajectory:
         tilt[:, i] = np.arccos(np.clip(np.cos(rp[:, 0]) * np.cos(rp[:, 1]), -1.0, 1.0))
         active[:, i] = age <= STALE_S
     for ev in meta.events:
-        if ev.get("event") == "lost" and 0 <= ev.get("vehicle", -1) < n:
+        if ev.get("event") == "dropped" and 0 <= ev.get("vehicle", -1) < n:
             active[ticks >= ev["t"], ev["vehicle"]] = False
     ok = np.isfinite(pos).all(axis=2) & np.isfinite(tilt)
     active &= ok

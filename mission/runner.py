@@ -20,7 +20,7 @@ from mission.trajectory import FormationSegment, Trajectory
 SETTLE_HOLD_S = 3.0
 # A vehicle unhealthy (no/non-finite telemetry) this long is lost: the formation reconfigures
 # without it. Before that it is only not followed (a telemetry glitch is not a loss).
-LOST_AFTER_S = 1.0
+LOST_AFTER_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,8 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller,
 
     One cycle per 1/rate_hz of vehicle time: read state, controller step (timed), send, advance.
     A vehicle whose telemetry is non-finite/unhealthy is not followed; after LOST_AFTER_S of that
-    it is removed from the formation (controller.remove_vehicle), recorded as a "lost" event.
+    it is removed from the formation (controller.remove_vehicle), recorded as a "dropped" event
+    (the link reports its own "lost" event on heartbeat loss).
     """
     period = 1.0 / scenario.rate_hz
     goals = np.asarray(scenario.goals, dtype=float)
@@ -107,7 +108,7 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller,
         lost = bad & (t - unhealthy_since >= LOST_AFTER_S - 1e-9)
         for i in np.flatnonzero(lost):
             controller.remove_vehicle(int(i))
-            events.append({"t": float(t), "vehicle": int(i), "event": "lost"})
+            events.append({"t": float(t), "vehicle": int(i), "event": "dropped"})
         active &= ~lost
         if hasattr(controller, "goals"):
             goals = np.asarray(controller.goals, dtype=float)

@@ -116,7 +116,7 @@ def test_lost_vehicle_is_dropped_and_the_rest_fly_on():
     fleet = _Dropout(sc)
     ctrl = make_controller(sc, fleet.state().pos)
     traj = fly_mission(sc, fleet, ctrl)
-    assert [e["vehicle"] for e in traj.events] == [1] and traj.events[0]["event"] == "lost"
+    assert [e["vehicle"] for e in traj.events] == [1] and traj.events[0]["event"] == "dropped"
     assert abs(traj.events[0]["t"] - 3.0) < 0.03                             # after LOST_AFTER_S
     assert not traj.active[-1, 1] and traj.active[-1, [0, 2]].all()
     assert ctrl.edges.tolist() == [[0, 2]]
