@@ -14,7 +14,7 @@ from mission.config import load_scenario
 from mission.coordinator import Coordinator, make_controller
 from mission.formation import rigidity_report
 from mission.metrics import compute_metrics
-from mission.runner import FleetSetpoint, FleetState, fly_mission
+from mission.runner import LOST_AFTER_S, FleetSetpoint, FleetState, fly_mission
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 def scenario(name: str, **extra):
@@ -117,7 +117,7 @@ def test_lost_vehicle_is_dropped_and_the_rest_fly_on():
     ctrl = make_controller(sc, fleet.state().pos)
     traj = fly_mission(sc, fleet, ctrl)
     assert [e["vehicle"] for e in traj.events] == [1] and traj.events[0]["event"] == "dropped"
-    assert abs(traj.events[0]["t"] - 3.0) < 0.03                             # after LOST_AFTER_S
+    assert abs(traj.events[0]["t"] - (2.0 + LOST_AFTER_S)) < 0.03            # NaN from t = 2 s
     assert not traj.active[-1, 1] and traj.active[-1, [0, 2]].all()
     assert ctrl.edges.tolist() == [[0, 2]]
     assert np.all(np.isfinite(traj.pos[-1, [0, 2]]))
