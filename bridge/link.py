@@ -347,6 +347,7 @@ class VehicleLink(LinkWaits):
         self._sp_last_wall = math.nan       # last time any setpoint frame went out
         self._sp_user_wall = math.nan       # last send_setpoint() call
         self._sp_stream_clock0 = math.nan   # vehicle clock when the current stream started
+        self.commanded_mode: str | None = None   # the mode we last asked for (set_mode, land)
         self._t0 = time.monotonic()
 
     # ------------------------------------------------------------------ receive side
@@ -555,8 +556,14 @@ class VehicleLink(LinkWaits):
         self.stats.sent += 1
 
     def command(self, command: int, params: Sequence[float] = (), *, timeout_s: float | None = None,
-                retries: int | None = None, component: int = 1) -> None:
-        """COMMAND_LONG with ACK; resends with confirmation+1 on silence. CommandError on failure."""
+                retries: int | None = None, component: int = 1,
+                confirmed: Callable[[], bool] | None = None) -> None:
+        """COMMAND_LONG with ACK; resends with confirmation+1 on silence. CommandError on failure.
+
+        ``confirmed`` (checked under the telemetry lock on every frame) is the command's effect
+        seen in telemetry, e.g. the HEARTBEAT's mode: once it holds the command succeeded even if
+        its ACK was lost. Without it a lost ACK on a lossy link costs a full command_timeout_s
+        (wall; K x that in a simulator's time at speedup K) and a resend."""
         name = command_name(command)
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
         if len(p) != 7:
@@ -575,6 +582,9 @@ class VehicleLink(LinkWaits):
                 deadline = time.monotonic() + timeout_s
                 with self._cv:
                     while pending.result is None:
+                        if confirmed is not None and confirmed():
+                            self._pending.pop(command, None)
+                            return
                         left = deadline - time.monotonic()
                         if left <= 0:
                             if not pending.progress:
@@ -672,11 +682,12 @@ class VehicleLink(LinkWaits):
     def set_mode(self, mode: str, timeout_s: float = 5.0) -> None:
         """DO_SET_MODE by name, confirmed by the HEARTBEAT."""
         params = self._require_strategy().mode_params(mode)
-        self.command(mavlink.MAV_CMD_DO_SET_MODE, params)
+        self.commanded_mode = mode
+        self.command(mavlink.MAV_CMD_DO_SET_MODE, params, confirmed=lambda: self._mode == mode)
         self.wait_until(lambda t: t.mode == mode, timeout_s, f"mode {mode}")
 
     def arm(self, timeout_s: float = 5.0) -> None:
-        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1])
+        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1], confirmed=lambda: self._armed)
         self.wait_until(lambda t: t.armed, timeout_s, "armed")
 
     def disarm(self, force: bool = False, timeout_s: float = 5.0) -> None:
@@ -689,12 +700,23 @@ class VehicleLink(LinkWaits):
         self._require_strategy().takeoff(self, alt_m)
 
     def land(self) -> None:
-        self.stop_streaming()
-        self.command(mavlink.MAV_CMD_NAV_LAND, self._require_strategy().land_params)
+        """NAV_LAND here. The setpoint stream (if any) runs until the vehicle is in its land mode:
+        stopped first, a LAND command lost on the way (a 1 s wall retry, K x that at speedup K)
+        would leave PX4 without setpoints for COM_OF_LOSS_T and trip its offboard-loss failsafe."""
+        strategy = self._require_strategy()
+        self.commanded_mode = strategy.land_mode
+        try:
+            self.command(mavlink.MAV_CMD_NAV_LAND, strategy.land_params,
+                         confirmed=lambda: self._mode == strategy.land_mode)
+        finally:
+            self.stop_streaming()
 
     def hold(self, timeout_s: float = 5.0) -> None:
-        self.stop_streaming()
-        self.set_mode(self._require_strategy().hold_mode, timeout_s)
+        """The hold mode; the setpoint stream stops once the vehicle is in it (see land)."""
+        try:
+            self.set_mode(self._require_strategy().hold_mode, timeout_s)
+        finally:
+            self.stop_streaming()
 
     def start_offboard(self, timeout_s: float = 10.0) -> None:
         """PX4: OFFBOARD (streams the current position first if nothing streams); ArduPilot: GUIDED."""
