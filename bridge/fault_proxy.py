@@ -10,6 +10,13 @@ Both directions are impaired independently with set probabilities: loss, latency
 duplication and reordering (a reordered datagram is held back by an extra delay), plus scheduled
 outages (100 % loss windows). Delays are wall-clock seconds divided by ``time_scale`` so that a
 simulator running at speedup K sees the configured latency in *its* time.
+
+Outage windows are seconds after the proxy started *on the vehicles' clock*: the proxy reads
+time_boot_ms from the vehicle-side datagrams it relays (LOCAL_POSITION_NED, ATTITUDE, ...; the
+first route heard from is the reference) and extrapolates the last one by wall time x
+time_scale. A simulator that falls behind its speedup (a loaded machine) therefore still sees
+a 3 s outage last 3 s of its time; wall time x time_scale alone made it shorter (2.3 s measured
+on 2 busy cores) and put it earlier in the flight.
 """
 from __future__ import annotations
 
@@ -18,9 +25,28 @@ import itertools
 import random
 import selectors
 import socket
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
+
+
+# MAVLink messages whose payload starts with uint32 time_boot_ms (the vehicle's clock, ms)
+_CLOCK_MSGIDS = frozenset({30, 31, 32, 33, 230, 245})  # ATTITUDE(_QUATERNION), LOCAL/GLOBAL_POSITION, ...
+
+
+def vehicle_clock_s(data: bytes) -> float | None:
+    """time_boot_ms (as seconds) of the first MAVLink frame in a datagram if it carries one."""
+    if len(data) >= 14 and data[0] == 0xFD:               # v2: 10-byte header
+        msgid = data[7] | data[8] << 8 | data[9] << 16
+        off, plen = 10, data[1]
+    elif len(data) >= 10 and data[0] == 0xFE:             # v1: 6-byte header
+        msgid, off, plen = data[5], 6, data[1]
+    else:
+        return None
+    if msgid not in _CLOCK_MSGIDS or plen < 4 or len(data) < off + 4:
+        return None
+    return struct.unpack_from("<I", data, off)[0] * 1e-3
 
 
 @dataclass(frozen=True)
@@ -89,6 +115,10 @@ class FaultProxy:
         self._thread: threading.Thread | None = None
         self._t0 = time.monotonic()
         self._forced_outage_until = 0.0
+        # vehicle clock reference (see the module doc): route, (elapsed, clock) at first, (wall, clock) last
+        self._clock_route: _RouteState | None = None
+        self._clock_first: tuple[float, float] = (0.0, 0.0)
+        self._clock_last: tuple[float, float] = (0.0, 0.0)
         self.routes: list[_RouteState] = []
         for r in routes:
             down = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -106,10 +136,33 @@ class FaultProxy:
         """Drop everything in both directions for duration_s (scaled like the delays) from now."""
         self._forced_outage_until = time.monotonic() + duration_s / self.time_scale
 
+    def elapsed_s(self, now: float | None = None) -> float:
+        """Seconds since the proxy started, on the vehicles' clock (see the module doc)."""
+        now = time.monotonic() if now is None else now
+        if self._clock_route is None:
+            return (now - self._t0) * self.time_scale
+        (elapsed0, clock0), (wall1, clock1) = self._clock_first, self._clock_last
+        return elapsed0 + (clock1 - clock0) + (now - wall1) * self.time_scale
+
+    def _note_clock(self, state: _RouteState, data: bytes, now: float) -> None:
+        if self._clock_route is not None and state is not self._clock_route:
+            return
+        clock = vehicle_clock_s(data)
+        if clock is None:
+            return
+        if self._clock_route is None or clock < self._clock_last[1] - 1.0:   # first, or a reboot
+            self._clock_first = (self.elapsed_s(now), clock)
+            self._clock_route = state
+        elif clock < self._clock_last[1]:
+            return                                                              # reordered
+        self._clock_last = (now, clock)
+
     def _in_outage(self, imp: Impairment, now: float) -> bool:
         if now < self._forced_outage_until:
             return True
-        elapsed = (now - self._t0) * self.time_scale
+        if not imp.outages:
+            return False
+        elapsed = self.elapsed_s(now)
         return any(start <= elapsed < start + dur for start, dur in imp.outages)
 
     def _schedule(self, data: bytes, sock: socket.socket, addr, imp: Impairment,
@@ -154,6 +207,7 @@ class FaultProxy:
                     now = time.monotonic()
                     if from_vehicle:
                         state.vehicle_addr = addr
+                        self._note_clock(state, data, now)
                         self._schedule(data, state.up, state.route.forward, self.to_gcs_impairment,
                                        state.to_gcs, state, now)
                     else:
