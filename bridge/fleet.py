@@ -15,7 +15,25 @@ vehicles (they are already more than ``max_lag_s`` past t) gets their latest com
 instead, so it steers on fresh data; ``timing_stats()`` counts those jumps.
 
 Health: a vehicle is healthy while its heartbeat is not lost, its sample at the requested time
-is at most ``stale_s`` (vehicle seconds) old, and its telemetry is finite.
+is at most ``stale_s`` (vehicle seconds) old, its telemetry is finite, and it has not failed safe.
+
+Failsafe (a vehicle leaving external control on its own): from ``start_clock()`` until
+``land_all()``/``hold_all()``, a vehicle that was seen armed in its offboard mode (PX4 OFFBOARD,
+ArduPilot GUIDED) and then reports another mode, or disarmed, without the coordinator asking, is
+*released*, for good: typically the autopilot's setpoint-loss failsafe after a link outage (PX4:
+COM_OF_LOSS_T without setpoints -> COM_OBL_RC_ACT, hold by default), or a pilot taking over. The
+coordinator never switches a released vehicle back to OFFBOARD/GUIDED (the autopilot or the pilot
+decided; a link that just came back is not trusted to fly a formation the vehicle already left):
+
+- it gets no more setpoints and is reported unhealthy, so the mission loop stops following it and,
+  LOST_AFTER_S later, drops it from the formation (a "dropped" event); the others fly on;
+- if it is in the autopilot's hold mode (PX4 AUTO.LOITER, ArduPilot BRAKE: the failsafe hold,
+  which on PX4 hovers until the battery runs out) the fleet commands it to LAND as soon as its
+  telemetry is back; any other mode (LAND, RTL, a pilot's manual mode) is left alone;
+- ``land_all()`` at the end of the mission skips it; a "failsafe" event records what happened.
+
+With every vehicle released (a full outage longer than COM_OF_LOSS_T) the mission ends
+SETTLE_HOLD_S later with nothing left to fly, ``reached`` false, and every vehicle lands.
 """
 from __future__ import annotations
 
@@ -159,6 +177,10 @@ class LinkFleet:
         self.t0_boot_s = np.full(self.n, np.nan)
         self._t = 0.0
         self._lost_marked = np.zeros(self.n, dtype=bool)
+        # failsafe watch (see the module doc): on between start_clock() and land_all()/hold_all()
+        self._watch = False
+        self._engaged = np.zeros(self.n, dtype=bool)    # seen armed in its offboard mode
+        self.released = np.zeros(self.n, dtype=bool)    # left offboard on its own: not commanded again
         self._cv = threading.Condition()
         for link in self.links:
             link.add_listener(self._cv)
@@ -166,9 +188,9 @@ class LinkFleet:
         self._pool = ThreadPoolExecutor(max_workers=min(128, self.n), thread_name_prefix="fleet")
 
     # ------------------------------------------------------------------ setup
-    def _each(self, step: str, fn) -> None:
-        """Run fn(link) for every vehicle in parallel; FleetError listing every failure."""
-        futures = {i: self._pool.submit(fn, link) for i, link in enumerate(self.links)}
+    def _each(self, step: str, fn, only: Sequence[int] | None = None) -> None:
+        """Run fn(link) for every vehicle (or those in `only`) in parallel; FleetError listing every failure."""
+        futures = {i: self._pool.submit(fn, self.links[i]) for i in (range(self.n) if only is None else only)}
         failures = {}
         for i, fut in futures.items():
             try:
@@ -201,20 +223,98 @@ class LinkFleet:
         self.origins_enu = np.array([origin_from_global(ref, t.global_lla, t.pos_ned) for t in tels])
         return self.origins_enu
 
-    def engage(self, takeoff_alt_m: float = 1.0, timeout_s: float = 60.0) -> None:
+    def engage(self, takeoff_alt_m: float = 1.0, timeout_s: float = 60.0, rounds: int = 3) -> None:
         """Every vehicle from the ground to following setpoints (PX4: armed in OFFBOARD on the
-        ground; ArduPilot: GUIDED, armed, NAV_TAKEOFF to takeoff_alt_m)."""
-        self._each("engage", lambda link: link.engage(takeoff_alt_m, timeout_s))
+        ground; ArduPilot: GUIDED, armed, NAV_TAKEOFF to takeoff_alt_m).
+
+        Returns when all of them are engaged *at once*: a vehicle that disarmed again while the
+        others were still engaging (PX4 disarms after COM_DISARM_PRFLT, 10 s, armed on the ground
+        without taking off: a slow lossy link, or a speedup making wall-clock retries long in
+        vehicle time) or left its offboard mode is engaged again, up to ``rounds`` times."""
+        todo = list(range(self.n))
+        for _ in range(rounds):
+            self._each("engage", lambda link: link.engage(takeoff_alt_m, timeout_s), only=todo)
+            todo = [i for i, link in enumerate(self.links) if not self._external(link)]
+            if not todo:
+                return
+            for i in todo:
+                tel = self.links[i].telemetry()
+                self.links[i].note("re-engage", f"{'armed' if tel.armed else 'disarmed'} in {tel.mode} "
+                                   "after engaging, before the mission started")
+        raise FleetError("engage", {self.sysids[i]: LinkError(f"{self.links[i].name}: not armed in its "
+                                                              f"offboard mode after {rounds} attempts")
+                                    for i in todo})
+
+    @staticmethod
+    def _external(link) -> bool:
+        """Armed in the mode that follows external setpoints (True for links without a strategy)."""
+        strategy = getattr(link, "strategy", None)
+        if strategy is None:
+            return True
+        tel = link.telemetry()
+        return bool(tel.armed and tel.mode == strategy.offboard_mode)
 
     def arm_all(self) -> None:
         self._each("arm", lambda link: link.arm())
 
     def hold_all(self) -> None:
-        """Stream each vehicle's current position as its setpoint."""
-        self._each("hold", lambda link: link.hold_here())
+        """Stream each vehicle's current position as its setpoint (released vehicles: skipped)."""
+        self._watch = False
+        self._each("hold", lambda link: None if self._is_released(link) else link.hold_here())
 
     def land_all(self) -> None:
-        self._each("land", lambda link: link.land())
+        """LAND every vehicle, except those released by a failsafe (landed already, or in a mode
+        an autopilot failsafe or a pilot chose) and those already disarmed."""
+        self._watch = False
+
+        def land(link):
+            if self._is_released(link):
+                return
+            tel = link.telemetry()
+            if not tel.armed and link.strategy is not None and tel.mode != "UNKNOWN":
+                return  # on the ground and disarmed: nothing to land (NAV_LAND would be denied)
+            link.land()
+        self._each("land", land)
+
+    def _is_released(self, link) -> bool:
+        return bool(self.released[self.links.index(link)])
+
+    def _check_failsafe(self) -> None:
+        """Release vehicles that left external control on their own (see the module doc)."""
+        if not self._watch:
+            return
+        for i, link in enumerate(self.links):
+            strategy = getattr(link, "strategy", None)
+            if self.released[i] or strategy is None:
+                continue
+            tel = link.telemetry()
+            external = tel.armed and tel.mode == strategy.offboard_mode
+            if external:
+                self._engaged[i] = True
+                continue
+            if not self._engaged[i] or tel.mode == "UNKNOWN":
+                continue
+            if tel.armed and tel.mode == getattr(link, "commanded_mode", None):
+                self._engaged[i] = False   # we asked for it (land, hold): not a failsafe
+                continue
+            self.released[i] = True
+            try:
+                link.stop_streaming()
+            except AttributeError:
+                pass
+            hold = tel.armed and tel.mode == strategy.hold_mode
+            link.note("failsafe", f"left {strategy.offboard_mode} for {tel.mode}"
+                      f"{'' if tel.armed else ' (disarmed)'} without a request: released"
+                      f"{', landing it' if hold else ', left alone'}")
+            if hold:
+                self._pool.submit(self._land_released, link)
+
+    @staticmethod
+    def _land_released(link) -> None:
+        try:
+            link.land()
+        except Exception as e:  # recorded; the vehicle keeps its failsafe hold
+            link.note("land_error", str(e))
 
     def wait_disarmed(self, timeout_s: float = 60.0) -> None:
         self._each("wait disarmed", lambda link: link.wait_until(lambda t: not t.armed, timeout_s, "disarmed"))
@@ -231,6 +331,8 @@ class LinkFleet:
         for link in self.links:
             link.reset_setpoint_gap()  # measured from here: set-up pauses are not gaps
             link.note("mission_start")
+        self._watch = True
+        self._check_failsafe()
 
     # ------------------------------------------------------------------ Fleet protocol
     def _clock_ok(self):
@@ -249,11 +351,19 @@ class LinkFleet:
         for i, link in enumerate(self.links):
             target = self.t0_boot_s[i] + t
             p, v, a, clock = link.sample_at(target)
+            # The sample at or before the instant can be a few lost frames old on a lossy link
+            # (20 % loss of a 50 Hz stream: 40-60 ms gaps, 0.2-0.3 m at 5 m/s); steering on it
+            # the constraints would "correct" a formation error that is not there. Carry it
+            # forward along its velocity to the instant (at most MAX_LEAD_S; the tlog keeps the
+            # raw samples, so replay and report are unaffected).
+            age = target - clock
+            if math.isfinite(age) and 0.0 < age <= MAX_LEAD_S:
+                p = p + v * age
             pos[i] = p + self.origins_enu[i]
             vel[i] = v
             tilt[i] = a
             fresh = math.isfinite(clock) and target - clock <= self.stale_s
-            healthy[i] = (fresh and not link.lost and bool(np.all(np.isfinite(p)))
+            healthy[i] = (fresh and not link.lost and not self.released[i] and bool(np.all(np.isfinite(p)))
                           and bool(np.all(np.isfinite(v))) and math.isfinite(a))
         for i in np.flatnonzero(~healthy & ~self._lost_marked):
             self._lost_marked[i] = True
@@ -270,8 +380,8 @@ class LinkFleet:
                 raise ValueError(f"FleetSetpoint.{name} must have shape ({self.n}, 3), got {a.shape}")
         local = pos - self.origins_enu
         for i, link in enumerate(self.links):
-            if not np.all(np.isfinite(local[i])):
-                continue  # NaN row: do not command this vehicle
+            if not np.all(np.isfinite(local[i])) or self.released[i]:
+                continue  # NaN row, or failed safe: do not command this vehicle
             v = vel[i] if np.all(np.isfinite(vel[i])) else None
             a = acc[i] if self.use_acc and v is not None and np.all(np.isfinite(acc[i])) else None
             if v is not None:
@@ -328,6 +438,7 @@ class LinkFleet:
             self.max_lag_seen_s = max(self.max_lag_seen_s, common - t)
             t = common
         self._t = t
+        self._check_failsafe()
         return self._sample(t)
 
     def timing_stats(self) -> dict:
