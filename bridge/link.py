@@ -138,6 +138,9 @@ class LinkConfig:
     heartbeat_timeout_s: float = 3.0          # no HEARTBEAT for this long -> vehicle lost
     command_timeout_s: float = 1.0            # per attempt
     command_retries: int = 3                  # resends after the first attempt
+    # Parameter reads/writes are resent more: a set_param is a read then a write, each a round
+    # trip, and at 20 % loss each way 36 % of round trips fail (4 attempts: 1.7 % per parameter).
+    param_retries: int = 7
     stream_rate_hz: float = 50.0              # LOCAL_POSITION_NED / ATTITUDE rate we ask for
     keepalive_hz: float = 20.0                # resend the last setpoint this often when idle (wall) ...
     keepalive_vehicle_hz: float = 5.0         # ... and at least this often in vehicle time (sim speedup)
@@ -151,8 +154,9 @@ class LinkConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"LinkConfig.{name} must be a positive number, got {v!r}")
-        if self.command_retries < 0:
-            raise ValueError(f"LinkConfig.command_retries must be >= 0, got {self.command_retries}")
+        for name in ("command_retries", "param_retries"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"LinkConfig.{name} must be >= 0, got {getattr(self, name)}")
 
 
 class ClockRate:
@@ -619,7 +623,7 @@ class VehicleLink(LinkWaits):
         strategy = self._require_strategy()
         pid = self._param_id(name)
         timeout_s = self.cfg.command_timeout_s if timeout_s is None else timeout_s
-        for _ in range(self.cfg.command_retries + 1):
+        for _ in range(self.cfg.param_retries + 1):
             with self._cv:
                 self._params.pop(name, None)
                 self._param_waits.add(name)
@@ -646,7 +650,7 @@ class VehicleLink(LinkWaits):
         pid = self._param_id(name)
         timeout_s = self.cfg.command_timeout_s if timeout_s is None else timeout_s
         raw = strategy.encode_param(value, param_type)
-        for _ in range(self.cfg.command_retries + 1):
+        for _ in range(self.cfg.param_retries + 1):
             with self._cv:
                 self._params.pop(name, None)
                 self._param_waits.add(name)
