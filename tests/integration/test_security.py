@@ -244,3 +244,25 @@ def test_bad_key_file_is_refused_without_showing_it(tmp_path):
                          capture_output=True, text=True, timeout=30)
     assert res.returncode == 2 and "--signing-key-file" in res.stderr and "contents not shown" in res.stderr
     assert secret not in res.stderr + res.stdout
+
+
+def test_formation_fly_takes_the_key_from_the_scenario(tmp_path):
+    """`formation fly` signs with the scenario's key too (vehicles started by hand with the key file)."""
+    from simproc import start_sim
+    key_path, key = _key_file(tmp_path)
+    signed = tmp_path / "signed_triangle.yaml"
+    signed.write_text((REPO / "configs" / "triangle.yaml").read_text() + "security: {key_file: fleet.key}\n")
+    with start_sim(count=3, persona="px4", speedup=SPEEDUP, extra=("--signing-key-file", str(key_path))) as sim:
+        endpoints = []
+        for i in range(3):
+            endpoints += ["--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}"]
+        res = subprocess.run([sys.executable, "-m", "mission.cli", "fly", str(signed), *endpoints, "--speedup",
+                              str(SPEEDUP), "--out", str(tmp_path / "out")], cwd=REPO, capture_output=True,
+                             text=True, timeout=150)
+        assert res.returncode == 0, res.stderr[-3000:]
+    r = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert r["mode"] == "fly" and r["reached"]
+    assert all(s["command_failures"] == 0 for s in r["link_stats"].values())
+    for text in (res.stdout, res.stderr, (tmp_path / "out" / "report.json").read_text(),
+                 (tmp_path / "out" / "flight.json").read_text()):
+        assert key.hex() not in text.lower()
