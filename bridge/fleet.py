@@ -14,8 +14,10 @@ No sleep stands in for vehicle time: it blocks on telemetry arriving. A caller s
 vehicles (they are already more than ``max_lag_s`` past t) gets their latest common instant
 instead, so it steers on fresh data; ``timing_stats()`` counts those jumps.
 
-Health: a vehicle is healthy while its heartbeat is not lost, its sample at the requested time
-is at most ``stale_s`` (vehicle seconds) old, its telemetry is finite, and it has not failed safe.
+Health: a vehicle is healthy while its heartbeat is not lost, it is still talking (silent for at
+most ``stale_s`` of its own clock: simulators in several processes drift apart under speedup, so
+"behind the others" means slow, not lost), its telemetry is finite, and it has not failed safe.
+``advance_to`` waits for every vehicle that is still talking.
 
 Failsafe (a vehicle leaving external control on its own): from ``start_clock()`` until
 ``land_all()``/``hold_all()``, a vehicle that was seen armed in its offboard mode (PX4 OFFBOARD,
@@ -264,12 +266,12 @@ class LinkFleet:
 
     def land_all(self) -> None:
         """LAND every vehicle, except those released by a failsafe (landed already, or in a mode
-        an autopilot failsafe or a pilot chose) and those already disarmed."""
+        an autopilot failsafe or a pilot chose), those already disarmed and silent ones."""
         self._watch = False
 
         def land(link):
-            if self._is_released(link):
-                return
+            if self._is_released(link) or not self._talking(link):
+                return  # a silent vehicle (dead link or process) cannot be commanded
             tel = link.telemetry()
             if not tel.armed and link.strategy is not None and tel.mode != "UNKNOWN":
                 return  # on the ground and disarmed: nothing to land (NAV_LAND would be denied)
@@ -317,7 +319,9 @@ class LinkFleet:
             link.note("land_error", str(e))
 
     def wait_disarmed(self, timeout_s: float = 60.0) -> None:
-        self._each("wait disarmed", lambda link: link.wait_until(lambda t: not t.armed, timeout_s, "disarmed"))
+        """Wait until every vehicle still talking is disarmed (a silent one is reported, not awaited)."""
+        self._each("wait disarmed", lambda link: self._talking(link) and
+                   link.wait_until(lambda t: not t.armed, timeout_s, "disarmed"))
 
     def start_clock(self) -> None:
         """Mission time 0 = every vehicle's latest position clock now."""
@@ -362,7 +366,7 @@ class LinkFleet:
             pos[i] = p + self.origins_enu[i]
             vel[i] = v
             tilt[i] = a
-            fresh = math.isfinite(clock) and target - clock <= self.stale_s
+            fresh = math.isfinite(clock) and self._talking(link)   # slow is alive; silent is not
             healthy[i] = (fresh and not link.lost and not self.released[i] and bool(np.all(np.isfinite(p)))
                           and bool(np.all(np.isfinite(v))) and math.isfinite(a))
         for i in np.flatnonzero(~healthy & ~self._lost_marked):
@@ -398,6 +402,11 @@ class LinkFleet:
             except LinkError as e:  # one vehicle's link trouble must not stop the others
                 link.note("setpoint_error", str(e))
 
+    def _talking(self, link) -> bool:
+        """Heard a position within stale_s of the vehicle's own clock (silence at its clock rate)."""
+        silence = link.clock_now() - link.pos_clock_s
+        return math.isfinite(silence) and silence <= self.stale_s
+
     def advance_to(self, t: float) -> FleetState:
         """Block until every vehicle that is still alive reported a position at mission time t.
 
@@ -413,10 +422,11 @@ class LinkFleet:
                 # cheap reads, no snapshots: this runs on every position sample of every vehicle
                 mts = np.array([link.pos_clock_s for link in self.links]) - self.t0_boot_s
                 mts = np.where(np.isfinite(mts), mts, -np.inf)
-                lead = float(np.max(mts))
-                # not waited for: lost vehicles and those lagging the leader by more than stale_s
+                # Waited for: every vehicle not yet at t that is still talking (silent for at most
+                # stale_s of its own clock). A slow vehicle - a sim process that fell behind the
+                # others under speedup - is waited for; a silent one is not.
                 behind = [(i, float(mts[i])) for i, link in enumerate(self.links)
-                          if not link.lost and mts[i] < t - 1e-6 and lead - mts[i] <= self.stale_s]
+                          if not link.lost and mts[i] < t - 1e-6 and self._talking(link)]
                 if not behind:
                     break
                 progress = min(mt for _, mt in behind)
@@ -431,7 +441,7 @@ class LinkFleet:
         # Every live vehicle is past t. If even the slowest is far past it, the coordinator is
         # not keeping up with the vehicles: sample their latest common instant instead of old
         # history, so it steers on fresh positions (the tlog and the replay are unaffected).
-        alive = [m for m, link in zip(mts, self.links) if not link.lost and lead - m <= self.stale_s]
+        alive = [m for m, link in zip(mts, self.links) if not link.lost and self._talking(link)]
         common = min(alive) if alive else t
         if common - t > self.max_lag_s:
             self.lag_jumps += 1

@@ -36,6 +36,9 @@ from mission.replay import FlightMeta, meta_path_for, trajectory_from_tlog
 from mission.runner import FleetSetpoint, fly_mission
 
 ASSEMBLY_TOLERANCE_M = 0.3
+# A vehicle with no fresh position for this long (vehicle seconds) is unhealthy;
+# the runner drops it from the formation LOST_AFTER_S later.
+STALE_S = 0.75
 
 
 def _say(msg: str) -> None:
@@ -137,7 +140,8 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
         # A coordinator more than two cycles behind its vehicles steers on their latest instant
         # instead of replaying the backlog: stale setpoints would reach the vehicles in a burst.
         fleet = LinkFleet(links, spawn_enu=scenario.vehicles.spawn if spawned else None,
-                          home_lla=scenario.sim.home, max_lag_s=2.0 / scenario.rate_hz)
+                          home_lla=scenario.sim.home, max_lag_s=2.0 / scenario.rate_hz,
+                          stale_s=STALE_S)
         try:
             fleet.wait_ready(rate_hz=max(link_cfg.stream_rate_hz, scenario.rate_hz))
             fleet.align()

@@ -130,6 +130,7 @@ class _ScriptedLink:
         from bridge.link import LinkStats, SampleRing
         self.sysid, self.name, self.events, self.stats = sysid, f"vehicle {sysid}", [], LinkStats()
         self.pos_clock_s, self.lost = float("nan"), False
+        self.silence_s = 0.0
         self._pos, self._att = SampleRing(6), SampleRing(1)
         self._p = np.asarray(origin_pos, dtype=float)
         self._cvs = []
@@ -157,7 +158,7 @@ class _ScriptedLink:
         return type("T", (), {"pos_clock_s": self.pos_clock_s})()
 
     def clock_now(self):
-        return self.pos_clock_s   # the scripted vehicle's clock stands still between ticks
+        return self.pos_clock_s + self.silence_s   # the test says how long the vehicle has been silent
 
     def wait_until(self, pred, timeout_s, what):
         return self.telemetry()
@@ -203,7 +204,9 @@ def test_fleet_clock_lag_jump_and_stale_vehicle_without_network():
     state = fleet.advance_to(0.12)
     assert state.t == pytest.approx(0.5) and fleet.timing_stats()["lag_jumps"] == jumps + 1
     assert state.pos[0, 2] == pytest.approx(0.1 * 25)
-    # vehicle 2 stops talking: after stale_s of the others' clock it is no longer waited for
+    # vehicle 2 stops talking: after stale_s of the others' clock it is no longer waited for,
+    # and once silent for stale_s of its own clock it is unhealthy
+    links[1].silence_s = 1.5
     feeder = threading.Thread(target=lambda: [links[0].tick(10.5 + 0.02 * k) for k in range(1, 101)])
     feeder.start()
     state = fleet.advance_to(2.0)
