@@ -138,16 +138,21 @@ def test_px4_vehicle_breaching_its_fence_holds_or_lands(sim_vehicle, action, mod
                           gcs.latest["HEARTBEAT"].custom_mode == custom_mode)[-1],
                  f"{mode_name} after the breach", wall_timeout=30)
         t_end = gcs.t + 4.0
-        while gcs.t < t_end:                       # the rogue-ish setpoints continue, ignored
+        late = []                                  # altitudes in the last second
+        while gcs.t < t_end:                       # the setpoints above the fence continue, ignored
             gcs.set_target(3576, pos=above)
             gcs.pump(0.02)
             top = max(top, -gcs.pos()[2])
+            if gcs.t > t_end - 1.0:
+                late.append(-gcs.pos()[2])
         assert any(t.startswith("Geofence breached") and mode_name in t for t in gcs.texts), gcs.texts
         st = gcs.latest["SYS_STATUS"]
         assert not st.onboard_control_sensors_health & M.MAV_SYS_STATUS_GEOFENCE or action == 5
         assert top < fence_alt + 1.5, f"climbed to {top:.2f} m with the fence at {fence_alt} m"
         if action == 2:
-            assert abs(-gcs.pos()[2] - top) < 0.5 and abs(gcs.vel()[2]) < 0.2, "not holding"
+            # holds where it breached (after braking): steady, just above the fence
+            assert max(late) - min(late) < 0.15 and abs(gcs.vel()[2]) < 0.2, f"not holding: {late[::10]}"
+            assert fence_alt - 0.2 < late[-1] < fence_alt + 1.0
         else:
             gcs.wait(lambda: not gcs.armed(), "landed and disarmed", wall_timeout=40)
             assert -gcs.pos()[2] < 0.3
