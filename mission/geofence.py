@@ -123,6 +123,16 @@ class Geofence:
         out[bad] = q + m * u
         return out
 
+    def _clamp_xy(self, xy: np.ndarray, margin: np.ndarray) -> np.ndarray:
+        xy = self._clamp_disc(xy, margin)
+        if self.polygon is not None:
+            for _ in range(_POLY_ITERATIONS):
+                xy = self._clamp_disc(self._clamp_polygon(xy, margin), margin)
+                if self.contains(np.column_stack([xy, np.zeros(len(xy))]),
+                                 margin_m=float(margin.min()), tol=1e-6).all():
+                    break
+        return xy
+
     def _margins(self, pos: np.ndarray, vel_meas: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """(vertical, horizontal) margin per row: margin_m plus the braking distance of the
         measured speed towards the ceiling / away from home (NaN or no velocity: none)."""
@@ -139,7 +149,12 @@ class Geofence:
             _, _, inward = nearest_on_boundary(pos[:, :2], self.polygon)
             radial = np.maximum(radial, -np.sum(v[:, :2] * inward, axis=1))
         out = np.maximum(radial, 0.0)
-        return base + up ** 2 / (2 * BRAKE_MPS2), base + out ** 2 / (2 * BRAKE_MPS2)
+        # never more than half the room the fence leaves (a fast climb under a low ceiling must
+        # not turn into a setpoint near the ground)
+        room_up = 0.5 * max(self.max_altitude_m - self.margin_m, 0.0)
+        room_out = 0.5 * max(self.max_distance_m - self.margin_m, 0.0)
+        return (base + np.minimum(up ** 2 / (2 * BRAKE_MPS2), room_up),
+                base + np.minimum(out ** 2 / (2 * BRAKE_MPS2), room_out))
 
     def clamp_positions(self, pos: np.ndarray, vel_meas: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Setpoint positions (N, 3) moved margin_m inside the fence; returns (clamped, moved mask).
@@ -154,13 +169,11 @@ class Geofence:
         p = pos[fin].copy()
         m_up, m_out = self._margins(p, None if vel_meas is None else np.asarray(vel_meas).reshape(-1, 3)[fin])
         p[:, 2] = np.minimum(p[:, 2], self.max_altitude_m - m_up)
-        xy = self._clamp_disc(p[:, :2], m_out)
-        if self.polygon is not None:
-            for _ in range(_POLY_ITERATIONS):
-                xy = self._clamp_disc(self._clamp_polygon(xy, m_out), m_out)
-                if self.contains(np.column_stack([xy, np.zeros(len(xy))]),
-                                 margin_m=float(m_out.min()), tol=1e-6).all():
-                    break
+        xy = self._clamp_xy(p[:, :2], m_out)
+        flat = np.column_stack([xy, np.zeros(len(xy))])
+        lost = ~self.contains(flat)
+        if lost.any():   # a braking margin wider than the fence: the plain margin for those rows
+            xy[lost] = self._clamp_xy(p[lost, :2], np.full(int(lost.sum()), self.margin_m))
         p[:, :2] = xy
         out[fin] = p
         moved = np.zeros(len(pos), bool)

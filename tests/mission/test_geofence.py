@@ -114,11 +114,14 @@ def test_setpoint_fence_warns_once_per_vehicle():
 
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.tuples(st.floats(-200, 200), st.floats(-200, 200), st.floats(-50, 200)), min_size=1, max_size=20),
-       st.sampled_from([(), SQUARE, ELL]), st.floats(5.0, 100.0))
-def test_clamped_setpoints_are_always_inside(points, poly, radius):
+       st.sampled_from([(), SQUARE, ELL]), st.floats(5.0, 100.0), st.floats(-6.0, 6.0), st.floats(-6.0, 6.0))
+def test_clamped_setpoints_are_always_inside(points, poly, radius, vx, vz):
     f = fence(polygon=poly, max_distance_m=radius)
     out, _ = f.clamp_positions(np.array(points))
     assert f.contains(out).all(), out[~f.contains(out)]
+    # with measured velocities (a wider margin) too
+    braked, _ = f.clamp_positions(np.array(points), np.tile([vx, -vx, vz], (len(points), 1)))
+    assert f.contains(braked).all(), braked[~f.contains(braked)]
     # and idempotent: a clamped setpoint is not moved again (beyond rounding)
     again, _ = f.clamp_positions(out)
     np.testing.assert_allclose(again, out, atol=1e-6)
@@ -135,6 +138,9 @@ def test_braking_distance_of_the_measured_velocity_widens_the_margin():
     out, moved = f.clamp_positions(pos, meas)
     np.testing.assert_allclose(out, [[0, 0, 15], [0, 0, 19], [8, 0, 5], [9, 0, 5], [0, 0, 18]])
     assert moved.all()
+    # at most half the room under the ceiling: 10 m/s up under 20 m -> ceiling 19 - 9.5
+    out, _ = f.clamp_positions(pos[:1], np.array([[0.0, 0.0, 10.0]]))
+    np.testing.assert_allclose(out, [[0, 0, 9.5]])
     # NaN velocity (an unhealthy vehicle): the plain margin
     out, _ = f.clamp_positions(pos[:1], np.full((1, 3), np.nan))
     np.testing.assert_allclose(out, [[0, 0, 19]])
