@@ -355,14 +355,6 @@ class LinkFleet:
         for i, link in enumerate(self.links):
             target = self.t0_boot_s[i] + t
             p, v, a, clock = link.sample_at(target)
-            # The sample at or before the instant can be a few lost frames old on a lossy link
-            # (20 % loss of a 50 Hz stream: 40-60 ms gaps, 0.2-0.3 m at 5 m/s); steering on it
-            # the constraints would "correct" a formation error that is not there. Carry it
-            # forward along its velocity to the instant (at most MAX_LEAD_S; the tlog keeps the
-            # raw samples, so replay and report are unaffected).
-            age = target - clock
-            if math.isfinite(age) and 0.0 < age <= MAX_LEAD_S:
-                p = p + v * age
             pos[i] = p + self.origins_enu[i]
             vel[i] = v
             tilt[i] = a
