@@ -420,7 +420,16 @@ class LinkFleet:
                 behind = [(i, float(mts[i])) for i, link in enumerate(self.links)
                           if not link.lost and mts[i] < t - 1e-6 and self._talking(link)]
                 if not behind:
-                    break
+                    live = [link for link in self.links if not link.lost]
+                    if not live or any(self._talking(link) for link in live):
+                        break
+                    # Nobody talking (a link outage): mission time is the vehicles' clock, so it
+                    # waits for them instead of running free through the outage.
+                    if time.monotonic() - last_progress > self.progress_timeout_s:
+                        raise LinkTimeout(f"no vehicle heard for {self.progress_timeout_s:g} s before "
+                                          f"mission t={t:.3f} s")
+                    self._cv.wait(0.05)
+                    continue
                 progress = min(mt for _, mt in behind)
                 if progress > best:
                     best = progress
