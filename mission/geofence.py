@@ -26,8 +26,9 @@ import numpy as np
 from mission.config import GeofenceSpec, Scenario
 
 FENCE_MARGIN_M = 1.0       # setpoints stay this far inside the fence ...
-BRAKE_MPS2 = 2.0           # ... plus the braking distance v^2 / (2 BRAKE_MPS2) of a vehicle's
-                           # measured speed towards the boundary (it cannot stop on the spot)
+BRAKE_MPS2 = 2.0           # ... plus the stopping distance v * REACT_S + v^2 / (2 BRAKE_MPS2) of
+REACT_S = 0.3              # a vehicle's measured speed v towards the boundary (it cannot stop on
+                           # the spot, and a loaded ground station's setpoints come late)
 _POLY_ITERATIONS = 6       # alternating projections (disc <-> polygon; concave corners)
 _EPS = 1e-9
 
@@ -153,8 +154,8 @@ class Geofence:
         # not turn into a setpoint near the ground)
         room_up = 0.5 * max(self.max_altitude_m - self.margin_m, 0.0)
         room_out = 0.5 * max(self.max_distance_m - self.margin_m, 0.0)
-        return (base + np.minimum(up ** 2 / (2 * BRAKE_MPS2), room_up),
-                base + np.minimum(out ** 2 / (2 * BRAKE_MPS2), room_out))
+        return (base + np.minimum(up * REACT_S + up ** 2 / (2 * BRAKE_MPS2), room_up),
+                base + np.minimum(out * REACT_S + out ** 2 / (2 * BRAKE_MPS2), room_out))
 
     def clamp_positions(self, pos: np.ndarray, vel_meas: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Setpoint positions (N, 3) moved margin_m inside the fence; returns (clamped, moved mask).

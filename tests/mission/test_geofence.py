@@ -127,16 +127,16 @@ def test_clamped_setpoints_are_always_inside(points, poly, radius, vx, vz):
     np.testing.assert_allclose(again, out, atol=1e-6)
 
 
-def test_braking_distance_of_the_measured_velocity_widens_the_margin():
+def test_stopping_distance_of_the_measured_velocity_widens_the_margin():
     f = fence(max_altitude_m=20.0, max_distance_m=10.0)
     pos = np.array([[0.0, 0.0, 30.0], [0.0, 0.0, 30.0], [20.0, 0.0, 5.0], [20.0, 0.0, 5.0], [0.0, 0.0, 18.5]])
-    meas = np.array([[0.0, 0.0, 4.0],      # climbing at 4 m/s: + 16 / (2 * 2) = 4 m
+    meas = np.array([[0.0, 0.0, 4.0],      # climbing at 4 m/s: + 4 * 0.3 + 16 / (2 * 2) = 5.2 m
                      [0.0, 0.0, -1.0],     # descending: margin only
-                     [2.0, 0.0, 0.0],      # outwards at 2 m/s: + 1 m
+                     [2.0, 0.0, 0.0],      # outwards at 2 m/s: + 0.6 + 1 m
                      [0.0, 2.0, 0.0],      # along the boundary: margin only
-                     [0.0, 0.0, 2.0]])     # inside, but 1.5 m below the ceiling climbing at 2 m/s: + 1 m
+                     [0.0, 0.0, 2.0]])     # inside, 1.5 m below the ceiling climbing at 2 m/s: + 1.6 m
     out, moved = f.clamp_positions(pos, meas)
-    np.testing.assert_allclose(out, [[0, 0, 15], [0, 0, 19], [8, 0, 5], [9, 0, 5], [0, 0, 18]])
+    np.testing.assert_allclose(out, [[0, 0, 13.8], [0, 0, 19], [7.4, 0, 5], [9, 0, 5], [0, 0, 17.4]])
     assert moved.all()
     # at most half the room under the ceiling: 10 m/s up under 20 m -> ceiling 19 - 9.5
     out, _ = f.clamp_positions(pos[:1], np.array([[0.0, 0.0, 10.0]]))
