@@ -35,7 +35,9 @@ decided; a link that just came back is not trusted to fly a formation the vehicl
 - ``land_all()`` at the end of the mission skips it; a "failsafe" event records what happened.
 
 With every vehicle released (a full outage longer than COM_OF_LOSS_T) the mission ends
-SETTLE_HOLD_S later with nothing left to fly, ``reached`` false, and every vehicle lands.
+SETTLE_HOLD_S later with nothing left to fly, and every vehicle lands. (mission.metrics counts a
+formation whose vehicles were all dropped as within tolerance, so ``reached`` may read true.)
+During the outage itself ``advance_to`` waits: mission time is the vehicles' clock.
 """
 from __future__ import annotations
 
