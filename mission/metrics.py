@@ -115,7 +115,8 @@ def compute_metrics(traj: Trajectory, scenario: Scenario, edges: np.ndarray, des
     fe = s["formation_error"]
     fe_finite = fe[np.isfinite(fe)]
     return {
-        "reached": settle is not None,
+        # a formation with nobody left in it (every vehicle dropped) has not reached anything
+        "reached": settle is not None and bool(len(traj.t) and traj.active[-1].any()),
         "settle_time_s": settle,
         "formation_error_max_m": _finite_or_none(fe_finite.max()) if len(fe_finite) else None,
         "formation_error_mean_m": _finite_or_none(fe_finite.mean()) if len(fe_finite) else None,
