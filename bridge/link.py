@@ -24,7 +24,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -134,7 +134,7 @@ class LinkConfig:
     """How to talk to vehicles; times are wall-clock seconds."""
     gcs_sysid: int = GCS_SYSID
     gcs_compid: int = GCS_COMPID
-    signing_key: bytes | None = None          # 32 bytes; MAVLink 2 signing of everything we send
+    signing_key: bytes | None = field(default=None, repr=False)   # 32 bytes; MAVLink 2 signing, never printed
     heartbeat_timeout_s: float = 3.0          # no HEARTBEAT for this long -> vehicle lost
     command_timeout_s: float = 1.0            # per attempt
     command_retries: int = 3                  # resends after the first attempt
