@@ -189,8 +189,9 @@ class ClockRate:
 
 class LinkWaits:
     """What both link implementations (pymavlink here, MAVSDK in bridge.mavsdk_link) share: waiting
-    on the telemetry cache, the vehicle clock estimate, the last STATUSTEXT for error messages.
-    Needs ``_cv``, ``telemetry()``, ``strategy``/``strategy_error``, ``statustext``, ``_rate``,
+    on the telemetry cache, the vehicle clock estimate, holding position, the setpoint-gap statistic,
+    the last STATUSTEXT for error messages. Needs ``_cv``, ``telemetry()``, ``strategy`` /
+    ``strategy_error``, ``statustext``, ``_rate``, ``stats``, ``_sp_user_wall``, ``send_setpoint()``,
     ``name`` and ``endpoint_url``."""
 
     def wait_until(self, pred: Callable[[Telemetry], bool], timeout_s: float, what: str) -> Telemetry:
@@ -225,6 +226,17 @@ class LinkWaits:
         """Estimate of the vehicle's clock at this instant (NaN before its first message)."""
         with self._cv:
             return self._rate.estimate(time.monotonic())
+
+    def hold_here(self) -> None:
+        """Stream the current local position as the setpoint."""
+        tel = self.wait_until(lambda t: np.all(np.isfinite(t.pos_enu)), 5.0, "a local position")
+        self.send_setpoint(pos_enu=tel.pos_enu)
+
+    def reset_setpoint_gap(self) -> None:
+        """Measure max_setpoint_gap_s from the next setpoint on (the fleet calls it at mission start)."""
+        with self._cv:
+            self.stats.max_setpoint_gap_s = 0.0
+            self._sp_user_wall = math.nan
 
     def _last_text(self, since: float = -math.inf) -> str:
         texts = [t for (ts, _, t) in list(self.statustext) if ts >= since]
@@ -767,17 +779,6 @@ class VehicleLink(LinkWaits):
             self._sp_user_wall = now
         self.stats.setpoints += 1
         self._send_sp(sp)
-
-    def hold_here(self) -> None:
-        """Stream the current local position as the setpoint."""
-        tel = self.wait_until(lambda t: np.all(np.isfinite(t.pos_enu)), 5.0, "a local position")
-        self.send_setpoint(pos_enu=tel.pos_enu)
-
-    def reset_setpoint_gap(self) -> None:
-        """Measure max_setpoint_gap_s from the next setpoint on (the fleet calls it at mission start)."""
-        with self._cv:
-            self.stats.max_setpoint_gap_s = 0.0
-            self._sp_user_wall = math.nan
 
     def stop_streaming(self) -> None:
         with self._cv:

@@ -531,16 +531,6 @@ class MavsdkLink(LinkWaits):
         except OffboardError as e:
             raise CommandError(self.sysid, "offboard setpoint", getattr(e.result, "name", str(e))) from None
 
-    def hold_here(self) -> None:
-        tel = self.wait_until(lambda t: np.all(np.isfinite(t.pos_enu)), 5.0, "a local position")
-        self.send_setpoint(pos_enu=tel.pos_enu)
-
-    def reset_setpoint_gap(self) -> None:
-        """Measure max_setpoint_gap_s from the next setpoint on (the fleet calls it at mission start)."""
-        with self._cv:
-            self.stats.max_setpoint_gap_s = 0.0
-            self._sp_user_wall = math.nan
-
     def stop_streaming(self) -> None:
         self._stop_sp()
 
