@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+from bridge.link import LinkError
 from mission.config import ConfigError, Scenario, load_scenario
 
 METHODS = ("apf-cd", "leader-follower", "virtual-structure", "behavior")
@@ -105,7 +106,7 @@ def cmd_run(args) -> int:
                           overrides=_overrides(args), progress=Progress(scenario.duration_s, scenario.name),
                           link_faults=_impairment(args) if args.link_faults else None)
     _print_summary(report, out_dir)
-    return 0 if report.get("reached") else 3
+    return _exit_code(report)
 
 
 def _impairment(args):
@@ -147,6 +148,13 @@ def _fault_args(sp) -> None:
                     help="100 %% loss window in seconds after start, e.g. 10+3 (repeatable)")
 
 
+def _exit_code(report: dict) -> int:
+    """0 reached; 3 not reached; 4 reached but the vehicles did not all land and disarm."""
+    if not report.get("reached"):
+        return 3
+    return 4 if report.get("landing_error") else 0
+
+
 def cmd_fly(args) -> int:
     from mission.live import fly_over_links
     scenario = _load(args)
@@ -156,7 +164,7 @@ def cmd_fly(args) -> int:
                             assemble_alt_m=None if args.no_assemble else args.assemble_alt,
                             progress=Progress(scenario.duration_s, scenario.name))
     _print_summary(report, out_dir)
-    return 0 if report.get("reached") else 3
+    return _exit_code(report)
 
 
 def cmd_replay(args) -> int:
@@ -289,6 +297,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"formation: error: {e}", file=sys.stderr)
         return 2
+    except (LinkError, TimeoutError) as e:   # vehicles unreachable, a command refused, ...
+        print(f"formation: error: {str(e)[:2000]}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("\nformation: interrupted", file=sys.stderr)
         return 130

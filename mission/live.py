@@ -23,7 +23,7 @@ import numpy as np
 
 from bridge.fault_proxy import FaultProxy, Impairment, Route
 from bridge.fleet import LinkFleet, open_links
-from bridge.link import LinkConfig
+from bridge.link import LinkConfig, LinkError
 from bridge.tlog import TlogWriter, direction_of, read_tlog
 from mission.assembly import plan_assembly
 from mission.config import Scenario
@@ -169,14 +169,22 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
             wall = time.monotonic() - wall0
             if progress is not None and hasattr(progress, "done"):
                 progress.done()
-            _say("interrupted: landing all vehicles" if interrupted else "mission done; landing")
-            fleet.land_all()
-            fleet.wait_disarmed(timeout_s=max(60.0, 120.0 / speedup))
-            _say("all vehicles landed and disarmed")
             t_end = float(live.t[-1]) if live is not None else float(fleet.state().t)
-            meta = dataclasses.replace(meta, t_end_s=t_end, events=fleet.events() + list(live.events if live else ()),
+            # the sidecar is complete before landing: a landing that goes wrong loses no flight
+            meta = dataclasses.replace(meta, t_end_s=t_end, events=list(live.events if live else ()),
                                        step_ms=(live.step_ms.tolist() if live is not None else []),
                                        segments=[seg.as_dict() for seg in (live.segments if live else ())])
+            meta.save(meta_path_for(tlog_path))
+            _say("interrupted: landing all vehicles" if interrupted else "mission done; landing")
+            landing_error = None
+            try:
+                fleet.land_all()
+                fleet.wait_disarmed(timeout_s=max(60.0, 120.0 / speedup))
+                _say("all vehicles landed and disarmed")
+            except LinkError as e:   # reported, and the flight's outputs are still written
+                landing_error = str(e)
+                _say(f"landing incomplete: {landing_error[:300]}")
+            meta = dataclasses.replace(meta, events=fleet.events() + meta.events)
             meta.save(meta_path_for(tlog_path))
             link_stats = fleet.link_stats()
         finally:
@@ -195,6 +203,7 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
                      "requested_speedup": speedup,
                      "held": bool(wall > 0 and mission_s / wall >= 0.95 * speedup)},
         "tlog": tlog_path.name,
+        "landing_error": landing_error,
     }
     if interrupted:
         raise KeyboardInterrupt
