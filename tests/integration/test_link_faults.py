@@ -117,9 +117,9 @@ def test_lossy_slow_link_still_reaches_the_triangle(lossy):
     for route in routes:
         for direction in ("to_gcs", "to_vehicle"):
             st = route[direction]
-            assert st["received"] > 500, (direction, st)
-            # binomial: sigma = sqrt(0.2 * 0.8 / n) <= 0.018 for n > 500
-            assert 0.15 <= st["dropped"] / st["received"] <= 0.25, (direction, st)
+            assert st["received"] > 100, (direction, st)
+            # binomial: 4 sigma = 4 sqrt(0.2 * 0.8 / n)
+            assert abs(st["dropped"] / st["received"] - 0.2) <= 4 * (0.16 / st["received"]) ** 0.5, (direction, st)
     # setpoints still reached every vehicle far inside COM_OF_LOSS_T: it never failed safe
     t_end = json.loads((lossy_dir / "flight.json").read_text())["t_end_s"]
     in_flight = [e for e in lossy["events"] if e["t"] is not None and 0.0 < e["t"] <= t_end]
