@@ -191,7 +191,7 @@ class LinkWaits:
     """What both link implementations (pymavlink here, MAVSDK in bridge.mavsdk_link) share: waiting
     on the telemetry cache, the vehicle clock estimate, holding position, the setpoint-gap statistic,
     the last STATUSTEXT for error messages. Needs ``_cv``, ``telemetry()``, ``strategy`` /
-    ``strategy_error``, ``statustext``, ``_rate``, ``stats``, ``_sp_user_wall``, ``send_setpoint()``,
+    ``strategy_error``, ``statustext``, ``_rate``, ``stats``, ``_sp_user_wall``, ``_pos_clock``, ``_lost``, ``send_setpoint()``,
     ``name`` and ``endpoint_url``."""
 
     def wait_until(self, pred: Callable[[Telemetry], bool], timeout_s: float, what: str) -> Telemetry:
@@ -237,6 +237,15 @@ class LinkWaits:
         with self._cv:
             self.stats.max_setpoint_gap_s = 0.0
             self._sp_user_wall = math.nan
+
+    @property
+    def pos_clock_s(self) -> float:
+        """Vehicle clock of the latest LOCAL_POSITION_NED (cheap: no snapshot)."""
+        return self._pos_clock
+
+    @property
+    def lost(self) -> bool:
+        return self._lost
 
     def _last_text(self, since: float = -math.inf) -> str:
         texts = [t for (ts, _, t) in list(self.statustext) if ts >= since]
@@ -539,15 +548,6 @@ class VehicleLink(LinkWaits):
         """
         with self._cv:
             return sample_from(self._pos_hist, self._att_hist, clock_s)
-
-    @property
-    def pos_clock_s(self) -> float:
-        """Vehicle clock of the latest LOCAL_POSITION_NED (cheap: no snapshot)."""
-        return self._pos_clock
-
-    @property
-    def lost(self) -> bool:
-        return self._lost
 
     @property
     def streaming(self) -> bool:

@@ -380,14 +380,6 @@ class MavsdkLink(LinkWaits):
         return refused
 
     @property
-    def pos_clock_s(self) -> float:
-        return self._pos_clock
-
-    @property
-    def lost(self) -> bool:
-        return self._lost
-
-    @property
     def streaming(self) -> bool:
         return self._has_sp
 
