@@ -191,8 +191,8 @@ class LinkWaits:
     """What both link implementations (pymavlink here, MAVSDK in bridge.mavsdk_link) share: waiting
     on the telemetry cache, the vehicle clock estimate, holding position, the setpoint-gap statistic,
     the last STATUSTEXT for error messages. Needs ``_cv``, ``telemetry()``, ``strategy`` /
-    ``strategy_error``, ``statustext``, ``_rate``, ``stats``, ``_sp_user_wall``, ``_pos_clock``, ``_lost``, ``send_setpoint()``,
-    ``name`` and ``endpoint_url``."""
+    ``strategy_error``, ``statustext``, ``_rate``, ``stats``, ``_sp_user_wall``, ``_pos_clock``,
+    ``_lost``, ``send_setpoint()``, ``name`` and ``endpoint_url``."""
 
     def wait_until(self, pred: Callable[[Telemetry], bool], timeout_s: float, what: str) -> Telemetry:
         """Block until pred(telemetry) holds; LinkTimeout naming ``what`` and the vehicle state."""
