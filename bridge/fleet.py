@@ -326,13 +326,16 @@ class LinkFleet:
                    link.wait_until(lambda t: not t.armed, timeout_s, "disarmed"))
 
     def start_clock(self) -> None:
-        """Mission time 0 = every vehicle's latest position clock now."""
+        """Mission time 0 = every vehicle's clock now (ClockRate's estimate, at one wall instant).
+
+        Not each vehicle's latest position: how old that is differs per vehicle (which frames
+        the receive threads took in so far, which the link lost or delayed), and a vehicle whose
+        mission clock is off by 20 ms flies its formation slot 0.1 m off at 5 m/s."""
         # a position and an attitude sample both at or before the start instant
-        tels = [lk.wait_until(lambda t, lk=lk: math.isfinite(t.pos_clock_s)
-                              and math.isfinite(lk.sample_at(t.pos_clock_s)[2]), 5.0,
-                              "a local position and an attitude")
-                for lk in self.links]
-        self.t0_boot_s = np.array([t.pos_clock_s for t in tels])
+        for lk in self.links:
+            lk.wait_until(lambda t, lk=lk: math.isfinite(t.pos_clock_s)
+                          and math.isfinite(lk.sample_at(t.pos_clock_s)[2]), 5.0, "a local position and an attitude")
+        self.t0_boot_s = np.array([lk.clock_now() for lk in self.links])
         self._t = 0.0
         for link in self.links:
             link.reset_setpoint_gap()  # measured from here: set-up pauses are not gaps

@@ -39,6 +39,8 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # someone imported mavutil i
     mavutil.set_dialect(mavutil.current_dialect)
 mavlink = mavutil.mavlink
 
+# Samples further apart than this are not interpolated between (a gap in the telemetry).
+INTERP_MAX_GAP_S = 1.0
 _HISTORY = 4096  # samples kept per vehicle (80 s at 50 Hz): a coordinator lagging its vehicles still finds its instant
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
 _NAN3 = (math.nan, math.nan, math.nan)
@@ -88,19 +90,36 @@ class SampleRing:
         self._n += 1
 
     def at(self, clock: float) -> np.ndarray | None:
-        """Copy of the latest row with row clock <= clock (1 us slack), or None."""
+        """The row at ``clock``: interpolated linearly between the rows around it when they are at
+        most INTERP_MAX_GAP_S apart, else the latest row at or before it (1 us slack); None before
+        the first. Each vehicle samples on its own ticks: the latest sample alone would skew the
+        positions of simultaneous vehicles by up to a telemetry period times their speed. The tlog
+        replay uses the same rule (mission.replay), so coordinator and report see the same data."""
         size, n, lim = len(self._buf), self._n, clock + 1e-6
         if n == 0:
             return None
         if n <= size:
             k = int(np.searchsorted(self._buf[:n, 0], lim, side="right")) - 1
-            return self._buf[k].copy() if k >= 0 else None
-        w = n % size               # oldest row; [0, w) holds the newest ones
-        if w and self._buf[0, 0] <= lim:
-            k = int(np.searchsorted(self._buf[:w, 0], lim, side="right")) - 1
-            return self._buf[k].copy()
-        k = int(np.searchsorted(self._buf[w:, 0], lim, side="right")) - 1
-        return self._buf[w + k].copy() if k >= 0 else None
+            if k < 0:
+                return None
+        else:
+            w = n % size               # oldest row; [0, w) holds the newest ones
+            if w and self._buf[0, 0] <= lim:
+                k = int(np.searchsorted(self._buf[:w, 0], lim, side="right")) - 1
+            else:
+                k = int(np.searchsorted(self._buf[w:, 0], lim, side="right")) - 1
+                if k < 0:
+                    return None
+                k += w
+        row = self._buf[k].copy()
+        if k == (n - 1) % size:
+            return row                 # the newest sample: nothing after it yet
+        nxt = self._buf[(k + 1) % size]
+        gap = nxt[0] - row[0]
+        if 0.0 < gap <= INTERP_MAX_GAP_S:
+            w_next = min(max((clock - row[0]) / gap, 0.0), 1.0)
+            row = row + w_next * (nxt - row)
+        return row
 
 
 def sample_from(pos_hist: SampleRing, att_hist: SampleRing, clock_s: float):
@@ -161,30 +180,76 @@ class LinkConfig:
 
 class ClockRate:
     """A vehicle's clock against wall time: its rate (vehicle s per wall s, the sim speedup; 1 for
-    a real vehicle), measured over >= 2 s windows, and an estimate of its value now."""
+    a real vehicle), measured over >= 2 s windows, and an estimate of its value now.
 
-    def __init__(self):
+    The estimate extrapolates the message that came through fastest in the last ``window_s`` of
+    wall time (the largest clock - rate * arrival), not the latest one: on a jittery link the
+    latest message is late by a random amount, and vehicles estimated with different delays fly
+    their setpoints at different instants - 20 ms apart at 5 m/s is 0.1 m of formation error
+    (50 +/- 20 ms of jitter cost 0.19 m that way). A message later than the best by more than
+    ``stall_s`` (wall) means the vehicle's clock fell back (a simulator re-basing its clock after
+    a stall: sim_vehicle.server.MAX_LAG_S), not a slow message: the estimate restarts from it."""
+
+    def __init__(self, window_s: float = 0.5, stall_s: float = 0.1):
         self.rate = 1.0
+        self.window_s, self.stall_s = window_s, stall_s
         self._anchor = (math.nan, math.nan)      # (wall, clock) where the rate window starts
-        self._last = (math.nan, math.nan)        # (wall, clock) of the latest message
+        self._fastest: deque = deque()           # (wall, clock, key) with decreasing key
 
     def restart(self, now: float, clock: float) -> None:
         self._anchor = (now, clock)
+        self._fastest.clear()
 
     def update(self, now: float, clock: float) -> None:
-        self._last = (now, clock)
         wall0, clock0 = self._anchor
         if not math.isfinite(wall0):
             self._anchor = (now, clock)
         elif now - wall0 >= 2.0:
             rate = (clock - clock0) / (now - wall0)
             if rate > 0:
-                self.rate = max(1.0, rate)   # never resend slower than keepalive_hz
+                new_rate = max(1.0, rate)   # never resend slower than keepalive_hz
+                if new_rate != self.rate:   # keys depend on the rate
+                    self._fastest = deque((w, c, c - new_rate * w) for w, c, _ in self._fastest)
+                self.rate = new_rate
             self._anchor = (now, clock)
+        key = clock - self.rate * now
+        q = self._fastest
+        while q and now - q[0][0] > self.window_s:
+            q.popleft()
+        if q and q[0][2] - key > self.stall_s * self.rate:
+            q.clear()
+        while q and q[-1][2] <= key:
+            q.pop()
+        q.append((now, clock, key))
 
     def estimate(self, now: float) -> float:
-        wall, clock = self._last
-        return clock + (now - wall) * self.rate
+        if not self._fastest:
+            return math.nan
+        return self._fastest[0][2] + self.rate * now
+
+
+class SeqLossCounter:
+    """Frames lost on a link, from the MAVLink sequence number of each sending component. A frame
+    behind the last one (a jittery link reorders) is a late arrival of one counted lost when it
+    was skipped: it is taken back, and the sequence goes on from the newest frame."""
+
+    def __init__(self):
+        self.lost = 0
+        self._last: dict = {}
+
+    def count(self, source, seq: int) -> None:
+        last = self._last.get(source)
+        if last is None:
+            self._last[source] = seq
+            return
+        gap = (seq - last - 1) % 256
+        if gap == 255:
+            return                      # a duplicate of the newest frame
+        if gap < 128:
+            self.lost += gap
+            self._last[source] = seq
+        elif self.lost > 0:
+            self.lost -= 1
 
 
 class LinkWaits:
@@ -344,7 +409,7 @@ class VehicleLink(LinkWaits):
         self._params: dict[str, tuple[float, int]] = {}
         self._param_waits: set[str] = set()
         self._listeners: list[threading.Condition] = []
-        self._last_seq: dict[int, int] = {}
+        self._seq = SeqLossCounter()
         # recent samples by vehicle clock, so the fleet can sample every vehicle at one instant
         self._pos_hist = SampleRing(6)     # x y z vx vy vz NED
         self._att_hist = SampleRing(1)     # tilt
@@ -392,23 +457,14 @@ class VehicleLink(LinkWaits):
         """Notify cv whenever new telemetry arrived (the fleet waits on one condition)."""
         self._listeners.append(cv)
 
-    def _count_seq(self, msg) -> None:
-        comp, seq = msg.get_srcComponent(), msg.get_seq()
-        last = self._last_seq.get(comp)
-        if last is not None:
-            gap = (seq - last - 1) % 256
-            # a large "gap" is more likely a reordered/duplicated frame than 200 lost ones
-            if 0 < gap < 128:
-                self.stats.lost += gap
-        self._last_seq[comp] = seq
-
     def _handle(self, msg) -> None:
         """Update the cache from one frame (receive thread)."""
         mtype = msg.get_type()
         now = time.monotonic()
         with self._cv:
             self.stats.received += 1
-            self._count_seq(msg)
+            self._seq.count(msg.get_srcComponent(), msg.get_seq())
+            self.stats.lost = self._seq.lost
             self._last_heard = now
             tb = getattr(msg, "time_boot_ms", None)
             if tb is not None and mtype != "SET_POSITION_TARGET_LOCAL_NED":
@@ -722,7 +778,8 @@ class VehicleLink(LinkWaits):
         strategy = self._require_strategy()
         self.commanded_mode = strategy.land_mode
         try:
-            self.command(mavlink.MAV_CMD_NAV_LAND, strategy.land_params,
+            # resent as often as a parameter: at 20 % loss each way 4 attempts still fail 1 in 60
+            self.command(mavlink.MAV_CMD_NAV_LAND, strategy.land_params, retries=self.cfg.param_retries,
                          confirmed=lambda: self._mode == strategy.land_mode)
         finally:
             self.stop_streaming()

@@ -43,7 +43,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from bridge.autopilots import AutopilotStrategy, UnsupportedAutopilot, strategy_for  # noqa: E402
 from bridge.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
 from bridge.link import (ClockRate, CommandError, Event, LinkWaits, LinkConfig, LinkError, LinkStats,  # noqa: E402
-                         LinkTimeout, SampleRing, Telemetry, _tilt, parse_datagram, sample_from)
+                         LinkTimeout, SampleRing, SeqLossCounter, Telemetry, _tilt, parse_datagram, sample_from)
 from bridge.tlog import TlogWriter  # noqa: E402
 
 # MAVSDK logs every STATUSTEXT and discovery at debug/info level to stdout; keep warnings and errors
@@ -98,7 +98,7 @@ class MavsdkLink(LinkWaits):
         self._listeners: list[threading.Condition] = []
         self._parser = mavlink.MAVLink(None)
         self._parser.robust_parsing = True
-        self._last_seq: dict[tuple[int, int], int] = {}
+        self._seq = SeqLossCounter()
         self._pos_hist = SampleRing(6)
         self._att_hist = SampleRing(1)
         # cache
@@ -248,11 +248,8 @@ class MavsdkLink(LinkWaits):
 
     def _tap_one(self, m) -> None:
         self.stats.received += 1
-        key = (m.get_srcSystem(), m.get_srcComponent())
-        last = self._last_seq.get(key)
-        if last is not None and 0 < (m.get_seq() - last - 1) % 256 < 128:
-            self.stats.lost += (m.get_seq() - last - 1) % 256
-        self._last_seq[key] = m.get_seq()
+        self._seq.count((m.get_srcSystem(), m.get_srcComponent()), m.get_seq())
+        self.stats.lost = self._seq.lost
         self._last_heard = time.monotonic()
         mtype = m.get_type()
         tb = getattr(m, "time_boot_ms", None)

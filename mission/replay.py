@@ -5,8 +5,12 @@ from an in-memory copy), so `formation replay flight.tlog` reproduces the live m
 a tlog cut short by a crash replays up to its last complete message.
 
 Sampling rule: at each coordinator tick t_k = k / rate_hz of mission time, a vehicle's state is its
-latest LOCAL_POSITION_NED (and ATTITUDE) whose own clock (time_boot_ms) is at or before
-t0_i + t_k, where t0_i is that vehicle's clock at mission start. Positions are moved into the common
+LOCAL_POSITION_NED (and ATTITUDE) interpolated linearly to its own clock (time_boot_ms) t0_i + t_k,
+where t0_i is that vehicle's clock at mission start. Each vehicle samples on its own ticks, so taking
+the latest sample instead would skew simultaneous positions by up to one telemetry period times the
+speed (10 cm at 5 m/s and 50 Hz, more on a lossy link) and show it as formation error. Across a gap
+longer than INTERP_MAX_GAP_S, and after the last sample, the latest sample is held. The live
+coordinator samples its telemetry by the same rule (bridge.link.SampleRing.at). Positions are moved into the common
 ENU frame with each vehicle's local origin (``origins_enu``).
 """
 from __future__ import annotations
@@ -20,6 +24,7 @@ import numpy as np
 
 from bridge.fleet import origin_from_global
 from bridge.frames import ned_to_enu
+from bridge.link import INTERP_MAX_GAP_S
 from bridge.tlog import direction_of, read_tlog
 from mission.report import write_json_atomic
 from mission.trajectory import FormationSegment, Trajectory
@@ -62,7 +67,10 @@ class _Series:
     v: list = field(default_factory=list)
 
     def arrays(self):
-        return np.asarray(self.t, dtype=float), np.asarray(self.v, dtype=float)
+        """Sorted by the vehicle's clock: a jittery link delivers samples out of order."""
+        t = np.asarray(self.t, dtype=float)
+        order = np.argsort(t, kind="stable")
+        return t[order], np.asarray(self.v, dtype=float)[order]
 
 
 def read_telemetry(tlog: str | Path, sysids: list[int]) -> dict:
@@ -106,15 +114,22 @@ def origins_from_global(telemetry: dict, home: tuple[float, float, float]) -> np
 
 
 def _sample(t_series: np.ndarray, values: np.ndarray, t_query: np.ndarray, width: int):
-    """Latest sample at or before each query time; NaN before the first; also its age."""
+    """Values at each query time (see the sampling rule above); NaN before the first sample; also
+    the age of the latest sample at or before each query time."""
     if len(t_series) == 0:
         return np.full((len(t_query), width), np.nan), np.full(len(t_query), np.inf)
     # 1 us slack: clocks are whole milliseconds and tick times are sums of floats
     idx = np.searchsorted(t_series, t_query + 1e-6, side="right") - 1
     ok = idx >= 0
+    lo = np.maximum(idx, 0)
+    hi = np.minimum(lo + 1, len(t_series) - 1)
+    gap = t_series[hi] - t_series[lo]
+    bridged = ok & (hi > lo) & (gap > 0.0) & (gap <= INTERP_MAX_GAP_S)
+    w = np.where(bridged, (t_query - t_series[lo]) / np.where(gap > 0.0, gap, 1.0), 0.0)
+    w = np.clip(w, 0.0, 1.0)[:, None]
     out = np.full((len(t_query), width), np.nan)
-    out[ok] = values[idx[ok]]
-    age = np.where(ok, t_query - t_series[np.maximum(idx, 0)], np.inf)
+    out[ok] = ((1.0 - w) * values[lo] + w * values[hi])[ok]
+    age = np.where(ok, t_query - t_series[lo], np.inf)
     return out, age
 
 

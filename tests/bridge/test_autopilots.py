@@ -304,10 +304,14 @@ def test_sample_ring_lookup_wraparound_reorder_and_reboot():
     for k in range(20):                       # wraps: keeps k = 12..19, clocks 1.60 .. 1.95
         ring.append(1.0 + 0.05 * k, (k,))
     assert ring.at(1.6)[1] == 12
-    assert ring.at(1.625)[1] == 12 and ring.at(1.65)[1] == 13
-    assert ring.at(1.949)[1] == 18 and ring.at(1.951)[1] == 19 and ring.at(99.0)[1] == 19
+    # between samples: interpolated (also across the ring's physical end: k = 15 -> 16)
+    assert ring.at(1.625)[1] == pytest.approx(12.5) and ring.at(1.65)[1] == pytest.approx(13)
+    assert ring.at(1.775)[1] == pytest.approx(15.5) and ring.at(1.775)[0] == pytest.approx(1.775)
+    assert ring.at(1.949)[1] == pytest.approx(18.98) and ring.at(1.951)[1] == 19 and ring.at(99.0)[1] == 19
     assert ring.at(1.59) is None              # older than anything kept
     ring.append(1.9, (-1,))                   # a reordered (older) sample is dropped
     assert ring.dropped == 1 and ring.at(99.0)[1] == 19
     ring.append(0.1, (7,))                    # the clock went back by > 1 s: a reboot
     assert ring.at(0.1)[1] == 7 and ring.at(1.7) is not None and ring.at(1.7)[1] == 7
+    ring.append(2.5, (9,))                    # 2.4 s later: a telemetry gap is held, not bridged
+    assert ring.at(1.3)[1] == 7 and ring.at(2.5)[1] == 9

@@ -4,7 +4,7 @@ Real sim-vehicle processes (PX4 persona, speedup 4), the UDP fault proxy between
 coordinator (bridge/fault_proxy.py, impairing both directions), real MAVLink over loopback.
 
 - lossy, slow link (20 % loss, 50 ms +/- 20 ms latency in vehicle time): triangle.yaml is still
-  reached, without collision, the formation kept within 0.2 m (clean: ~0.01 m; see the bounds);
+  reached, without collision, the formation kept within 0.08 m (clean: ~0.01 m; see the bounds);
 - a 3 s outage (100 % loss) mid-flight: the vehicles fail safe (PX4: COM_OF_LOSS_T = 1 s without
   setpoints -> AUTO.LOITER); when the link returns the coordinator does not take them back into
   OFFBOARD: it releases them and lands them (bridge/fleet.py, "Failsafe"); all land and disarm.
@@ -12,7 +12,6 @@ coordinator (bridge/fault_proxy.py, impairing both directions), real MAVLink ove
 import json
 import subprocess
 import sys
-from itertools import combinations
 from pathlib import Path
 
 import numpy as np
@@ -63,40 +62,14 @@ def positions(out: Path):
     return meta, out_rows
 
 
-def true_formation_error_max(out: Path, step_s: float = 0.02, max_gap_s: float = 0.2) -> float:
-    """The report's formation error (max over time of the mean |d - d*| over the edges, here all
-    pairs of the triangle) on positions *interpolated* at common instants of the vehicles' clocks.
-
-    The report samples each vehicle at its latest sample at or before the instant (the tlog
-    replay's rule). On a lossy link that sample can be a few lost frames old - 20 % loss of a
-    50 Hz stream leaves 60 ms gaps often, 0.3 m at 5 m/s - which is then counted as formation
-    error although no vehicle was out of place. Interpolating between the samples around the
-    instant measures where the vehicles were; gaps > max_gap_s are left out."""
-    meta, series = positions(out)
-    grid = np.arange(0.0, meta["t_end_s"], step_s)
-    pos = np.full((len(series), len(grid), 3), np.nan)
-    for i, a in enumerate(series):
-        k = np.clip(np.searchsorted(a[:, 0], grid), 1, len(a) - 1)
-        ok = (grid >= a[0, 0]) & (grid <= a[-1, 0]) & (a[k, 0] - a[k - 1, 0] <= max_gap_s)
-        for ax in range(3):
-            pos[i, :, ax] = np.where(ok, np.interp(grid, a[:, 0], a[:, 1 + ax]), np.nan)
-    offsets = np.asarray(meta["offsets"])
-    err = np.mean([np.abs(np.linalg.norm(pos[a] - pos[b], axis=1) - np.linalg.norm(offsets[a] - offsets[b]))
-                   for a, b in combinations(range(len(series)), 2)], axis=0)
-    assert np.mean(np.isfinite(err)) > 0.9, "too many gaps in the telemetry to measure the formation"
-    return float(np.nanmax(err))
-
-
-# The clean UDP flight's formation error (test_formation_run: <= 0.08 asserted) measures
-# 0.004-0.010 m. A clean reference flight is not repeated here: run next to the lossy one it
+# The clean UDP flight's formation error (test_formation_run, same report rule) measures
+# 0.004-0.011 m. A clean reference flight is not repeated here: run next to the lossy one it
 # halves both runs' achieved speedup on a 2-core machine, run after it the module exceeds 90 s.
-CLEAN_FORMATION_ERROR_M = 0.010
-# The lossy bound, on interpolated positions. "<= 2 x clean" (0.02 m) is not met: the latency
-# jitter alone (+/- 20 ms, different per datagram and vehicle) shifts each vehicle's setpoint by
-# up to +/- 0.1 m along its path at 5 m/s, and the autopilot follows each setpoint from when it
-# *arrives*; on a busy machine the coordinator's own lag adds to it. Measured 0.06-0.14 m on an
-# idle machine, 0.31 m with another test suite running; the bound is the goal tolerance (0.5 m).
-LOSSY_FORMATION_ERROR_M = 0.50
+# "<= 2 x clean" (~0.02 m) is not quite met: 0.025 m measured. What is left is the latency jitter
+# (+/- 20 ms, different per datagram and vehicle): the autopilot follows each setpoint from when
+# it *arrives*, so a vehicle flies it up to +/- 0.1 m early or late along its path at 5 m/s.
+# The bound is the clean flight's own target.
+LOSSY_FORMATION_ERROR_M = 0.08
 
 
 @pytest.fixture(scope="module")
@@ -127,13 +100,8 @@ def test_lossy_slow_link_still_reaches_the_triangle(lossy):
     assert not any(e["event"] == "failsafe" for e in lossy["events"])
     # the landing too: the setpoint stream runs until LAND is confirmed, so no hold on the way down
     assert not any(e["event"] == "mode" and e["detail"] == "AUTO.LOITER" and (e["t"] or 0.0) > 0 for e in lossy["events"])
-    err = true_formation_error_max(lossy_dir)
-    print(f"lossy link: formation error {err:.4f} m interpolated, {lossy['formation_error_max_m']:.4f} m "
-          f"in the report; clean ~{CLEAN_FORMATION_ERROR_M} m")
-    assert err <= LOSSY_FORMATION_ERROR_M, err
-    # the report's own figure, stale samples included (up to 0.3 m of them; 0.13-0.65 m measured),
-    # stays below the minimum separation (1.0 m)
-    assert lossy["formation_error_max_m"] <= 1.0
+    print(f"lossy link: formation error {lossy['formation_error_max_m']:.4f} m")
+    assert lossy["formation_error_max_m"] <= LOSSY_FORMATION_ERROR_M
 
 
 def test_outage_vehicles_fail_safe_then_the_coordinator_lands_them(tmp_path):

@@ -72,3 +72,30 @@ def test_origins_from_global_position(tmp_path):
                                                3000, 0, 0, 0, 0).pack(mav))
     origins = origins_from_global(read_telemetry(path, [3]), HOME)
     np.testing.assert_allclose(origins[0], origin_enu, atol=0.02)  # 1e-7 deg quantisation ~ 1 cm
+
+
+def test_samples_off_the_tick_are_interpolated_reordered_and_gaps_held(tmp_path):
+    """A vehicle sampling 10 ms off the coordinator's ticks at 5 m/s is placed where it was at the
+    tick (not 5 cm behind); samples delivered out of order by a jittery link are sorted; across a
+    gap longer than STALE_S the last position is held, not bridged."""
+    path = tmp_path / "flight.tlog"
+    mav = _encoder(1)
+    times = [k / 50.0 + 0.010 for k in range(100) if not 60 <= k < 130]  # 20 ms period, 10 ms phase
+    times += [3.0 + k / 50.0 + 0.010 for k in range(20)]                 # back after a 1.8 s outage
+    records = [(t, mav.local_position_ned_encode(round(t * 1000), 0.0, 5.0 * t, -5.0, 0.0, 5.0, 0.0))
+               for t in times]
+    records[10], records[11] = records[11], records[10]
+    with TlogWriter(path) as w:
+        for t, msg in records:
+            w.write(msg.pack(mav), 1e9 + t)
+            w.write(mav.attitude_encode(round(t * 1000), 0.0, 0.0, 0.0, 0, 0, 0).pack(mav), 1e9 + t)
+    meta = FlightMeta(config="x.yaml", overrides={}, sysids=[1], origins_enu=[[0, 0, 0]], t0_boot_s=[0.0],
+                      rate_hz=50.0, offsets=[[0, 0, 0]], t_end_s=3.3)
+    traj = trajectory_from_tlog(path, meta)
+    flying = traj.t[(traj.t >= 0.02) & (traj.t <= 1.18)]
+    east = traj.pos[(traj.t >= 0.02) & (traj.t <= 1.18), 0, 0]
+    np.testing.assert_allclose(east, 5.0 * flying, atol=5e-3)   # whole-ms clock: <= 0.5 ms * 5 m/s
+    last_before_gap = 5.0 * times[59]
+    in_gap = (traj.t > times[59] + 0.05) & (traj.t < 3.0)
+    np.testing.assert_allclose(traj.pos[in_gap, 0, 0], last_before_gap, atol=1e-3)
+    assert not traj.active[(traj.t > times[59] + 1.1) & (traj.t < 3.0)].any()
