@@ -313,6 +313,16 @@ class LinkFleet:
             if hold:
                 self._pool.submit(self._land_released, link)
 
+    def retire(self, i: int, reason: str) -> None:
+        """Take vehicle i out of the formation for good and land it (low battery, a failure): it
+        is released like a vehicle that failed safe, so it is never commanded into formation again."""
+        if self.released[i]:
+            return
+        self.released[i] = True
+        link = self.links[i]
+        link.note("retired", f"{reason}: landing it")
+        self._pool.submit(self._land_released, link)
+
     @staticmethod
     def _land_released(link) -> None:
         try:
@@ -357,6 +367,7 @@ class LinkFleet:
         vel = np.full((self.n, 3), np.nan)
         tilt = np.full(self.n, np.nan)
         healthy = np.zeros(self.n, dtype=bool)
+        battery = np.array([link.battery_fraction for link in self.links])
         for i, link in enumerate(self.links):
             target = self.t0_boot_s[i] + t
             p, v, a, clock = link.sample_at(target)
@@ -370,7 +381,7 @@ class LinkFleet:
             self._lost_marked[i] = True
             self.links[i].note("unhealthy", f"no fresh finite telemetry at mission t={t:.2f} s")
         self._lost_marked &= ~healthy  # noted again if it recovers and is lost once more
-        return FleetState(t=t, pos=pos, vel=vel, tilt=tilt, healthy=healthy)
+        return FleetState(t=t, pos=pos, vel=vel, tilt=tilt, healthy=healthy, battery=battery)
 
     def send(self, sp: FleetSetpoint) -> None:
         pos = np.asarray(sp.pos, dtype=float)

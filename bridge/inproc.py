@@ -36,6 +36,7 @@ class InProcessFleet:
         # hold the spawn point (local origin) until the first setpoint
         self._sp = SetpointBatch(pos=np.zeros((self.n, 3)), vel=nan3, acc=nan3.copy(),
                                  yaw=np.zeros(self.n), yaw_rate=np.full(self.n, np.nan))
+        self._retired = np.zeros(self.n, dtype=bool)
 
     def state(self) -> FleetState:
         q = self.quads
@@ -44,7 +45,7 @@ class InProcessFleet:
 
     def send(self, sp: FleetSetpoint) -> None:
         """Setpoints in the common ENU frame; a NaN row keeps that vehicle's previous setpoint."""
-        given = np.all(np.isfinite(sp.pos), axis=1)
+        given = np.all(np.isfinite(sp.pos), axis=1) & ~self._retired
         pos = np.where(given[:, None], enu_to_ned(np.nan_to_num(sp.pos) - self.spawn), self._sp.pos)
         vel = np.where(given[:, None], enu_to_ned(sp.vel), self._sp.vel)
         acc = np.where(given[:, None], enu_to_ned(sp.acc), self._sp.acc)
@@ -52,6 +53,13 @@ class InProcessFleet:
         # stamped like the MAVLink vehicles' setpoints (carried along the feed-forward between cycles)
         self._sp = SetpointBatch(pos=pos, vel=vel, acc=acc, yaw=self._sp.yaw, yaw_rate=self._sp.yaw_rate,
                                  stamp=stamp)
+
+    def retire(self, i: int, reason: str) -> None:
+        """Land vehicle i where it is (its ground level is its spawn point's, local z = 0)."""
+        self._retired[i] = True
+        self._sp.pos[i] = [self.quads.pos[i, 0], self.quads.pos[i, 1], 0.0]
+        self._sp.vel[i] = np.nan
+        self._sp.acc[i] = np.nan
 
     def advance_to(self, t: float) -> FleetState:
         q = self.quads

@@ -257,7 +257,7 @@ class LinkWaits:
     on the telemetry cache, the vehicle clock estimate, holding position, the setpoint-gap statistic,
     the last STATUSTEXT for error messages. Needs ``_cv``, ``telemetry()``, ``strategy`` /
     ``strategy_error``, ``statustext``, ``_rate``, ``stats``, ``_sp_user_wall``, ``_pos_clock``,
-    ``_lost``, ``send_setpoint()``, ``name`` and ``endpoint_url``."""
+    ``_lost``, ``_batt``, ``send_setpoint()``, ``name`` and ``endpoint_url``."""
 
     def wait_until(self, pred: Callable[[Telemetry], bool], timeout_s: float, what: str) -> Telemetry:
         """Block until pred(telemetry) holds; LinkTimeout naming ``what`` and the vehicle state."""
@@ -311,6 +311,11 @@ class LinkWaits:
     @property
     def lost(self) -> bool:
         return self._lost
+
+    @property
+    def battery_fraction(self) -> float:
+        """Remaining charge 0..1 from the latest SYS_STATUS / BATTERY_STATUS (NaN: not reported)."""
+        return self._batt[1] / 100.0
 
     def _last_text(self, since: float = -math.inf) -> str:
         texts = [t for (ts, _, t) in list(self.statustext) if ts >= since]

@@ -28,8 +28,9 @@ Schema (required: vehicles.count, formation.shape, target; everything else has a
     constraints: {enabled, ks, kd}
     limits: {max_speed, tilt_max, accel_z_min, accel_z_max, min_separation, drag, jerk_max}
     rate_hz: 50, dt: 0.01, duration: 40, goal_tolerance: 0.5, seed: 0
-    sim: {persona: px4 | ardupilot, base_port, vehicles_per_process, wind, gust_std,
+    sim: {persona: px4 | ardupilot, base_port, vehicles_per_process, wind, gust_std, gps_noise,
           home: [lat deg, lon deg, alt m]}
+    failsafe: {battery_low: 0.2, failure_tilt: 1.05, failure_descent: 4.5, failure_time: 0.3}
     geofence: {enabled: false, max_altitude: 120, max_distance: 1000, polygon: [[x, y], ...],
                action: hold | land}
     security: {signing_key: <64 hex chars>}  or  {key_file: path/to/key.hex}   # never printed
@@ -136,6 +137,7 @@ class SimSpec:
     vehicles_per_process: int = 10
     wind_enu_mps: Vec3 = (0.0, 0.0, 0.0)
     gust_std_mps: float = 0.0
+    gps_noise_m: float = 0.0       # std of the vehicles' reported position noise (sim-vehicle --gps-noise)
     home: Vec3 = (47.397742, 8.545594, 488.0)   # lat deg, lon deg, alt m (PX4 SITL default)
 
 
@@ -147,6 +149,21 @@ class GeofenceSpec:
     max_distance_m: float = 1000.0 # horizontal, from home (the ENU origin)
     polygon: tuple[tuple[float, float], ...] = ()   # optional ENU inclusion polygon (x, y), >= 3 vertices
     action: str = "hold"           # breach action: "hold" | "land" (PX4 GF_ACTION)
+
+
+@dataclass(frozen=True)
+class FailsafeSpec:
+    """When the coordinator takes a vehicle out of the formation and lands it (the rest reconfigure).
+
+    The failure detector catches a vehicle that lost control (a motor failure) although its link
+    still talks - silence alone would never catch it: tilted past ``failure_tilt_rad`` (PX4's own
+    FD_FAIL_R / FD_FAIL_P, 60 deg) or descending faster than ``failure_descent_mps`` (above any
+    onboard descent limit: PX4's MPC_Z_VEL_MAX_DN tops out at 4 m/s; a quadrotor on three motors
+    often stays level and just sinks) for ``failure_time_s`` (FD_FAIL_R_TTRI 0.3 s)."""
+    battery_low: float = 0.2       # remaining charge fraction; below it the vehicle leaves and lands
+    failure_tilt_rad: float = 1.05
+    failure_descent_mps: float = 4.5
+    failure_time_s: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -177,6 +194,7 @@ class Scenario:
     sim: SimSpec = field(default_factory=SimSpec)
     geofence: GeofenceSpec = field(default_factory=GeofenceSpec)
     security: SecuritySpec = field(default_factory=SecuritySpec)
+    failsafe: FailsafeSpec = field(default_factory=FailsafeSpec)
 
     @property
     def goals(self) -> np.ndarray:
@@ -268,7 +286,9 @@ _RANGES = {
     "rate_hz": _Range(0.0, 1000.0, lo_open=True), "dt": _Range(0.0, 1.0, lo_open=True),
     "duration": _Range(0.0, 1e6, lo_open=True), "goal_tolerance": _POS,
     "formation.spacing": _Range(0.0, 1e4, lo_open=True),
-    "sim.gust_std": _NONNEG,
+    "sim.gust_std": _Range(0.0, 10.0), "sim.gps_noise": _Range(0.0, 50.0),   # sim-vehicle's ranges
+    "failsafe.battery_low": _Range(0.0, 1.0), "failsafe.failure_tilt": _Range(0.0, np.pi, lo_open=True),
+    "failsafe.failure_time": _NONNEG, "failsafe.failure_descent": _POS,
     "geofence.max_altitude": _POS, "geofence.max_distance": _POS,
 }
 
@@ -553,7 +573,7 @@ _OVERRIDE_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]")
 
 _TOP_KEYS = ("name", "method", "param_set", "vehicles", "formation", "target", "obstacles", "field",
              "constraints", "limits", "rate_hz", "dt", "duration", "goal_tolerance", "seed", "sim",
-             "geofence", "security")
+             "geofence", "security", "failsafe")
 
 
 def _read_yaml(source: str, path: Path):
@@ -714,6 +734,7 @@ def parse_scenario(raw, source: str = "<scenario>", overridden: frozenset[str] =
     sim = _parse_sim(ctx, raw.get("sim"), n)
     geofence = _parse_geofence(ctx, raw.get("geofence"), spawn, goals)
     security = _parse_security(ctx, raw.get("security"))
+    failsafe = _params(ctx, "failsafe", raw.get("failsafe"), FailsafeSpec, {})
 
     return Scenario(
         name=name, source=source, method=method, param_set=param_set,
@@ -721,7 +742,7 @@ def parse_scenario(raw, source: str = "<scenario>", overridden: frozenset[str] =
         formation=FormationSpec(shape=shape, offsets=_frozen(offsets), spacing_m=spacing),
         target=target, obstacles=obstacles, field=field_p, constraints=constraints, limits=limits,
         rate_hz=rate_hz, dt_s=dt, duration_s=duration, goal_tolerance_m=goal_tol, seed=seed, sim=sim,
-        geofence=geofence, security=security)
+        geofence=geofence, security=security, failsafe=failsafe)
 
 
 def _parse_sim(ctx: _Ctx, raw, n: int) -> SimSpec:

@@ -5,6 +5,7 @@ baseline) maps `FleetState` -> `FleetSetpoint`. Time is the vehicles' clock, nev
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Callable, Protocol
@@ -30,6 +31,7 @@ class FleetState:
     vel: np.ndarray          # (N, 3) ENU m/s
     tilt: np.ndarray         # (N,) rad
     healthy: np.ndarray      # (N,) bool; False = telemetry missing/non-finite, do not follow
+    battery: np.ndarray | None = None   # (N,) remaining charge fraction, NaN unknown; None: no data
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,10 @@ class Fleet(Protocol):
 
     def advance_to(self, t: float) -> FleetState:
         """Return once the vehicles' clock reached t (in-process: step physics; UDP: receive)."""
+        ...
+
+    def retire(self, i: int, reason: str) -> None:
+        """Take vehicle i out of the formation for good and land it; it gets no more setpoints."""
         ...
 
 
@@ -75,7 +81,12 @@ def sanitize(state: FleetState) -> FleetState:
     healthy = np.asarray(state.healthy, dtype=bool) & plausible
     if np.array_equal(healthy, state.healthy):
         return state
-    return FleetState(t=state.t, pos=state.pos, vel=state.vel, tilt=state.tilt, healthy=healthy)
+    return dataclasses.replace(state, healthy=healthy)
+
+
+def _since(cond: np.ndarray, since: np.ndarray, t: float) -> np.ndarray:
+    """Per vehicle: when ``cond`` last became true (NaN while false)."""
+    return np.where(cond, np.where(np.isnan(since), t, since), np.nan)
 
 
 def fly_mission(scenario: Scenario, fleet: Fleet, controller,
@@ -85,13 +96,19 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller,
     One cycle per 1/rate_hz of vehicle time: read state, controller step (timed), send, advance.
     A vehicle whose telemetry is non-finite/unhealthy is not followed; after LOST_AFTER_S of that
     it is removed from the formation (controller.remove_vehicle), recorded as a "dropped" event
-    (the link reports its own "lost" event on heartbeat loss).
+    (the link reports its own "lost" event on heartbeat loss). A vehicle that still talks but
+    cannot stay in the formation - battery below failsafe.battery_low, or lost control (tilted
+    past failure_tilt_rad or sinking faster than failure_descent_mps for failure_time_s: a motor
+    failure; see mission.config.FailsafeSpec) - is removed the same way and retired: the fleet
+    lands it and never commands it again.
     """
     period = 1.0 / scenario.rate_hz
     goals = np.asarray(scenario.goals, dtype=float)
     n = fleet.n
     active = np.ones(n, dtype=bool)
     unhealthy_since = np.full(n, np.nan)
+    out_of_control_since = np.full(n, np.nan)
+    fs = scenario.failsafe
     ts, pos, vel, tilt, act, ref, step_ms, events = [], [], [], [], [], [], [], []
     segments: list[FormationSegment] = []
     has_ref = hasattr(controller, "ref_pos")
@@ -104,12 +121,25 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller,
     while True:
         t = state.t - t0
         bad = active & ~state.healthy
-        unhealthy_since = np.where(bad, np.where(np.isnan(unhealthy_since), t, unhealthy_since), np.nan)
+        unhealthy_since = _since(bad, unhealthy_since, t)
         lost = bad & (t - unhealthy_since >= LOST_AFTER_S - 1e-9)
-        for i in np.flatnonzero(lost):
-            controller.remove_vehicle(int(i))
-            events.append({"t": float(t), "vehicle": int(i), "event": "dropped"})
-        active &= ~lost
+        flying = active & state.healthy
+        with np.errstate(invalid="ignore"):
+            tilted, sinking = state.tilt > fs.failure_tilt_rad, -state.vel[:, 2] > fs.failure_descent_mps
+            out_of_control_since = _since(flying & (tilted | sinking), out_of_control_since, t)
+            failed = flying & (t - out_of_control_since >= fs.failure_time_s - 1e-9)
+            low = flying & ~failed & (state.battery < fs.battery_low if state.battery is not None else False)
+        reasons = [(lost, lambda i: "no telemetry"),
+                   (failed, lambda i: (f"failure: tilt {state.tilt[i]:.2f} rad" if tilted[i] else
+                                       f"failure: sinking at {-state.vel[i, 2]:.1f} m/s")),
+                   (low, lambda i: f"battery low: {100 * state.battery[i]:.0f} %")]
+        for mask, why in reasons:
+            for i in np.flatnonzero(mask):
+                controller.remove_vehicle(int(i))
+                events.append({"t": float(t), "vehicle": int(i), "event": "dropped", "detail": why(i)})
+                if mask is not lost:
+                    fleet.retire(int(i), why(i))
+        active &= ~(lost | failed | low)
         if hasattr(controller, "goals"):
             goals = np.asarray(controller.goals, dtype=float)
         if not segments or not (np.array_equal(goals, segments[-1].goals)
@@ -118,7 +148,7 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller,
             segments.append(FormationSegment(t_s=float(t), goals=goals.copy(),
                                              edges=np.array(controller.edges, dtype=int).reshape(-1, 2),
                                              desired=np.array(controller.desired, dtype=float).reshape(-1)))
-        rel = FleetState(t=t, pos=state.pos, vel=state.vel, tilt=state.tilt, healthy=state.healthy)
+        rel = dataclasses.replace(state, t=t)
         c0 = time.perf_counter()
         sp = controller.step(t, rel)
         if fence is not None:   # no setpoint leaves the fence; the first clamp per vehicle is an event

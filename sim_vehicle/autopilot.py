@@ -139,6 +139,7 @@ class Autopilot:
         self.ext_active = np.zeros(n, bool)       # GUIDED follows the external target
 
         self.consumed_mah = np.zeros(n)
+        self.timed_drain = np.zeros(n)      # fraction drained by SIM_BAT_DRAIN (PX4 SITL's battery)
         self.current_a = np.zeros(n)
         self.remaining = np.ones(n)
         self.voltage = np.full(n, CELLS * 4.2)
@@ -368,7 +369,11 @@ class Autopilot:
         # Battery drains with thrust.
         self.current_a = np.where(self.armed, CURRENT_IDLE_A + CURRENT_K_A * np.mean(f.motor ** 2, axis=1), 0.1)
         self.consumed_mah += self.current_a * dt / 3.6
-        self.remaining = np.clip(1.0 - self.consumed_mah / self._si("battery_mah"), 0.0, 1.0)
+        drain_s = self._si("bat_drain_s")
+        timed = np.isfinite(drain_s) & (drain_s > 0)
+        self.timed_drain += np.where(timed & self.armed, dt / np.where(timed, drain_s, 1.0), 0.0)
+        self.remaining = np.where(timed, np.maximum(1.0 - self.timed_drain, np.minimum(self._si("bat_min"), 1.0)),
+                                  np.clip(1.0 - self.consumed_mah / self._si("battery_mah"), 0.0, 1.0))
         self.voltage = CELLS * (3.5 + 0.7 * self.remaining) - R_INTERNAL * self.current_a
         for i in np.flatnonzero((self.remaining < LOW_BATTERY) & ~self.low_batt_warned):
             self.low_batt_warned[i] = True
@@ -571,7 +576,26 @@ class Autopilot:
             return ACCEPTED, self._msg_autopilot_version(i)
         if cmd == mav.MAV_CMD_GET_HOME_POSITION:
             return ACCEPTED, self._build(i, "HOME_POSITION")
+        if cmd == mav.MAV_CMD_INJECT_FAILURE:
+            return self._cmd_inject_failure(i, p[0], p[1], p[2]), None
         return UNSUPPORTED, None
+
+    def _cmd_inject_failure(self, i: int, unit: float, kind: float, instance: float) -> int:
+        """PX4's failure injection (the `failure` shell command, MAVSDK's Failure plugin): only
+        with SYS_FAILURE_EN = 1; here motors on or off (instance 1..4, 0 = all)."""
+        if self.persona.si_map.get("failure_injection") is None:
+            return UNSUPPORTED
+        if self._si("failure_injection")[i] != 1.0:
+            raise CommandRejected("Failure injection disabled (SYS_FAILURE_EN = 0)")
+        if unit != mav.FAILURE_UNIT_SYSTEM_MOTOR or kind not in (mav.FAILURE_TYPE_OK, mav.FAILURE_TYPE_OFF):
+            raise CommandRejected(f"Failure unit {unit:g} type {kind:g} not supported", UNSUPPORTED)
+        if instance not in (0, 1, 2, 3, 4):
+            raise CommandRejected(f"Motor instance {instance:g} not in 0..4")
+        motors = slice(None) if instance == 0 else int(instance) - 1
+        self.fleet.motor_health[i, motors] = 1.0 if kind == mav.FAILURE_TYPE_OK else 0.0
+        self.text(i, f"Failure injected: motor {'all' if instance == 0 else int(instance)} "
+                     f"{'ok' if kind == mav.FAILURE_TYPE_OK else 'off'}")
+        return ACCEPTED
 
     def _cmd_takeoff(self, i: int, param7: float) -> int:
         if not self.armed[i]:

@@ -96,6 +96,16 @@ def _key_file(path: str) -> bytes:
     return bytes.fromhex(text)
 
 
+def _param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        if not sep:
+            raise ValueError
+        return name.strip().upper(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=VALUE") from None
+
+
 def _rate(text: str) -> tuple[str, float]:
     name, _, hz = text.partition("=")
     try:
@@ -110,7 +120,7 @@ _OPTION_OF_FIELD = {"count": "--count", "persona": "--persona", "base_port": "--
                     "gcs_sysid": "--gcs-sysid", "listen_base": "--listen-port", "target_base": "--target-port",
                     "listen_addr": "--listen-addr", "target_addr": "--target-addr",
                     "wind_enu": "--wind", "gust_std": "--gust", "gps_noise": "--gps-noise", "rates_hz": "--rate",
-                    "motor_faults": "--motor-fail", "seed": "--seed"}
+                    "motor_faults": "--motor-fail", "params": "--param", "seed": "--seed"}
 
 
 def _motor_fault(text: str) -> tuple[int, int, float, float]:
@@ -152,6 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--motor-fail", type=_motor_fault, action="append", default=[], metavar="V,M,T[,H]",
                    help="fault: vehicle V's (0-based in this process) motor M (1-4) drops to thrust fraction H "
                         "(default 0) at sim time T s; repeatable")
+    p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
+                   help="set a parameter on every vehicle at start, e.g. SIM_BAT_DRAIN=60 (PX4 SITL's fast battery "
+                        "drain) or SYS_FAILURE_EN=1 (allow MAV_CMD_INJECT_FAILURE); repeatable")
     p.add_argument("--rate", type=_rate, action="append", default=[], metavar="NAME=HZ",
                    help="stream rate in sim-time Hz, e.g. ATTITUDE=50 (0 = off); repeatable")
     p.add_argument("--seed", type=_int_range(0, 2**31 - 1), default=0, help="random seed (gusts, noise)")
@@ -182,7 +195,7 @@ def config_from_args(argv=None) -> SimConfig:
                          gcs_sysid=a.gcs_sysid, listen_addr=a.listen_addr, target_addr=a.target_addr,
                          listen_base=a.listen_port, target_base=a.target_port, wind_enu=a.wind, gust_std=a.gust,
                          gps_noise=a.gps_noise, rates_hz=tuple(a.rate), motor_faults=tuple(a.motor_fail),
-                         seed=a.seed)
+                         params=tuple(a.param), seed=a.seed)
     except ValueError as e:
         field, _, why = str(e).partition(": ")
         p.error(f"argument {_OPTION_OF_FIELD.get(field, field)}: {why}")

@@ -229,6 +229,11 @@ class PX4(Persona):
         _p("GF_MAX_VER_DIST", "f", 0.0, 0.0, 1000.0, "m", "max altitude above home (0 off)"),
         _p("GF_ACTION", "i", 2, 0, 5, "", "fence action: 0 none, 1 warn, 2 hold, 3 return, 4 terminate, 5 land"),
         _p("BAT1_CAPACITY", "f", 5000.0, 100.0, 100000.0, "mAh", "battery capacity"),
+        # PX4 SITL's battery simulation (its defaults are 60 s / 50 %; 0 here keeps the
+        # current-draw model unless a test or user asks for a fast drain)
+        _p("SIM_BAT_DRAIN", "f", 0.0, 0.0, 86400.0, "s", "drain to SIM_BAT_MIN_PCT in this time armed (0 off)"),
+        _p("SIM_BAT_MIN_PCT", "f", 50.0, 0.0, 100.0, "%", "floor of the simulated drain"),
+        _p("SYS_FAILURE_EN", "i", 0, 0, 1, "", "allow MAV_CMD_INJECT_FAILURE"),
         _p("MAV_SYS_ID", "i", 1, 1, 250, "", "system id (read only here)"),
     )
     si_map = {
@@ -238,7 +243,8 @@ class PX4(Persona):
         "tilt_max": ("MPC_TILTMAX_AIR", math.pi / 180.0), "offboard_loss_t": ("COM_OF_LOSS_T", 1.0),
         "guided_timeout": None, "disarm_land": ("COM_DISARM_LAND", 1.0),
         "disarm_preflight": ("COM_DISARM_PRFLT", 1.0), "rtl_alt": ("RTL_RETURN_ALT", 1.0),
-        "battery_mah": ("BAT1_CAPACITY", 1.0),
+        "battery_mah": ("BAT1_CAPACITY", 1.0), "bat_drain_s": ("SIM_BAT_DRAIN", 1.0),
+        "bat_min": ("SIM_BAT_MIN_PCT", 0.01), "failure_injection": ("SYS_FAILURE_EN", 1.0),
     }
     external_mode = Mode.OFFBOARD
     default_mode = Mode.POSCTL
@@ -342,7 +348,8 @@ class ArduPilot(Persona):
         "tilt_max": ("ANGLE_MAX", math.pi / 18000.0), "offboard_loss_t": None,
         "guided_timeout": ("GUID_TIMEOUT", 1.0), "disarm_land": ("DISARM_DELAY", 1.0),
         "disarm_preflight": ("DISARM_DELAY", 1.0), "rtl_alt": ("RTL_ALT", 0.01),
-        "battery_mah": ("BATT_CAPACITY", 1.0),
+        "battery_mah": ("BATT_CAPACITY", 1.0), "bat_drain_s": None, "bat_min": None,
+        "failure_injection": None,
     }
     external_mode = Mode.GUIDED
     default_mode = Mode.MANUAL

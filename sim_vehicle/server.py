@@ -58,6 +58,7 @@ class SimConfig:
     rates_hz: tuple[tuple[str, float], ...] = ()
     # (vehicle index in this process, motor 1..4, sim time s, remaining thrust fraction 0..1)
     motor_faults: tuple[tuple[int, int, float, float], ...] = ()
+    params: tuple[tuple[str, float], ...] = ()   # (NAME, value) set on every vehicle at start
     physics_hz: float = 250.0
     autopilot_hz: float = 50.0
     seed: int = 0
@@ -119,6 +120,14 @@ class SimConfig:
             if not (isinstance(v, int) and 0 <= v < self.count and isinstance(motor, int) and 1 <= motor <= 4
                     and math.isfinite(t_s) and t_s >= 0 and 0 <= health <= 1):
                 bad("motor_faults", fault, f"needs vehicle 0..{self.count - 1}, motor 1..4, time >= 0, health in [0, 1]")
+        table = {d.name: d for d in make_persona(self.persona).params}
+        for name, value in self.params:
+            d = table.get(name)
+            if d is None:
+                bad("params", name, f"is not a {self.persona} parameter")
+            if not (math.isfinite(value) and d.lo <= value <= d.hi) or (d.kind == "i" and value != int(value)):
+                bad("params", f"{name}={value:g}", f"must be {'an integer ' if d.kind == 'i' else ''}in "
+                    f"[{d.lo:g}, {d.hi:g}] {d.unit}".rstrip())
         if not 50 <= self.physics_hz <= 2000:
             bad("physics_hz", self.physics_hz, "must be in [50, 2000]")
         if not (1 <= self.autopilot_hz <= self.physics_hz):
@@ -185,6 +194,10 @@ class SimServer:
                                    np.array([c.sysid(i) for i in range(n)]), c.home, spawn_ned,
                                    send, gcs_sysid=c.gcs_sysid, rates_hz=dict(c.rates_hz),
                                    gps_noise_m=c.gps_noise, seed=c.seed)
+        for name, value in c.params:      # like PX4 SITL's `param set` in its startup script
+            for i in range(n):
+                self.autopilot.params.set(i, name, value)
+        self.autopilot._apply_limits()
         if self.endpoints:
             self.autopilot.link_counters = [ep.counters for ep in self.endpoints]
         self._ap_every = max(1, round(c.physics_hz / c.autopilot_hz))

@@ -332,6 +332,47 @@ def test_battery_drains_with_thrust():
     assert rig.ap.voltage[0] < 4 * 4.2 and rig.ap.remaining[0] < 1.0
 
 
+def test_px4_sitl_battery_drain_is_linear_while_armed_down_to_its_floor():
+    rig = Rig("px4", params=(("SIM_BAT_DRAIN", 20.0), ("SIM_BAT_MIN_PCT", 30.0)))
+    rig.run(2.0)
+    assert rig.ap.remaining[0] == 1.0                 # disarmed: no drain
+    rig.takeoff(3.0)
+    armed_s = rig.sim.fleet.t - 2.0
+    assert rig.ap.remaining[0] == pytest.approx(1.0 - armed_s / 20.0, abs=0.01)
+    rig.run(20.0)
+    assert rig.ap.remaining[0] == pytest.approx(0.30)
+    bat = rig.ap._msg_battery_status(0)
+    assert bat.battery_remaining == 30
+
+
+def test_param_option_rejects_unknown_names_and_bad_values():
+    with pytest.raises(ValueError, match="params.*not a ardupilot parameter"):
+        SimConfig(persona="ardupilot", params=(("SIM_BAT_DRAIN", 10.0),))
+    with pytest.raises(ValueError, match="SIM_BAT_MIN_PCT=120.*in \\[0, 100\\]"):
+        SimConfig(params=(("SIM_BAT_MIN_PCT", 120.0),))
+
+
+def test_failure_injection_needs_sys_failure_en_then_stops_a_motor():
+    rig = Rig("px4")
+    rig.takeoff(3.0)
+    off = (mav.MAV_CMD_INJECT_FAILURE, mav.FAILURE_UNIT_SYSTEM_MOTOR, mav.FAILURE_TYPE_OFF, 2)
+    assert rig.cmd(*off) == mav.MAV_RESULT_DENIED
+    assert rig.sim.fleet.motor_health[0].tolist() == [1.0] * 4
+    rig.ap.params.set(0, "SYS_FAILURE_EN", 1)
+    gps = (mav.MAV_CMD_INJECT_FAILURE, mav.FAILURE_UNIT_SENSOR_GPS, mav.FAILURE_TYPE_OFF, 0)
+    assert rig.cmd(*gps) == mav.MAV_RESULT_UNSUPPORTED
+    assert rig.cmd(*off) == mav.MAV_RESULT_ACCEPTED
+    assert rig.sim.fleet.motor_health[0].tolist() == [1.0, 0.0, 1.0, 1.0]
+    assert any("motor 2 off" in t for t in rig.texts())
+    tilts = []
+    for _ in range(20):
+        rig.run(0.05)
+        tilts.append(rig.sim.fleet.tilt()[0])
+    # lost control: past PX4's failure-detector angle (60 deg) within 0.7 s (measured 0.67 s)
+    assert max(tilts[:15]) > 1.05 and rig.pos[2] > -1.0
+    assert Rig("ardupilot").cmd(*off) == mav.MAV_RESULT_UNSUPPORTED
+
+
 def test_set_message_interval_changes_stream_rate():
     rig = Rig("px4")
     assert rig.cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE, 1e6 / 10) == mav.MAV_RESULT_ACCEPTED

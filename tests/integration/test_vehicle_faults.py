@@ -1,0 +1,108 @@
+"""Vehicle faults from the simulator during `formation fly` of the pentagon, over loopback UDP:
+
+- vehicle 3's battery runs low (PX4 SITL's SIM_BAT_DRAIN, 13 s to drain: below the 20 % failsafe
+  about 8 s into the mission): it leaves the formation and lands;
+- vehicle 4 loses a motor at mission t = 8 s (MAV_CMD_INJECT_FAILURE from a second ground station,
+  PX4's `failure motor off`; SYS_FAILURE_EN = 1): it keeps talking while it falls, so only the
+  failure detector (tilt past 60 deg, or sinking faster than any descent limit, for 0.3 s) can
+  tell; it is dropped and told to land.
+
+The three others reconfigure twice (a rigid edge set each time) and finish without collision.
+"""
+import contextlib
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from bridge.tlog import read_tlog
+from mission.config import load_scenario
+from simproc import start_sim
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[2]
+PENTAGON = REPO / "configs" / "pentagon.yaml"
+SPEEDUP = 2.0
+FAIL_AT_S = 8.0
+LOW, BROKEN = 3, 4
+
+
+def _mission_time(out: Path, sysid: int) -> float:
+    """Latest mission time of a vehicle in the flight's tlog (flushed per record), or -inf."""
+    meta_path = out / "flight.json"
+    if not meta_path.exists():
+        return -np.inf
+    meta = json.loads(meta_path.read_text())
+    t0 = meta["t0_boot_s"][meta["sysids"].index(sysid)]
+    latest = -np.inf
+    for rec in read_tlog(out / "flight.tlog", types={"LOCAL_POSITION_NED"}):
+        if rec.msg.get_srcSystem() == sysid:
+            latest = rec.msg.time_boot_ms * 1e-3 - t0
+    return latest
+
+
+def test_low_battery_and_motor_failure_leave_the_formation(tmp_path):
+    scenario = load_scenario(PENTAGON)
+    spawn = [",".join(f"{v:.6g}" for v in p) for p in scenario.vehicles.spawn]
+    with contextlib.ExitStack() as stack:
+        crew = stack.enter_context(start_sim(count=3, speedup=SPEEDUP, extra=[
+            a for k in range(3) for a in ("--spawn", spawn[k])]))
+        low = stack.enter_context(start_sim(count=1, speedup=SPEEDUP, extra=(
+            "--instance", LOW, "--spawn", spawn[LOW], "--param", "SIM_BAT_DRAIN=13", "--param", "SIM_BAT_MIN_PCT=5")))
+        broken = stack.enter_context(start_sim(count=1, speedup=SPEEDUP, extra=(
+            "--instance", BROKEN, "--spawn", spawn[BROKEN], "--param", "SYS_FAILURE_EN=1")))
+        endpoints = []
+        for sim, i in [(crew, 0), (crew, 1), (crew, 2), (low, 0), (broken, 0)]:
+            endpoints += ["--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}"]
+        fly = subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", str(PENTAGON), "--no-assemble",
+                                "--speedup", str(SPEEDUP), *endpoints, "--out", str(tmp_path)],
+                               cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        stack.callback(lambda: fly.poll() is None and fly.kill())
+        deadline = time.monotonic() + 90
+        while (t_fail_lo := _mission_time(tmp_path, BROKEN + 1)) < FAIL_AT_S:
+            assert fly.poll() is None, fly.stdout.read()[-3000:]
+            assert time.monotonic() < deadline, "the mission never reached t = 8 s"
+            time.sleep(0.05)   # polling a file: wall time only paces the polling
+        # a second ground station on the vehicle's listen port, as MAVSDK's Failure plugin would be;
+        # the vehicle answers it (and starts streaming to it) once it hears the command
+        gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{broken.listen_port(0)}", source_system=254,
+                                         source_component=190)
+        stack.callback(gcs.close)
+        gcs.mav.command_long_send(BROKEN + 1, 1, mavutil.mavlink.MAV_CMD_INJECT_FAILURE, 0,
+                                  mavutil.mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavutil.mavlink.FAILURE_TYPE_OFF,
+                                  1, 0, 0, 0, 0)
+        ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
+        assert ack is not None and ack.result == mavutil.mavlink.MAV_RESULT_ACCEPTED, ack
+        after = gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=5)
+        t0 = json.loads((tmp_path / "flight.json").read_text())["t0_boot_s"][BROKEN]
+        t_fail_hi = after.time_boot_ms * 1e-3 - t0      # the injection happened between lo and hi
+        assert t_fail_hi - t_fail_lo < 1.0, (t_fail_lo, t_fail_hi)
+        out, _ = fly.communicate(timeout=180)
+        assert fly.returncode == 0, out[-3000:]
+    report = json.loads((tmp_path / "report.json").read_text())
+    dropped = {e["vehicle"]: e for e in report["events"] if e["event"] == "dropped"}
+    assert sorted(dropped) == [LOW, BROKEN], report["events"]
+    assert dropped[LOW]["detail"].startswith("battery low")
+    assert 4.0 <= dropped[LOW]["t"] <= 12.0                # 10.4 s armed; armed 1-4 s before t = 0
+    assert dropped[BROKEN]["detail"].startswith("failure: ")       # tumbling or sinking: both seen
+    # ~0.7 s to tumble past 60 deg (the sim unit test) or ~1.1 s to sink at 4.5 m/s, then 0.3 s
+    detection_s = dropped[BROKEN]["t"] - t_fail_lo
+    assert dropped[BROKEN]["t"] - t_fail_hi > 0.5 and detection_s <= 1.5, (t_fail_lo, t_fail_hi, dropped[BROKEN])
+    # both were told to land (the retired event) and the survivors finished the mission
+    retired = {e["sysid"] for e in report["events"] if e["event"] == "retired"}
+    assert retired == {LOW + 1, BROKEN + 1}
+    assert report["reached"] and report["min_separation_m"] >= scenario.limits.min_separation_m
+    segments = json.loads((tmp_path / "flight.json").read_text())["segments"]
+    assert len(segments) >= 3 and not {LOW, BROKEN} & set(np.ravel(segments[-1]["edges"]).tolist())
+    assert len(segments[-1]["edges"]) == 3                  # 3 survivors: 3n - 6 = 3, a rigid triangle
+    # the low-battery vehicle landed and disarmed (the broken one fell; it is not asked to)
+    low_events = [e["event"] for e in report["events"] if e.get("sysid") == LOW + 1]
+    assert "landed" in low_events[low_events.index("retired"):] and "disarmed" in low_events
+    print(f"battery low at t={dropped[LOW]['t']:.2f} s; motor off at t={t_fail_lo:.2f}..{t_fail_hi:.2f} s, dropped at "
+          f"t={dropped[BROKEN]['t']:.2f} s (detection {detection_s:.2f} s); settle {report['settle_time_s']} s")
