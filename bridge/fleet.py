@@ -38,9 +38,16 @@ With every vehicle released (a full outage longer than COM_OF_LOSS_T) the missio
 SETTLE_HOLD_S later with nothing left to fly, and every vehicle lands. (mission.metrics counts a
 formation whose vehicles were all dropped as within tolerance, so ``reached`` may read true.)
 During the outage itself ``advance_to`` waits: mission time is the vehicles' clock.
+
+Take-over (``take_over()``, `formation fly --resume`): a restarted coordinator may switch
+vehicles a lost one left holding in the air back to OFFBOARD/GUIDED - the operator asked for it,
+before any mission, which is why this is allowed while the automatic re-OFFBOARD above is not.
+It is all or nothing: with any vehicle on the ground or in a mode not to take over from, no
+formation is flown; the airborne vehicles it could have taken are landed instead.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -58,6 +65,8 @@ from mission.runner import FleetSetpoint, FleetState
 
 # Longest a setpoint is moved forward to meet the vehicle's clock (latency compensation).
 MAX_LEAD_S = 0.25
+# take_over: above this over its local origin a vehicle without a landed state is in the air
+AIRBORNE_M = 0.5
 
 
 class VehicleLinkLike(Protocol):
@@ -93,6 +102,16 @@ class FleetError(LinkError):
         self.failures = failures
         lines = "; ".join(f"{e}" for e in failures.values())
         super().__init__(f"{step} failed for {len(failures)} vehicle(s): {lines}")
+
+
+class TakeOverRefused(FleetError):
+    """``take_over`` did not take every vehicle, so nothing is flown. ``landed``: system ids it
+    commanded to LAND instead; ``landing_error``: why that failed, if it did (set by the caller
+    too, when waiting for the touchdowns fails)."""
+
+    def __init__(self, failures: dict[int, BaseException], landed: list[int], landing_error: str | None = None):
+        super().__init__("take over", failures)
+        self.landed, self.landing_error = landed, landing_error
 
 
 def open_links(endpoints: Sequence[str], count: int, *, backend: str = "pymavlink",
@@ -248,6 +267,64 @@ class LinkFleet:
         raise FleetError("engage", {self.sysids[i]: LinkError(f"{self.links[i].name}: not armed in its "
                                                               f"offboard mode after {rounds} attempts")
                                     for i in todo})
+
+    def take_over(self, timeout_s: float = 30.0) -> None:
+        """Every vehicle from a hold in the air back to following setpoints, without arming or
+        taking off (see the module doc): each streams its current position (so the switch does
+        not move it), then OFFBOARD (PX4) / GUIDED (ArduPilot).
+
+        TakeOverRefused when a vehicle is disarmed, on the ground or in a mode outside its
+        strategy's takeover_modes, or a switch fails: then the vehicles it may command (armed,
+        airborne, in a takeover mode) are landed; the others are left to whoever has them."""
+        def landed_state(link):   # EXTENDED_SYS_STATE comes at 2 Hz; ArduPilot may never send it
+            with contextlib.suppress(LinkTimeout):
+                link.wait_until(lambda t: t.landed_state != "UNDEFINED", 1.0, "a landed state")
+
+        def grab(link):
+            link.hold_here()
+            link.start_offboard(timeout_s)
+        self._each("landed state", landed_state)
+        why = {i: self._why_not_taken(link) for i, link in enumerate(self.links)}
+        ours = [i for i, w in why.items() if w is None]
+        failures = {self.sysids[i]: LinkError(f"{self.links[i].name}: {w}") for i, w in why.items() if w}
+        if not failures:
+            for link in self.links:
+                tel = link.telemetry()
+                link.note("take_over", f"from {tel.mode} at z_enu {tel.pos_enu[2]:.1f} m")
+            try:
+                self._each("take over", grab)
+                failures = {self.sysids[i]: LinkError(f"{link.name}: not armed in its offboard mode after "
+                                                      "the switch") for i, link in enumerate(self.links)
+                            if not self._external(link)}
+            except FleetError as e:
+                failures = e.failures
+            if not failures:
+                return
+        landing_error = None
+        try:
+            self._each("land", lambda link: link.land(), only=ours)
+        except FleetError as e:
+            landing_error = str(e)
+        raise TakeOverRefused(failures, landed=[self.sysids[i] for i in ours], landing_error=landing_error)
+
+    @staticmethod
+    def _why_not_taken(link) -> str | None:
+        """None if take_over may take this vehicle, else why not."""
+        strategy = getattr(link, "strategy", None)
+        if strategy is None:
+            return "autopilot unknown"
+        tel = link.telemetry()
+        # The land detector's word when there is one (a baro drifts by 0.5 m on the ground);
+        # without EXTENDED_SYS_STATE, the height over its local origin.
+        airborne = (tel.landed_state in ("IN_AIR", "TAKEOFF", "LANDING")
+                    or (tel.landed_state == "UNDEFINED" and tel.pos_enu[2] > AIRBORNE_M))
+        if not tel.armed:
+            return f"disarmed ({tel.mode}, landed state {tel.landed_state})"
+        if not airborne:
+            return f"armed on the ground ({tel.mode}, landed state {tel.landed_state})"
+        if tel.mode not in strategy.takeover_modes:
+            return f"in {tel.mode}, not a mode to take over from ({', '.join(sorted(strategy.takeover_modes))})"
+        return None
 
     @staticmethod
     def _external(link) -> bool:

@@ -22,18 +22,26 @@ class AssemblyPlan:
     phases: tuple[np.ndarray, ...]   # waypoint sets, each (N, 3) ENU: climb, transfer, descend
 
 
-def plan_assembly(current: np.ndarray, slots: np.ndarray, layer_base_m: float,
-                  layer_spacing_m: float) -> AssemblyPlan:
+def assign_slots(current: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    """(N,) slot index of each vehicle, with the least total distance between them."""
     current = np.asarray(current, dtype=float)
     slots = np.asarray(slots, dtype=float)
     if current.shape != slots.shape or current.ndim != 2 or current.shape[1] != 3:
         raise ValueError(f"current and slots must both be (N, 3), got {current.shape} and {slots.shape}")
-    if layer_spacing_m <= 0:
-        raise ValueError(f"layer_spacing_m: must be > 0 (got {layer_spacing_m!r})")
     cost = np.linalg.norm(current[:, None, :] - slots[None, :, :], axis=-1)
     vehicles, slot_idx = linear_sum_assignment(cost)
     slot_of_vehicle = np.empty(len(current), dtype=int)
     slot_of_vehicle[vehicles] = slot_idx
+    return slot_of_vehicle
+
+
+def plan_assembly(current: np.ndarray, slots: np.ndarray, layer_base_m: float,
+                  layer_spacing_m: float) -> AssemblyPlan:
+    if layer_spacing_m <= 0:
+        raise ValueError(f"layer_spacing_m: must be > 0 (got {layer_spacing_m!r})")
+    slot_of_vehicle = assign_slots(current, slots)
+    current = np.asarray(current, dtype=float)
+    slots = np.asarray(slots, dtype=float)
     target = slots[slot_of_vehicle]
     # Longest transfers get the lowest layers: they spend the most time in transit, and the climb
     # for everyone else is then over vehicles that are already out of the way.

@@ -148,21 +148,43 @@ def _fault_args(sp) -> None:
                     help="100 %% loss window in seconds after start, e.g. 10+3 (repeatable)")
 
 
+EXIT_CODES = """exit codes: 0 done (reached; --land-only: every vehicle down and disarmed), 1 the vehicles
+could not be flown or commanded, 2 bad config, 3 not reached, 4 not every vehicle landed and
+disarmed in time (after a mission that reached, --land-only, or a refused --resume), 5 --resume
+refused: a vehicle was on the ground or in a mode not to take over from (LAND, RTL, manual), so no
+formation was flown; the airborne ones were landed and every vehicle is disarmed"""
+
+
 def _exit_code(report: dict) -> int:
-    """0 reached; 3 not reached; 4 reached but the vehicles did not all land and disarm."""
+    """0 reached; 3 not reached; 4 reached but the vehicles did not all land and disarm (EXIT_CODES)."""
     if not report.get("reached"):
         return 3
     return 4 if report.get("landing_error") else 0
 
 
 def cmd_fly(args) -> int:
+    from bridge.fleet import TakeOverRefused
     from mission.live import fly_over_links
     scenario = _load(args)
-    out_dir = Path(args.out) if args.out else _default_out(scenario, "-fly")
-    report = fly_over_links(scenario, out_dir, args.endpoint, spawned=False, speedup=args.speedup,
-                            backend=args.backend, overrides=_overrides(args),
-                            assemble_alt_m=None if args.no_assemble else args.assemble_alt,
-                            progress=Progress(scenario.duration_s, scenario.name))
+    resume = "fly" if args.resume else "land" if args.land_only else None
+    # its own default directory: a resumed flight must not overwrite the lost one's tlog
+    suffix = {None: "-fly", "fly": "-resume", "land": "-land"}[resume]
+    out_dir = Path(args.out) if args.out else _default_out(scenario, suffix)
+    try:
+        report = fly_over_links(scenario, out_dir, args.endpoint, spawned=False, speedup=args.speedup,
+                                backend=args.backend, overrides=_overrides(args),
+                                assemble_alt_m=None if args.no_assemble else args.assemble_alt,
+                                progress=Progress(scenario.duration_s, scenario.name), resume=resume)
+    except TakeOverRefused as e:
+        print(f"formation: not resumed, no formation flown: {str(e)[:2000]}", file=sys.stderr)
+        print(f"formation: landed vehicle(s) {e.landed}; " + (f"landing incomplete: {e.landing_error[:1000]}"
+              if e.landing_error else "every vehicle is disarmed"), file=sys.stderr)
+        return 4 if e.landing_error else 5
+    if resume == "land":
+        print(f"  landed {report['landed']}: " + (f"incomplete: {report['landing_error'][:1000]}"
+              if report["landing_error"] else "every vehicle disarmed"))
+        print(f"  wrote {out_dir / report['tlog']}")
+        return 4 if report["landing_error"] else 0
     _print_summary(report, out_dir)
     return _exit_code(report)
 
@@ -260,16 +282,24 @@ def build_parser() -> argparse.ArgumentParser:
     _fault_args(fp)
     fp.set_defaults(func=cmd_fault_proxy)
 
-    f = sub.add_parser("fly", help="fly a scenario with vehicles that are already running (nothing is spawned)")
+    f = sub.add_parser("fly", help="fly a scenario with vehicles that are already running (nothing is spawned)",
+                       epilog=EXIT_CODES)
     scenario_args(f)
     f.add_argument("--endpoint", action="append", required=True,
                    help="pymavlink connection string, e.g. udpin:0.0.0.0:14540 (repeatable)")
-    f.add_argument("--out", help="output directory (default out/<scenario>-fly)")
+    f.add_argument("--out", help="output directory (default out/<scenario>-fly, -resume, -land)")
     f.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink", help="link implementation")
     f.add_argument("--speedup", type=float, default=1.0, help="the vehicles' sim speedup, if simulated (timeouts)")
     f.add_argument("--assemble-alt", type=float, default=5.0,
                    help="altitude above the start slots the vehicles assemble at [m]")
     f.add_argument("--no-assemble", action="store_true", help="vehicles already stand on their slots")
+    restart = f.add_mutually_exclusive_group()
+    restart.add_argument("--resume", action="store_true",
+                         help="after a lost coordinator: take over vehicles holding in the air (PX4 AUTO.LOITER/OFFBOARD, "
+                              "ArduPilot BRAKE/LOITER/GUIDED) without arming, fly the mission from where they are; "
+                              "if any is on the ground or in another mode, land the airborne ones and exit 5")
+    restart.add_argument("--land-only", action="store_true",
+                         help="land every armed vehicle, wait until disarmed, write the tlog; no mission")
     f.set_defaults(func=cmd_fly)
 
     rp = sub.add_parser("replay", help="rebuild report and plots from a tlog, or stream it to a ground station")

@@ -6,6 +6,10 @@ the ground; ArduPilot: GUIDED + NAV_TAKEOFF) -> [fly: assemble onto the start sl
 the sidecar replay needs. The report's flight metrics are computed from the tlog (mission.replay),
 so `formation replay DIR/flight.tlog` gives the same numbers. Ctrl-C lands the vehicles first.
 
+`fly --resume` replaces engage + assembly with LinkFleet.take_over (vehicles a lost coordinator
+left holding in the air: back to OFFBOARD/GUIDED, never armed) and flies the mission from where
+they are; `fly --land-only` only lands every armed vehicle.
+
 Security and fence come from the scenario: with ``security`` every link signs (MAVLink 2 signing,
 LinkConfig.signing_key; the key is never logged), with ``geofence`` each vehicle's own fence is
 set by parameter (PX4 GF_*, ArduPilot FENCE_*) before it is engaged, and every setpoint the
@@ -22,10 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from bridge.fault_proxy import FaultProxy, Impairment, Route
-from bridge.fleet import LinkFleet, open_links
+from bridge.fleet import LinkFleet, TakeOverRefused, open_links
 from bridge.link import LinkConfig, LinkError
 from bridge.tlog import TlogWriter, direction_of, read_tlog
-from mission.assembly import plan_assembly
+from mission.assembly import assign_slots, plan_assembly
 from mission.config import Scenario
 from mission.coordinator import make_controller
 from mission.geofence import Geofence, SetpointFence
@@ -126,9 +130,37 @@ def _assemble(fleet: LinkFleet, scenario: Scenario, altitude_m: float, layer_spa
     return dataclasses.replace(scenario, formation=formation, vehicles=vehicles)
 
 
+def _resume_slots(scenario: Scenario, pos: np.ndarray) -> Scenario:
+    """The scenario with formation slots permuted so vehicle i owns the slot nearest its place in
+    the formation it is flying (shapes compared about their centroids): a resumed flight need not
+    be in config order (an assembled one was not), and swapping places mid-air crosses paths."""
+    offsets = scenario.formation.offsets
+    perm = assign_slots(pos - pos.mean(axis=0), offsets - offsets.mean(axis=0))
+    return dataclasses.replace(scenario, formation=dataclasses.replace(scenario.formation, offsets=offsets[perm]))
+
+
+def _land(fleet: LinkFleet, speedup: float, command: bool = True) -> str | None:
+    """LAND the vehicles (command=False: already commanded) and wait until every one still talking
+    is disarmed; returns what went wrong (reported; the flight's outputs are still written)."""
+    try:
+        if command:
+            fleet.land_all()
+        fleet.wait_disarmed(timeout_s=max(60.0, 120.0 / speedup))
+        _say("all vehicles landed and disarmed")
+        return None
+    except LinkError as e:
+        _say(f"landing incomplete: {str(e)[:300]}")
+        return str(e)
+
+
 def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, spawned: bool,
                    speedup: float, backend: str, overrides: dict, link_cfg: LinkConfig = LinkConfig(),
-                   assemble_alt_m: float | None = None, progress=None) -> dict:
+                   assemble_alt_m: float | None = None, progress=None, resume: str | None = None) -> dict:
+    """resume=None: engage from the ground; "fly": take the vehicles over in the air and fly the
+    mission (TakeOverRefused, after landing the airborne ones, if not every vehicle can be taken);
+    "land": land every armed vehicle and return {"landed": sysids, "landing_error": ...}."""
+    if resume not in (None, "fly", "land"):
+        raise ValueError(f"resume must be None, 'fly' or 'land', got {resume!r}")
     out_dir.mkdir(parents=True, exist_ok=True)
     tlog_path = out_dir / "flight.tlog"
     n = scenario.vehicles.count
@@ -144,12 +176,27 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
                           stale_s=STALE_S)
         try:
             fleet.wait_ready(rate_hz=max(link_cfg.stream_rate_hz, scenario.rate_hz))
+            if resume == "land":
+                armed = [lk.sysid for lk in fleet.links if lk.telemetry().armed]
+                _say(f"landing vehicle(s) {armed}" if armed else "no vehicle armed: nothing to land")
+                return {"landed": armed, "landing_error": _land(fleet, speedup), "tlog": tlog_path.name}
             fleet.align()
             _apply_onboard_limits(fleet, scenario)
             _apply_fence(fleet, scenario)
-            _say("vehicles ready; engaging (arm + offboard/guided)")
-            fleet.engage(takeoff_alt_m=2.0)
-            if assemble_alt_m is not None:
+            if resume == "fly":
+                _say("vehicles ready; taking over (offboard/guided from their hold in the air, no arming)")
+                try:
+                    fleet.take_over()
+                except TakeOverRefused as e:
+                    _say(f"not resuming: {str(e)[:1000]}; landing vehicle(s) {e.landed}")
+                    e.landing_error = e.landing_error or _land(fleet, speedup, command=False)
+                    raise
+                fleet.start_clock()
+                scenario = _resume_slots(scenario, fleet.state().pos)
+            else:
+                _say("vehicles ready; engaging (arm + offboard/guided)")
+                fleet.engage(takeoff_alt_m=2.0)
+            if assemble_alt_m is not None and resume is None:
                 fleet.start_clock()
                 scenario = _assemble(fleet, scenario, assemble_alt_m, layer_spacing_m=2.0, timeout_s=120.0)
             fleet.start_clock()
@@ -176,14 +223,7 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
                                        segments=[seg.as_dict() for seg in (live.segments if live else ())])
             meta.save(meta_path_for(tlog_path))
             _say("interrupted: landing all vehicles" if interrupted else "mission done; landing")
-            landing_error = None
-            try:
-                fleet.land_all()
-                fleet.wait_disarmed(timeout_s=max(60.0, 120.0 / speedup))
-                _say("all vehicles landed and disarmed")
-            except LinkError as e:   # reported, and the flight's outputs are still written
-                landing_error = str(e)
-                _say(f"landing incomplete: {landing_error[:300]}")
+            landing_error = _land(fleet, speedup)
             meta = dataclasses.replace(meta, events=fleet.events() + meta.events)
             meta.save(meta_path_for(tlog_path))
             link_stats = fleet.link_stats()
@@ -193,6 +233,7 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
     mission_s = t_end
     extra = {
         "mode": "udp" if spawned else "fly",
+        "resumed": resume == "fly",
         "backend": backend,
         "speedup": speedup,
         "interrupted": interrupted,

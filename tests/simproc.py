@@ -192,6 +192,12 @@ class MavClient:
             if time.monotonic() >= end:
                 return
 
+    def drain(self) -> None:
+        """Read whatever queued up without waiting: a socket left unread fills, and the kernel then
+        drops what arrives next (a COMMAND_ACK waited for in vain)."""
+        while (m := self.conn.recv_msg()) is not None:
+            self._take(m)
+
     def wait(self, pred, what: str, wall_timeout: float = WALL_TIMEOUT_S):
         end = time.monotonic() + wall_timeout
         while time.monotonic() < end:

@@ -22,6 +22,9 @@ class ArduCopterStrategy(AutopilotStrategy):
     offboard_mode = "GUIDED"
     hold_mode = "BRAKE"
     land_mode = "LAND"
+    # GUIDED holds its last position target when the coordinator is gone; BRAKE/LOITER: a pilot's or
+    # a failsafe's hold
+    takeover_modes = frozenset({"BRAKE", "LOITER", "GUIDED"})
     land_params = (0.0, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0)  # lat/lon 0 = current position
     # GUIDED type_masks 3576 (pos), 3527 (vel), 3520 (pos+vel), 3072 (pos+vel+acc)
     setpoint_parts = frozenset({(True, False, False), (False, True, False), (True, True, False),

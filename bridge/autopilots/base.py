@@ -52,6 +52,10 @@ class AutopilotStrategy(ABC):
     offboard_mode: ClassVar[str]          # the mode in which external setpoints are followed
     hold_mode: ClassVar[str]
     land_mode: ClassVar[str]
+    # Modes `formation fly --resume` takes an airborne vehicle over from: the holds a lost
+    # coordinator leaves it in, and the offboard mode itself. Never LAND, RTL or a manual mode:
+    # there the autopilot or a pilot decided.
+    takeover_modes: ClassVar[frozenset[str]]
     land_params: ClassVar[tuple[float, ...]]   # MAV_CMD_NAV_LAND param1..7 for 'here'
     # (pos, vel, acc) combinations the dialect follows; yaw can be added to each when yaw_ok
     setpoint_parts: ClassVar[frozenset[tuple[bool, bool, bool]]]

@@ -36,6 +36,8 @@ class PX4Strategy(AutopilotStrategy):
     offboard_mode = "OFFBOARD"
     hold_mode = "AUTO.LOITER"
     land_mode = "AUTO.LAND"
+    # AUTO.LOITER: COM_OBL_RC_ACT's default after offboard loss; OFFBOARD: within COM_OF_LOSS_T of it
+    takeover_modes = frozenset({"AUTO.LOITER", "OFFBOARD"})
     land_params = (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan)  # NaN = current position
     setpoint_parts = frozenset({(True, False, False), (False, True, False), (False, False, True),
                                 (True, True, False), (True, True, True)})
