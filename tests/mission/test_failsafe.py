@@ -1,5 +1,7 @@
 """The mission loop's failsafes on vehicles that still talk but cannot stay in the formation:
-low battery and lost control (the failure detector). In-process physics, pentagon scene."""
+low battery and lost control (the failure detector); and noisy positions, which must change
+nothing. In-process physics, pentagon scene."""
+from itertools import combinations
 import dataclasses
 from pathlib import Path
 
@@ -80,3 +82,34 @@ def test_a_vehicle_out_of_control_is_detected_after_the_failure_time(scenario, f
     # from t = 8 s: detected failsafe.failure_time (0.3 s) later, within one tick
     assert dropped[0]["t"] - 8.0 == pytest.approx(scenario.failsafe.failure_time_s, abs=1.01 / scenario.rate_hz)
     assert [i for _, i, _ in fleet.retired] == [4]
+
+
+def test_position_noise_does_not_reach_the_reference(scenario):
+    """0.1 m of white noise on every reported position: the reference formation (what is sent)
+    keeps its shape once it has pulled together from the noisy start positions, since the
+    measured positions enter only through the leash's 1 m deadband."""
+    rng = np.random.default_rng(0)
+
+    class Noisy(InProcessFleet):
+        def state(self):
+            st = super().state()
+            return dataclasses.replace(st, pos=st.pos + rng.normal(0.0, 0.1, st.pos.shape))
+
+    fleet = Noisy(scenario)
+    controller = make_controller(scenario, fleet.state().pos)
+    sent = []
+    step = controller.step
+
+    def recording_step(t, st):
+        sp = step(t, st)
+        sent.append(sp.pos)
+        return sp
+    controller.step = recording_step
+    traj = fly_mission(scenario, fleet, controller)
+    ref, off = np.asarray(sent), scenario.formation.offsets
+    shape = np.max([np.abs(np.linalg.norm(ref[:, a] - ref[:, b], axis=1) - np.linalg.norm(off[a] - off[b]))
+                    for a, b in combinations(range(scenario.vehicles.count), 2)], axis=0)
+    # 1.3 mm measured after 2 s (the avoidance manoeuvre's own deformation), 20x below the noise
+    assert shape[traj.t >= 2.0].max() < 5e-3
+    assert not [e for e in traj.events if e["event"] == "dropped"]
+    assert np.all(np.linalg.norm(ref[-1] - scenario.goals, axis=1) < scenario.goal_tolerance_m)
