@@ -194,6 +194,14 @@ class Autopilot:
         self.speed[i] = 0.0
         self.hold_yaw[i] = self._heading(i)
 
+    def _land_speed(self, alt: np.ndarray) -> np.ndarray:
+        """(n,) landing descent rate at height alt (m) over the local origin."""
+        low, high = self._si("land_speed"), self._si("land_speed_high")
+        high = np.where(high > 0, high, self._si("z_vel_max_dn"))
+        a_hi, a_lo = self._si("land_alt_high"), self._si("land_alt_low")
+        frac = np.clip((alt - a_lo) / np.maximum(a_hi - a_lo, 1e-9), 0.0, 1.0)
+        return np.where(alt > a_hi, high, low + frac * (high - low))
+
     def _enter_mode(self, i: int, mode: Mode):
         self.mode[i] = int(mode)
         self.taking_off[i] = False
@@ -201,7 +209,7 @@ class Autopilot:
         self._hold_here(i)
         if mode == Mode.LAND:
             self.goal[i, 2] = 0.5      # below the ground: keeps pushing down until touchdown
-            self.speed[i] = self._si("land_speed")[i]
+            self.speed[i] = self._land_speed(-self.fleet.pos[:, 2])[i]
         elif mode == Mode.RTL:
             self.rtl_phase[i] = 0
             self.goal[i, 2] = min(self.tgt[i, 2], -self._si("rtl_alt")[i])
@@ -304,6 +312,13 @@ class Autopilot:
         due = self.armed & self.landed & ~self.taking_off & (since >= np.where(self.flying, land_delay, preflight_delay))
         for i in np.flatnonzero(due):
             self.disarm(i, force=True, reason="auto-disarm")
+
+        # Landing descends fast high up and slows near the ground, as PX4 (MPC_Z_V_AUTO_DN above
+        # MPC_LAND_ALT1, down to MPC_LAND_SPEED at MPC_LAND_ALT2) and ArduPilot (LAND_SPEED_HIGH
+        # or WPNAV_SPEED_DN above LAND_ALT_LOW, then LAND_SPEED).
+        landing = self.mode == int(Mode.LAND)
+        if landing.any():
+            self.speed = np.where(landing, self._land_speed(-pos[:, 2]), self.speed)
 
         # Moving target towards goal (disarmed vehicles just track where they are).
         self.tgt[~self.armed] = pos[~self.armed]

@@ -215,7 +215,10 @@ class PX4(Persona):
     params = (
         _p("MIS_TAKEOFF_ALT", "f", 2.5, 0.0, 1000.0, "m", "takeoff altitude above home"),
         _p("MPC_TKO_SPEED", "f", 1.5, 0.5, 5.0, "m/s", "takeoff climb rate"),
-        _p("MPC_LAND_SPEED", "f", 0.7, 0.2, 3.0, "m/s", "landing descent rate"),
+        _p("MPC_LAND_SPEED", "f", 0.7, 0.2, 3.0, "m/s", "landing descent rate below MPC_LAND_ALT2"),
+        _p("MPC_Z_V_AUTO_DN", "f", 1.5, 0.5, 4.0, "m/s", "auto-mode descent rate (land above MPC_LAND_ALT1)"),
+        _p("MPC_LAND_ALT1", "f", 10.0, 0.0, 122.0, "m", "below it landing slows towards MPC_LAND_SPEED"),
+        _p("MPC_LAND_ALT2", "f", 5.0, 0.0, 122.0, "m", "below it landing descends at MPC_LAND_SPEED"),
         _p("MPC_XY_VEL_MAX", "f", 12.0, 0.5, 20.0, "m/s", "max horizontal speed"),
         _p("MPC_Z_VEL_MAX_UP", "f", 3.0, 0.5, 8.0, "m/s", "max climb rate"),
         _p("MPC_Z_VEL_MAX_DN", "f", 1.5, 0.5, 4.0, "m/s", "max descent rate"),
@@ -238,7 +241,9 @@ class PX4(Persona):
     )
     si_map = {
         "takeoff_alt": ("MIS_TAKEOFF_ALT", 1.0), "takeoff_speed": ("MPC_TKO_SPEED", 1.0),
-        "land_speed": ("MPC_LAND_SPEED", 1.0), "xy_vel_max": ("MPC_XY_VEL_MAX", 1.0),
+        "land_speed": ("MPC_LAND_SPEED", 1.0), "land_speed_high": ("MPC_Z_V_AUTO_DN", 1.0),
+        "land_alt_high": ("MPC_LAND_ALT1", 1.0), "land_alt_low": ("MPC_LAND_ALT2", 1.0),
+        "xy_vel_max": ("MPC_XY_VEL_MAX", 1.0),
         "z_vel_max_up": ("MPC_Z_VEL_MAX_UP", 1.0), "z_vel_max_dn": ("MPC_Z_VEL_MAX_DN", 1.0),
         "tilt_max": ("MPC_TILTMAX_AIR", math.pi / 180.0), "offboard_loss_t": ("COM_OF_LOSS_T", 1.0),
         "guided_timeout": None, "disarm_land": ("COM_DISARM_LAND", 1.0),
@@ -328,6 +333,8 @@ class ArduPilot(Persona):
         _p("WPNAV_SPEED_UP", "f", 250.0, 10.0, 1000.0, "cm/s", "max climb rate"),
         _p("WPNAV_SPEED_DN", "f", 150.0, 10.0, 500.0, "cm/s", "max descent rate"),
         _p("LAND_SPEED", "f", 50.0, 30.0, 200.0, "cm/s", "final landing descent rate"),
+        _p("LAND_SPEED_HIGH", "f", 0.0, 0.0, 2500.0, "cm/s", "landing descent rate above LAND_ALT_LOW (0: WPNAV_SPEED_DN)"),
+        _p("LAND_ALT_LOW", "f", 1000.0, 100.0, 10000.0, "cm", "below it landing descends at LAND_SPEED"),
         _p("ANGLE_MAX", "i", 2000, 1000, 8000, "cdeg", "max lean angle (~0.35 rad)"),
         _p("GUID_TIMEOUT", "f", 3.0, 0.1, 5.0, "s", "GUIDED velocity/acceleration target timeout"),
         _p("RTL_ALT", "f", 1500.0, 0.0, 30000.0, "cm", "return altitude"),
@@ -343,7 +350,9 @@ class ArduPilot(Persona):
     )
     si_map = {
         "takeoff_alt": ("PILOT_TKOFF_ALT", 0.01), "takeoff_speed": ("WPNAV_SPEED_UP", 0.01),
-        "land_speed": ("LAND_SPEED", 0.01), "xy_vel_max": ("WPNAV_SPEED", 0.01),
+        "land_speed": ("LAND_SPEED", 0.01), "land_speed_high": ("LAND_SPEED_HIGH", 0.01),
+        "land_alt_high": ("LAND_ALT_LOW", 0.01), "land_alt_low": ("LAND_ALT_LOW", 0.01),
+        "xy_vel_max": ("WPNAV_SPEED", 0.01),
         "z_vel_max_up": ("WPNAV_SPEED_UP", 0.01), "z_vel_max_dn": ("WPNAV_SPEED_DN", 0.01),
         "tilt_max": ("ANGLE_MAX", math.pi / 18000.0), "offboard_loss_t": None,
         "guided_timeout": ("GUID_TIMEOUT", 1.0), "disarm_land": ("DISARM_DELAY", 1.0),

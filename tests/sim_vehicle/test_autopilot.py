@@ -373,6 +373,32 @@ def test_failure_injection_needs_sys_failure_en_then_stops_a_motor():
     assert Rig("ardupilot").cmd(*off) == mav.MAV_RESULT_UNSUPPORTED
 
 
+@pytest.mark.parametrize("persona, expect", [
+    ("px4", {15.0: 1.5, 7.5: 1.1, 2.5: 0.7}),         # MPC_Z_V_AUTO_DN, taper ALT1 10 m -> ALT2 5 m, MPC_LAND_SPEED
+    ("ardupilot", {15.0: 1.5, 7.5: 0.5, 2.5: 0.5})])  # WPNAV_SPEED_DN above LAND_ALT_LOW 10 m, LAND_SPEED
+def test_landing_descends_fast_high_up_and_slow_near_the_ground(persona, expect):
+    rig = Rig(persona)
+    rig.ap.params.set(0, "MIS_TAKEOFF_ALT" if persona == "px4" else "PILOT_TKOFF_ALT",
+                      20.0 if persona == "px4" else 2000.0)
+    assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    if persona == "ardupilot":
+        assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 4) == mav.MAV_RESULT_ACCEPTED   # GUIDED
+    assert rig.cmd(mav.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6, NAN if persona == "px4" else 20.0) == mav.MAV_RESULT_ACCEPTED
+    rig.run_until(lambda: not rig.ap.taking_off[0], 30.0)
+    rig.run(1.0)
+    assert rig.cmd(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
+    seen = {}
+    while rig.ap.armed[0] and rig.sim.fleet.t < 120:
+        rig.run(0.1)
+        alt = -rig.pos[2]
+        for a in expect:
+            if a not in seen and alt <= a:
+                seen[a] = rig.sim.fleet.vel[0, 2]
+    assert seen.keys() == expect.keys()
+    for a, v in expect.items():
+        assert seen[a] == pytest.approx(v, abs=0.1), (a, seen)
+
+
 def test_set_message_interval_changes_stream_rate():
     rig = Rig("px4")
     assert rig.cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE, 1e6 / 10) == mav.MAV_RESULT_ACCEPTED
