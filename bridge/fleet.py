@@ -78,6 +78,7 @@ class VehicleLinkLike(Protocol):
 
     pos_clock_s: float   # vehicle clock of the latest position sample
     lost: bool
+    battery_fraction: float   # remaining charge 0..1, NaN if not reported
 
     def telemetry(self) -> Telemetry: ...
     def clock_now(self) -> float: ...

@@ -130,6 +130,7 @@ class _ScriptedLink:
         from bridge.link import LinkStats, SampleRing
         self.sysid, self.name, self.events, self.stats = sysid, f"vehicle {sysid}", [], LinkStats()
         self.pos_clock_s, self.lost = float("nan"), False
+        self.battery_fraction = float("nan")   # no battery reported
         self.silence_s = 0.0
         self._pos, self._att = SampleRing(6), SampleRing(1)
         self._p = np.asarray(origin_pos, dtype=float)

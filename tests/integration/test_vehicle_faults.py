@@ -7,7 +7,7 @@
   failure detector (tilt past 60 deg, or sinking faster than any descent limit, for 0.3 s) can
   tell; it is dropped and told to land.
 
-The three others reconfigure twice (a rigid edge set each time) and finish without collision.
+The three others reconfigure twice (a rigid edge set each time) and fly on without collision.
 """
 import contextlib
 import json
@@ -31,6 +31,7 @@ PENTAGON = REPO / "configs" / "pentagon.yaml"
 SPEEDUP = 2.0
 FAIL_AT_S = 8.0
 LOW, BROKEN = 3, 4
+DURATION_S = 14.0
 
 
 def _mission_time(out: Path, sysid: int) -> float:
@@ -60,8 +61,11 @@ def test_low_battery_and_motor_failure_leave_the_formation(tmp_path):
         endpoints = []
         for sim, i in [(crew, 0), (crew, 1), (crew, 2), (low, 0), (broken, 0)]:
             endpoints += ["--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}"]
+        # the mission is cut at 14 s: both faults are handled by 10 s, and that the survivors finish a
+        # mission after losing vehicles is test_vehicle_loss's (a full flight costs 15 s more)
         fly = subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", str(PENTAGON), "--no-assemble",
-                                "--speedup", str(SPEEDUP), *endpoints, "--out", str(tmp_path)],
+                                "--speedup", str(SPEEDUP), "--duration", str(DURATION_S), *endpoints,
+                                "--out", str(tmp_path)],
                                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         stack.callback(lambda: fly.poll() is None and fly.kill())
         deadline = time.monotonic() + 90
@@ -84,7 +88,7 @@ def test_low_battery_and_motor_failure_leave_the_formation(tmp_path):
         t_fail_hi = after.time_boot_ms * 1e-3 - t0      # the injection happened between lo and hi
         assert t_fail_hi - t_fail_lo < 1.0, (t_fail_lo, t_fail_hi)
         out, _ = fly.communicate(timeout=180)
-        assert fly.returncode == 0, out[-3000:]
+        assert fly.returncode == 3, out[-3000:]     # 3: the mission ended before the goal (cut short)
     report = json.loads((tmp_path / "report.json").read_text())
     dropped = {e["vehicle"]: e for e in report["events"] if e["event"] == "dropped"}
     assert sorted(dropped) == [LOW, BROKEN], report["events"]
@@ -94,10 +98,13 @@ def test_low_battery_and_motor_failure_leave_the_formation(tmp_path):
     # ~0.7 s to tumble past 60 deg (the sim unit test) or ~1.1 s to sink at 4.5 m/s, then 0.3 s
     detection_s = dropped[BROKEN]["t"] - t_fail_lo
     assert dropped[BROKEN]["t"] - t_fail_hi > 0.5 and detection_s <= 1.5, (t_fail_lo, t_fail_hi, dropped[BROKEN])
-    # both were told to land (the retired event) and the survivors finished the mission
+    # both were told to land (the retired event); the survivors flew on, never too close
     retired = {e["sysid"] for e in report["events"] if e["event"] == "retired"}
     assert retired == {LOW + 1, BROKEN + 1}
-    assert report["reached"] and report["min_separation_m"] >= scenario.limits.min_separation_m
+    assert report["min_separation_m"] >= scenario.limits.min_separation_m
+    traj = np.load(tmp_path / "trajectory.npz")
+    assert traj["t"][-1] >= DURATION_S - 0.1 and traj["active"][-1].tolist() == [True, True, True, False, False]
+    assert np.all(traj["pos"][-1, :3, 0] > scenario.vehicles.spawn[:3, 0] + 5.0)   # on their way east (~11 m)
     segments = json.loads((tmp_path / "flight.json").read_text())["segments"]
     assert len(segments) >= 3 and not {LOW, BROKEN} & set(np.ravel(segments[-1]["edges"]).tolist())
     assert len(segments[-1]["edges"]) == 3                  # 3 survivors: 3n - 6 = 3, a rigid triangle
@@ -105,4 +112,4 @@ def test_low_battery_and_motor_failure_leave_the_formation(tmp_path):
     low_events = [e["event"] for e in report["events"] if e.get("sysid") == LOW + 1]
     assert "landed" in low_events[low_events.index("retired"):] and "disarmed" in low_events
     print(f"battery low at t={dropped[LOW]['t']:.2f} s; motor off at t={t_fail_lo:.2f}..{t_fail_hi:.2f} s, dropped at "
-          f"t={dropped[BROKEN]['t']:.2f} s (detection {detection_s:.2f} s); settle {report['settle_time_s']} s")
+          f"t={dropped[BROKEN]['t']:.2f} s (detection {detection_s:.2f} s)")

@@ -49,7 +49,9 @@ def scenario():
     return load_scenario(PENTAGON, {"duration": 45.0})
 
 
-def _fly(scenario, **faults):
+def _fly(scenario, duration_s=None, **faults):
+    if duration_s is not None:   # detection only: no need to fly the whole mission
+        scenario = dataclasses.replace(scenario, duration_s=duration_s)
     fleet = FaultyFleet(scenario, t_fault=8.0, **faults)
     controller = make_controller(scenario, fleet.state().pos)
     return fleet, controller, fly_mission(scenario, fleet, controller)
@@ -76,7 +78,7 @@ def test_low_battery_vehicle_leaves_lands_and_the_rest_reconfigure(scenario):
 @pytest.mark.parametrize("fault, detail", [("tumbling", "failure: tilt 1.30 rad"),
                                            ("sinking", "failure: sinking at 6.0 m/s")])
 def test_a_vehicle_out_of_control_is_detected_after_the_failure_time(scenario, fault, detail):
-    fleet, _, traj = _fly(scenario, **{fault: 4})
+    fleet, _, traj = _fly(scenario, duration_s=10.0, **{fault: 4})
     dropped = [e for e in traj.events if e["event"] == "dropped"]
     assert [(e["vehicle"], e["detail"]) for e in dropped] == [(4, detail)]
     # from t = 8 s: detected failsafe.failure_time (0.3 s) later, within one tick
