@@ -82,6 +82,8 @@ class VehicleLinkLike(Protocol):
 
     def telemetry(self) -> Telemetry: ...
     def clock_now(self) -> float: ...
+
+    def clock_aligned_now(self) -> float: ...
     def sample_at(self, clock_s: float) -> tuple[np.ndarray, np.ndarray, float, float]: ...
     def add_listener(self, cv: threading.Condition) -> None: ...
     def wait_heartbeat(self, timeout_s: float): ...
@@ -414,7 +416,7 @@ class LinkFleet:
                    link.wait_until(lambda t: not t.armed, timeout_s, "disarmed"))
 
     def start_clock(self) -> None:
-        """Mission time 0 = every vehicle's clock now (ClockRate's estimate, at one wall instant).
+        """Mission time 0 = every vehicle's clock now (clock_aligned_now, at one wall instant).
 
         Not each vehicle's latest position: how old that is differs per vehicle (which frames
         the receive threads took in so far, which the link lost or delayed), and a vehicle whose
@@ -423,7 +425,7 @@ class LinkFleet:
         for lk in self.links:
             lk.wait_until(lambda t, lk=lk: math.isfinite(t.pos_clock_s)
                           and math.isfinite(lk.sample_at(t.pos_clock_s)[2]), 5.0, "a local position and an attitude")
-        self.t0_boot_s = np.array([lk.clock_now() for lk in self.links])
+        self.t0_boot_s = np.array([lk.clock_aligned_now() for lk in self.links])
         self._t = 0.0
         for link in self.links:
             link.reset_setpoint_gap()  # measured from here: set-up pauses are not gaps

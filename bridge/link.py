@@ -39,6 +39,8 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # someone imported mavutil i
     mavutil.set_dialect(mavutil.current_dialect)
 mavlink = mavutil.mavlink
 
+# Shortest wall time a command or parameter round trip is given before it is resent.
+MIN_ROUND_TRIP_S = 0.1
 # Samples further apart than this are not interpolated between (a gap in the telemetry).
 INTERP_MAX_GAP_S = 1.0
 _HISTORY = 4096  # samples kept per vehicle (80 s at 50 Hz): a coordinator lagging its vehicles still finds its instant
@@ -150,12 +152,12 @@ def result_name(result: int) -> str:
 
 @dataclass(frozen=True)
 class LinkConfig:
-    """How to talk to vehicles; times are wall-clock seconds."""
+    """How to talk to vehicles; times are wall-clock seconds unless noted."""
     gcs_sysid: int = GCS_SYSID
     gcs_compid: int = GCS_COMPID
     signing_key: bytes | None = field(default=None, repr=False)   # 32 bytes; MAVLink 2 signing, never printed
     heartbeat_timeout_s: float = 3.0          # no HEARTBEAT for this long -> vehicle lost
-    command_timeout_s: float = 1.0            # per attempt
+    command_timeout_s: float = 1.0            # per attempt, in the vehicle's time (see _round_trip_timeout)
     command_retries: int = 3                  # resends after the first attempt
     # Parameter reads/writes are resent more: a set_param is a read then a write, each a round
     # trip, and at 20 % loss each way 36 % of round trips fail (4 attempts: 1.7 % per parameter).
@@ -180,20 +182,26 @@ class LinkConfig:
 
 class ClockRate:
     """A vehicle's clock against wall time: its rate (vehicle s per wall s, the sim speedup; 1 for
-    a real vehicle), measured over >= 2 s windows, and an estimate of its value now.
+    a real vehicle), measured over >= 2 s windows, and two estimates of its value now.
 
-    The estimate extrapolates the message that came through fastest in the last ``window_s`` of
-    wall time (the largest clock - rate * arrival), not the latest one: on a jittery link the
-    latest message is late by a random amount, and vehicles estimated with different delays fly
-    their setpoints at different instants - 20 ms apart at 5 m/s is 0.1 m of formation error
-    (50 +/- 20 ms of jitter cost 0.19 m that way). A message later than the best by more than
-    ``stall_s`` (wall) means the vehicle's clock fell back (a simulator re-basing its clock after
-    a stall: sim_vehicle.server.MAX_LAG_S), not a slow message: the estimate restarts from it."""
+    ``estimate`` extrapolates the latest message: never ahead of the vehicle, even when a
+    simulator runs behind its schedule (latency compensation leads setpoints by it).
+
+    ``estimate_fastest`` extrapolates the message that came through fastest in the last
+    ``window_s`` of wall time (the largest clock - rate * arrival). On a jittery link the latest
+    message is late by a random amount, so vehicles that share one clock (one sim process) get
+    estimates up to the jitter apart from ``estimate``, and a mission clock started from those
+    flies them that far apart in time (50 +/- 20 ms of jitter: 0.19 m of formation error at
+    5 m/s); the fastest frame is nearly the same for all of them. It runs ahead of a simulator
+    behind its schedule, so it only aligns mission time (LinkFleet.start_clock). A message later
+    than the fastest by more than ``stall_s`` (wall) means the clock fell back (a simulator
+    re-basing after a stall: sim_vehicle.server.MAX_LAG_S): the window restarts from it."""
 
     def __init__(self, window_s: float = 0.5, stall_s: float = 0.1):
         self.rate = 1.0
         self.window_s, self.stall_s = window_s, stall_s
         self._anchor = (math.nan, math.nan)      # (wall, clock) where the rate window starts
+        self._last = (math.nan, math.nan)        # (wall, clock) of the latest message
         self._fastest: deque = deque()           # (wall, clock, key) with decreasing key
 
     def restart(self, now: float, clock: float) -> None:
@@ -201,6 +209,7 @@ class ClockRate:
         self._fastest.clear()
 
     def update(self, now: float, clock: float) -> None:
+        self._last = (now, clock)
         wall0, clock0 = self._anchor
         if not math.isfinite(wall0):
             self._anchor = (now, clock)
@@ -223,6 +232,10 @@ class ClockRate:
         q.append((now, clock, key))
 
     def estimate(self, now: float) -> float:
+        wall, clock = self._last
+        return clock + (now - wall) * self.rate
+
+    def estimate_fastest(self, now: float) -> float:
         if not self._fastest:
             return math.nan
         return self._fastest[0][2] + self.rate * now
@@ -291,6 +304,12 @@ class LinkWaits:
         """Estimate of the vehicle's clock at this instant (NaN before its first message)."""
         with self._cv:
             return self._rate.estimate(time.monotonic())
+
+    def clock_aligned_now(self) -> float:
+        """The clock at this instant from the fastest recent frame (ClockRate.estimate_fastest):
+        the same for vehicles sharing a clock, whatever each link's delays."""
+        with self._cv:
+            return self._rate.estimate_fastest(time.monotonic())
 
     def hold_here(self) -> None:
         """Stream the current local position as the setpoint."""
@@ -645,7 +664,7 @@ class VehicleLink(LinkWaits):
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
         if len(p) != 7:
             raise ValueError(f"{name}: at most 7 params, got {len(params)}")
-        timeout_s = self.cfg.command_timeout_s if timeout_s is None else timeout_s
+        timeout_s = self._round_trip_timeout() if timeout_s is None else timeout_s
         retries = self.cfg.command_retries if retries is None else retries
         with self._cmd_lock:
             started = time.monotonic()
@@ -682,6 +701,13 @@ class VehicleLink(LinkWaits):
             raise CommandError(self.sysid, name, "TIMEOUT",
                                f"no COMMAND_ACK after {retries + 1} attempts of {timeout_s:g} s")
 
+    def _round_trip_timeout(self) -> float:
+        """command_timeout_s of the vehicle's time, in wall seconds: a simulator at speedup K
+        answers K x sooner, and a lost frame must not cost it K x the retry time (on a lossy
+        link, 4 s of vehicle time per retry at speedup 4 kept vehicles armed on the ground past
+        PX4's COM_DISARM_PRFLT while the others were still being engaged)."""
+        return max(MIN_ROUND_TRIP_S, self.cfg.command_timeout_s / self._rate.rate)
+
     def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
         interval_us = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
         self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, interval_us])
@@ -695,7 +721,7 @@ class VehicleLink(LinkWaits):
         """Read a parameter (decoded with the dialect's encoding)."""
         strategy = self._require_strategy()
         pid = self._param_id(name)
-        timeout_s = self.cfg.command_timeout_s if timeout_s is None else timeout_s
+        timeout_s = self._round_trip_timeout() if timeout_s is None else timeout_s
         for _ in range(self.cfg.param_retries + 1):
             with self._cv:
                 self._params.pop(name, None)
@@ -721,7 +747,7 @@ class VehicleLink(LinkWaits):
                     known = self._params[name]
             param_type = known[1]
         pid = self._param_id(name)
-        timeout_s = self.cfg.command_timeout_s if timeout_s is None else timeout_s
+        timeout_s = self._round_trip_timeout() if timeout_s is None else timeout_s
         raw = strategy.encode_param(value, param_type)
         for _ in range(self.cfg.param_retries + 1):
             with self._cv:

@@ -24,11 +24,11 @@ def test_estimate_follows_the_fastest_frame_not_the_latest():
     assert clock.rate == pytest.approx(4.0, rel=0.02)
     true_now = 4.0 * (now - 100.0)
     # fastest frame: 30 ms late -> 0.12 s of vehicle time behind, within a few ms
-    assert true_now - clock.estimate(now) == pytest.approx(4.0 * 0.03, abs=0.02)
+    assert true_now - clock.estimate_fastest(now) == pytest.approx(4.0 * 0.03, abs=0.02)
     # the same instant estimated by a second vehicle with other random delays agrees to ~10 ms
     other = ClockRate()
     feed(other, 4.0, [rng.uniform(0.03, 0.07) for _ in range(600)])
-    assert abs(other.estimate(now) - clock.estimate(now)) < 0.02
+    assert abs(other.estimate_fastest(now) - clock.estimate_fastest(now)) < 0.02
 
 
 def test_a_stalled_clock_restarts_the_estimate():
@@ -37,7 +37,7 @@ def test_a_stalled_clock_restarts_the_estimate():
         clock.update(10.0 + k * 0.005, 4.0 * k * 0.005)
     # the simulator stalls: 0.3 s wall later its clock has advanced only 0.2 s, not 1.2 s
     clock.update(12.3, 8.0 + 0.2)
-    assert clock.estimate(12.3) == pytest.approx(8.2, abs=1e-6)
+    assert clock.estimate_fastest(12.3) == pytest.approx(8.2, abs=1e-6)
 
 
 def test_reordered_and_duplicated_frames_are_not_counted_lost():

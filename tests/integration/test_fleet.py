@@ -161,6 +161,8 @@ class _ScriptedLink:
     def clock_now(self):
         return self.pos_clock_s + self.silence_s   # the test says how long the vehicle has been silent
 
+    clock_aligned_now = clock_now
+
     def wait_until(self, pred, timeout_s, what):
         return self.telemetry()
 

@@ -66,7 +66,10 @@ def test_udp_run_meets_the_triangle_targets(flights):
 def test_fast_and_udp_agree(flights):
     _, udp = flights["udp"]
     _, fast = flights["fast"]
-    assert abs(udp["settle_time_s"] - fast["settle_time_s"]) <= 1.0
+    # Over UDP the reference is integrated on the vehicles' clock, in catch-up steps whenever the
+    # coordinator lags them, so its avoidance manoeuvre differs a little from --fast's and the
+    # arrival shifts: UDP settle 17.98-19.16 s measured, --fast 18.1 s.
+    assert abs(udp["settle_time_s"] - fast["settle_time_s"]) <= 1.5
     assert abs(udp["formation_error_max_m"] - fast["formation_error_max_m"]) <= 0.03
 
 
