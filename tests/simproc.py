@@ -242,3 +242,23 @@ class MavClient:
 
     def close(self) -> None:
         self.conn.close()
+
+
+@contextlib.contextmanager
+def watch_vehicles(sim: SimProcess, count: int, need=("LOCAL_POSITION_NED", "HEARTBEAT"), source_system: int = 250):
+    """A MavClient per vehicle of `sim` on its listen port, announced with a GCS heartbeat (which
+    makes it a peer: the vehicle streams to it too), each having heard the `need` messages."""
+    clients = []
+    try:
+        for i in range(count):
+            c = MavClient(f"udpout:127.0.0.1:{sim.listen_port(i)}", source_system=source_system)
+            c.target_system = sim.sysid(i)
+            clients.append(c)
+        for c in clients:
+            c.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                 mavutil.mavlink.MAV_STATE_ACTIVE)
+            c.wait(lambda c=c: set(need) <= c.latest.keys(), "telemetry")
+        yield clients
+    finally:
+        for c in clients:
+            c.close()

@@ -26,7 +26,7 @@ import pytest
 from pymavlink import mavutil
 
 from bridge.tlog import direction_of, read_tlog
-from simproc import MavClient, start_sim
+from simproc import MavClient, start_sim, watch_vehicles
 
 pytestmark = pytest.mark.slow
 
@@ -71,69 +71,58 @@ def test_killed_coordinator_vehicles_fail_safe_and_land(tmp_path):
     out = tmp_path / "fly"
     wall0 = time.monotonic()
     extra = [a for s in SLOTS for a in ("--spawn", s)]
-    with start_sim(count=3, persona="px4", speedup=SPEEDUP, extra=extra) as sim:
-        clients = []
+    with start_sim(count=3, persona="px4", speedup=SPEEDUP, extra=extra) as sim, watch_vehicles(sim, 3) as clients:
+        for c in clients:
+            set_px4_int_param(c, "COM_OBL_RC_ACT", LAND)
+            # HEARTBEAT at 20 Hz (vehicle time), so the mode change is timed to 50 ms
+            c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_HEARTBEAT, 50_000,
+                      expect=mav.MAV_RESULT_ACCEPTED)
+
+        endpoints = [a for i in range(3) for a in ("--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}")]
+        proc = subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", TRIANGLE, "--no-assemble",
+                                 "--speedup", str(SPEEDUP), *endpoints, "--out", str(out)],
+                                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         try:
-            for i in range(3):
-                c = MavClient(f"udpout:127.0.0.1:{sim.listen_port(i)}", source_system=250)
-                c.target_system = sim.sysid(i)
-                clients.append(c)
-            for c in clients:      # our heartbeat makes us a peer: the vehicle streams to us too
-                c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
-                c.wait(lambda c=c: "LOCAL_POSITION_NED" in c.latest and "HEARTBEAT" in c.latest, "telemetry")
-                set_px4_int_param(c, "COM_OBL_RC_ACT", LAND)
-                # HEARTBEAT at 20 Hz (vehicle time), so the mode change is timed to 50 ms
-                c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_HEARTBEAT, 50_000,
-                          expect=mav.MAV_RESULT_ACCEPTED)
-
-            endpoints = [a for i in range(3) for a in ("--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}")]
-            proc = subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", TRIANGLE, "--no-assemble",
-                                     "--speedup", str(SPEEDUP), *endpoints, "--out", str(out)],
-                                    cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-            try:
-                def airborne():
-                    if proc.poll() is not None:
-                        raise AssertionError(f"formation fly exited early: {proc.stdout.read().decode()[-2000:]}")
-                    return all("LOCAL_POSITION_NED" in c.latest and -c.latest["LOCAL_POSITION_NED"].z > AIRBORNE_M
-                               for c in clients)
-                end = time.monotonic() + 60.0
-                while not airborne():
-                    assert time.monotonic() < end, "vehicles not airborne within 60 s wall"
-                    for c in clients:
-                        c.pump(0.01)
-                assert all(mode_of(c) == "OFFBOARD" for c in clients)
-                os.kill(proc.pid, signal.SIGKILL)
-                kill_clock = [c.t for c in clients]
-                proc.wait(timeout=10)
-            finally:
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.wait()
-            kill_alt = [-c.latest["LOCAL_POSITION_NED"].z for c in clients]
-
-            # watch in vehicle time: the failsafe, the landing, the disarm
-            left_offboard = [None] * 3
-            touched = [None] * 3
-            disarmed = [None] * 3
-            peak_alt = list(kill_alt)
-            end = time.monotonic() + 45.0
-            while not all(disarmed):
-                assert time.monotonic() < end, f"not all disarmed: {disarmed}, modes {[mode_of(c) for c in clients]}"
-                for i, c in enumerate(clients):
-                    c.pump(0.005)
-                    peak_alt[i] = max(peak_alt[i], -c.latest["LOCAL_POSITION_NED"].z)
-                    if left_offboard[i] is None and mode_of(c) != "OFFBOARD":
-                        left_offboard[i] = (c.t, mode_of(c))
-                    ext = c.latest.get("EXTENDED_SYS_STATE")
-                    if touched[i] is None and ext is not None and ext.landed_state == mav.MAV_LANDED_STATE_ON_GROUND:
-                        touched[i] = c.t
-                    if disarmed[i] is None and not c.armed():
-                        disarmed[i] = c.t
-                        assert -c.latest["LOCAL_POSITION_NED"].z < 0.3, "disarmed in the air"
-            texts = [list(c.texts) for c in clients]
+            def airborne():
+                if proc.poll() is not None:
+                    raise AssertionError(f"formation fly exited early: {proc.stdout.read().decode()[-2000:]}")
+                return all("LOCAL_POSITION_NED" in c.latest and -c.latest["LOCAL_POSITION_NED"].z > AIRBORNE_M
+                           for c in clients)
+            end = time.monotonic() + 60.0
+            while not airborne():
+                assert time.monotonic() < end, "vehicles not airborne within 60 s wall"
+                for c in clients:
+                    c.pump(0.01)
+            assert all(mode_of(c) == "OFFBOARD" for c in clients)
+            os.kill(proc.pid, signal.SIGKILL)
+            kill_clock = [c.t for c in clients]
+            proc.wait(timeout=10)
         finally:
-            for c in clients:
-                c.close()
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        kill_alt = [-c.latest["LOCAL_POSITION_NED"].z for c in clients]
+
+        # watch in vehicle time: the failsafe, the landing, the disarm
+        left_offboard = [None] * 3
+        touched = [None] * 3
+        disarmed = [None] * 3
+        peak_alt = list(kill_alt)
+        end = time.monotonic() + 45.0
+        while not all(disarmed):
+            assert time.monotonic() < end, f"not all disarmed: {disarmed}, modes {[mode_of(c) for c in clients]}"
+            for i, c in enumerate(clients):
+                c.pump(0.005)
+                peak_alt[i] = max(peak_alt[i], -c.latest["LOCAL_POSITION_NED"].z)
+                if left_offboard[i] is None and mode_of(c) != "OFFBOARD":
+                    left_offboard[i] = (c.t, mode_of(c))
+                ext = c.latest.get("EXTENDED_SYS_STATE")
+                if touched[i] is None and ext is not None and ext.landed_state == mav.MAV_LANDED_STATE_ON_GROUND:
+                    touched[i] = c.t
+                if disarmed[i] is None and not c.armed():
+                    disarmed[i] = c.t
+                    assert -c.latest["LOCAL_POSITION_NED"].z < 0.3, "disarmed in the air"
+        texts = [list(c.texts) for c in clients]
 
     # the last setpoint each vehicle was sent, in its clock: the tlog (flushed per record) pairs
     # each outgoing setpoint with the latest telemetry from that vehicle before it

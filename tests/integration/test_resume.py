@@ -26,7 +26,7 @@ from pymavlink import mavutil
 
 from bridge.autopilots.px4 import PX4Strategy
 from bridge.tlog import direction_of, read_tlog
-from simproc import MavClient, start_sim
+from simproc import MavClient, start_sim, watch_vehicles
 
 pytestmark = pytest.mark.slow
 
@@ -61,22 +61,10 @@ def pump_until(clients, pred, what: str, wall_s: float = 60.0):
 @pytest.fixture(scope="module")
 def sim():
     extra = [a for s in SLOTS for a in ("--spawn", s)]
-    with start_sim(count=3, persona="px4", speedup=SPEEDUP, extra=extra) as proc:
-        clients = []
-        try:
-            for i in range(3):
-                c = MavClient(f"udpout:127.0.0.1:{proc.listen_port(i)}", source_system=250)
-                c.target_system = proc.sysid(i)
-                clients.append(c)
-            for c in clients:   # our heartbeat makes us a peer: the vehicle streams to us too
-                c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
-                c.wait(lambda c=c: {"LOCAL_POSITION_NED", "HEARTBEAT", "EXTENDED_SYS_STATE"} <= c.latest.keys(),
-                       "telemetry")
-            endpoints = [a for i in range(3) for a in ("--endpoint", f"udpin:127.0.0.1:{proc.send_port(i)}")]
-            yield clients, endpoints
-        finally:
-            for c in clients:
-                c.close()
+    with start_sim(count=3, persona="px4", speedup=SPEEDUP, extra=extra) as proc, \
+            watch_vehicles(proc, 3, need=("LOCAL_POSITION_NED", "HEARTBEAT", "EXTENDED_SYS_STATE")) as clients:
+        endpoints = [a for i in range(3) for a in ("--endpoint", f"udpin:127.0.0.1:{proc.send_port(i)}")]
+        yield clients, endpoints
 
 
 def formation(*args: str, out: Path) -> subprocess.Popen:
