@@ -3,33 +3,16 @@ reconfiguration API, the mission loop and the in-process fleet."""
 from __future__ import annotations
 
 import dataclasses
-from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from bridge.inproc import InProcessFleet
-from mission.config import load_scenario
 from mission.coordinator import Coordinator, make_controller
 from mission.formation import rigidity_report
-from mission.metrics import compute_metrics
 from mission.runner import LOST_AFTER_S, FleetSetpoint, FleetState, fly_mission
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-def scenario(name: str, **extra):
-    """A shipped config as is (its parameter set), plus test overrides."""
-    return load_scenario(CONFIGS / f"{name}.yaml", extra or None)
-
-
-@lru_cache(maxsize=None)
-def flight(name: str, extra: tuple = ()):
-    sc = scenario(name, **dict(extra))
-    fleet = InProcessFleet(sc)
-    ctrl = make_controller(sc, fleet.state().pos)
-    traj = fly_mission(sc, fleet, ctrl)
-    return traj, compute_metrics(traj, sc, ctrl.edges, ctrl.desired), ctrl
-
+from fastflights import flight, scenario
 
 def test_triangle_tuned_meets_the_targets():
     _, m, _ = flight("triangle")

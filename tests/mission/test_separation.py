@@ -1,5 +1,5 @@
 """Minimum separation (issue 5): in every shipped scenario no two vehicles come closer than the
-scenario's limits.min_separation (default 1.0 m), flown --fast in-process (mission.cli.run_fast).
+scenario's limits.min_separation (default 1.0 m), flown --fast in-process (tests/fastflights.py).
 
 swarm100 runs in a child process with a 60 s budget and is skipped if it needs longer (it took
 ~20 s on the development machine); the others take 5-16 s each.
@@ -11,8 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from mission.cli import run_fast
 from mission.config import load_scenario
+
+from fastflights import flight
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIGS = sorted((REPO / "configs").glob("*.yaml"))
@@ -43,7 +44,7 @@ def test_shipped_scenario_keeps_min_separation(path):
             pytest.skip(f"{path.name} takes more than {SLOW[path.name]:g} s --fast here")
         assert res.returncode == 0, res.stderr[-2000:]
         report = json.loads(res.stdout.strip().splitlines()[-1])
-    else:
-        report = run_fast(scenario, None, show_progress=False)
+    else:   # the same cached flight the coordinator tests check their targets on
+        _, report, _ = flight(path.stem)
     sep = report["min_separation_m"]
     assert sep >= limit, f"{path.name}: min separation {sep:.3f} m < {limit:g} m (short by {limit - sep:.3f} m)"
