@@ -18,6 +18,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav2
@@ -252,17 +253,26 @@ def test_formation_fly_takes_the_key_from_the_scenario(tmp_path):
     key_path, key = _key_file(tmp_path)
     signed = tmp_path / "signed_triangle.yaml"
     signed.write_text((REPO / "configs" / "triangle.yaml").read_text() + "security: {key_file: fleet.key}\n")
-    with start_sim(count=3, persona="px4", speedup=SPEEDUP, extra=("--signing-key-file", str(key_path))) as sim:
+    spawn = [a for p in ("0,4,0", "4,4,0", "4,0,0") for a in ("--spawn", p)]   # triangle.yaml's slots
+    with start_sim(count=3, persona="px4", speedup=SPEEDUP,
+                   extra=("--signing-key-file", str(key_path), *spawn)) as sim:
         endpoints = []
         for i in range(3):
             endpoints += ["--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}"]
+        # 6 s of mission: the signed link is the point here, the flight to the goal is the test above's
         res = subprocess.run([sys.executable, "-m", "mission.cli", "fly", str(signed), *endpoints, "--speedup",
-                              str(SPEEDUP), "--out", str(tmp_path / "out")], cwd=REPO, capture_output=True,
-                             text=True, timeout=150)
-        assert res.returncode == 0, res.stderr[-3000:]
+                              str(SPEEDUP), "--no-assemble", "--duration", "6", "--out", str(tmp_path / "out")],
+                             cwd=REPO, capture_output=True, text=True, timeout=150)
+        assert res.returncode == 3, res.stderr[-3000:]      # 3: cut short of the goal, landed and disarmed
     r = json.loads((tmp_path / "out" / "report.json").read_text())
-    assert r["mode"] == "fly" and r["reached"]
+    assert r["mode"] == "fly" and r["landing_error"] is None
     assert all(s["command_failures"] == 0 for s in r["link_stats"].values())
+    # every vehicle obeyed the signed commands and setpoints: armed, OFFBOARD, flew, disarmed
+    kinds = {(e["sysid"], e["event"], e.get("detail", "")) for e in r["events"]}
+    for sysid in (1, 2, 3):
+        assert {(sysid, "armed", ""), (sysid, "mode", "OFFBOARD"), (sysid, "disarmed", "")} <= kinds, kinds
+    traj = np.load(tmp_path / "out" / "trajectory.npz")
+    assert np.all(traj["pos"][:, :, 2].max(axis=0) > 5.0)
     for text in (res.stdout, res.stderr, (tmp_path / "out" / "report.json").read_text(),
                  (tmp_path / "out" / "flight.json").read_text()):
         assert key.hex() not in text.lower()
