@@ -374,16 +374,16 @@ def test_failure_injection_needs_sys_failure_en_then_stops_a_motor():
 
 
 @pytest.mark.parametrize("persona, expect", [
-    ("px4", {15.0: 1.5, 7.5: 1.1, 2.5: 0.7}),         # MPC_Z_V_AUTO_DN, taper ALT1 10 m -> ALT2 5 m, MPC_LAND_SPEED
-    ("ardupilot", {15.0: 1.5, 7.5: 0.5, 2.5: 0.5})])  # WPNAV_SPEED_DN above LAND_ALT_LOW 10 m, LAND_SPEED
+    ("px4", {11.0: 1.5, 7.5: 1.1, 2.5: 0.7}),         # MPC_Z_V_AUTO_DN, taper ALT1 10 m -> ALT2 5 m, MPC_LAND_SPEED
+    ("ardupilot", {11.0: 1.5, 7.5: 0.5, 2.5: 0.5})])  # WPNAV_SPEED_DN above LAND_ALT_LOW 10 m, LAND_SPEED
 def test_landing_descends_fast_high_up_and_slow_near_the_ground(persona, expect):
     rig = Rig(persona)
     rig.ap.params.set(0, "MIS_TAKEOFF_ALT" if persona == "px4" else "PILOT_TKOFF_ALT",
-                      20.0 if persona == "px4" else 2000.0)
+                      14.0 if persona == "px4" else 1400.0)
     assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
     if persona == "ardupilot":
         assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 4) == mav.MAV_RESULT_ACCEPTED   # GUIDED
-    assert rig.cmd(mav.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6, NAN if persona == "px4" else 20.0) == mav.MAV_RESULT_ACCEPTED
+    assert rig.cmd(mav.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6, NAN if persona == "px4" else 14.0) == mav.MAV_RESULT_ACCEPTED
     rig.run_until(lambda: not rig.ap.taking_off[0], 30.0)
     rig.run(1.0)
     assert rig.cmd(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
