@@ -447,8 +447,9 @@ class LinkFleet:
         vel = np.full((self.n, 3), np.nan)
         tilt = np.full(self.n, np.nan)
         healthy = np.zeros(self.n, dtype=bool)
-        battery = np.array([link.battery_fraction for link in self.links])
+        battery = np.full(self.n, np.nan)
         for i, link in enumerate(self.links):
+            battery[i] = link.battery_fraction
             target = self.t0_boot_s[i] + t
             p, v, a, clock = link.sample_at(target)
             pos[i] = p + self.origins_enu[i]

@@ -11,6 +11,8 @@ next to each other and next to a real SITL) and checked free by binding all 2 x 
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 import random
 import re
@@ -21,8 +23,11 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 from pymavlink import mavutil
+
+from bridge.tlog import read_tlog
 
 READY_TIMEOUT_S = 15.0
 
@@ -262,3 +267,19 @@ def watch_vehicles(sim: SimProcess, count: int, need=("LOCAL_POSITION_NED", "HEA
     finally:
         for c in clients:
             c.close()
+
+
+def latest_mission_time(out, sysid: int = 1) -> float:
+    """Latest mission time of vehicle `sysid` in a running flight's DIR/flight.tlog (flushed per
+    record; mission time from DIR/flight.json's clocks), or -inf before the mission started."""
+    out = Path(out)
+    meta_path = out / "flight.json"
+    if not meta_path.exists():
+        return -math.inf
+    meta = json.loads(meta_path.read_text())
+    t0 = meta["t0_boot_s"][meta["sysids"].index(sysid)]
+    latest = -math.inf
+    for rec in read_tlog(out / "flight.tlog", types={"LOCAL_POSITION_NED"}):
+        if rec.msg.get_srcSystem() == sysid:
+            latest = rec.msg.time_boot_ms * 1e-3 - t0
+    return latest

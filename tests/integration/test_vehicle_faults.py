@@ -20,9 +20,8 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from bridge.tlog import read_tlog
 from mission.config import load_scenario
-from simproc import start_sim
+from simproc import latest_mission_time, start_sim
 
 pytestmark = pytest.mark.slow
 
@@ -32,20 +31,6 @@ SPEEDUP = 2.0
 FAIL_AT_S = 8.0
 LOW, BROKEN = 3, 4
 DURATION_S = 14.0
-
-
-def _mission_time(out: Path, sysid: int) -> float:
-    """Latest mission time of a vehicle in the flight's tlog (flushed per record), or -inf."""
-    meta_path = out / "flight.json"
-    if not meta_path.exists():
-        return -np.inf
-    meta = json.loads(meta_path.read_text())
-    t0 = meta["t0_boot_s"][meta["sysids"].index(sysid)]
-    latest = -np.inf
-    for rec in read_tlog(out / "flight.tlog", types={"LOCAL_POSITION_NED"}):
-        if rec.msg.get_srcSystem() == sysid:
-            latest = rec.msg.time_boot_ms * 1e-3 - t0
-    return latest
 
 
 def test_low_battery_and_motor_failure_leave_the_formation(tmp_path):
@@ -69,7 +54,7 @@ def test_low_battery_and_motor_failure_leave_the_formation(tmp_path):
                                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         stack.callback(lambda: fly.poll() is None and fly.kill())
         deadline = time.monotonic() + 90
-        while (t_fail_lo := _mission_time(tmp_path, BROKEN + 1)) < FAIL_AT_S:
+        while (t_fail_lo := latest_mission_time(tmp_path, BROKEN + 1)) < FAIL_AT_S:
             assert fly.poll() is None, fly.stdout.read()[-3000:]
             assert time.monotonic() < deadline, "the mission never reached t = 8 s"
             time.sleep(0.05)   # polling a file: wall time only paces the polling

@@ -13,10 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.tlog import read_tlog
 from mission.config import load_scenario
 from mission.formation import rigidity_rank
-from simproc import start_sim
+from simproc import latest_mission_time, start_sim
 
 pytestmark = pytest.mark.slow
 
@@ -25,19 +24,6 @@ PENTAGON = REPO / "configs" / "pentagon.yaml"
 SPEEDUP = 2.0   # five sim processes: kept low so their clocks do not drift apart on 2 cores
 KILL_AT_S = 8.0     # mission time (vehicle clock), as the reliability issue asks
 LOST_VEHICLE = 4    # alone in its process; the other four share one (less clock drift under load)
-
-
-def _mission_time(out: Path) -> float:
-    """Latest mission time of vehicle 1 in the flight's tlog (flushed per record), or -inf."""
-    meta_path = out / "flight.json"
-    if not meta_path.exists():
-        return -np.inf
-    t0 = json.loads(meta_path.read_text())["t0_boot_s"][0]
-    latest = -np.inf
-    for rec in read_tlog(out / "flight.tlog", types={"LOCAL_POSITION_NED"}):
-        if rec.msg.get_srcSystem() == 1:
-            latest = rec.msg.time_boot_ms * 1e-3 - t0
-    return latest
 
 
 def test_killed_vehicle_is_dropped_and_the_rest_finish(tmp_path):
@@ -56,12 +42,12 @@ def test_killed_vehicle_is_dropped_and_the_rest_finish(tmp_path):
                                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         stack.callback(lambda: fly.poll() is None and fly.kill())
         deadline = time.monotonic() + 90
-        while (t_now := _mission_time(tmp_path)) < KILL_AT_S:
+        while (t_now := latest_mission_time(tmp_path)) < KILL_AT_S:
             assert fly.poll() is None, fly.stdout.read()[-3000:]
             assert time.monotonic() < deadline, "the mission never reached t = 8 s"
             time.sleep(0.05)   # polling a file: wall time only paces the polling
         os.kill(doomed.process.pid, signal.SIGKILL)
-        t_kill = _mission_time(tmp_path)
+        t_kill = latest_mission_time(tmp_path)
         out, _ = fly.communicate(timeout=180)
         assert fly.returncode == 0, out[-3000:]
     report = json.loads((tmp_path / "report.json").read_text())
