@@ -96,7 +96,8 @@ class SampleRing:
         most INTERP_MAX_GAP_S apart, else the latest row at or before it (1 us slack); None before
         the first. Each vehicle samples on its own ticks: the latest sample alone would skew the
         positions of simultaneous vehicles by up to a telemetry period times their speed. The tlog
-        replay uses the same rule (mission.replay), so coordinator and report see the same data."""
+        replay uses the same rule (mission.replay); it also sorts in the reordered samples this
+        ring drops, so on a reordering link the report sees slightly more than the coordinator."""
         size, n, lim = len(self._buf), self._n, clock + 1e-6
         if n == 0:
             return None
