@@ -24,7 +24,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -43,6 +43,8 @@ mavlink = mavutil.mavlink
 MIN_ROUND_TRIP_S = 0.1
 # Samples further apart than this are not interpolated between (a gap in the telemetry).
 INTERP_MAX_GAP_S = 1.0
+# Longest a keepalive carries the last setpoint along its feed-forward (vehicle s): see _carried.
+KEEPALIVE_CARRY_MAX_S = 0.5
 _HISTORY = 4096  # samples kept per vehicle (80 s at 50 Hz): a coordinator lagging its vehicles still finds its instant
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
 _NAN3 = (math.nan, math.nan, math.nan)
@@ -413,6 +415,26 @@ class _Setpoint:
     vel: tuple = _NAN3
     acc: tuple = _NAN3
     yaw: float = 0.0
+
+
+def _carried(sp: _Setpoint, age_s: float) -> _Setpoint:
+    """The setpoint moved along its own feed-forward by age_s of vehicle time.
+
+    A keepalive resent as it was would pull the vehicle back by its velocity times the pause (a
+    stalled ground station at 5 m/s: 1 m per 0.2 s), each vehicle by its own pause, and bend the
+    formation. Past KEEPALIVE_CARRY_MAX_S the setpoint stops where the carry ended: a coordinator
+    that stays silent gets its vehicles held, not flown on."""
+    vel = np.array(sp.vel)
+    if not (np.all(np.isfinite(sp.pos)) and np.all(np.isfinite(vel))) or not age_s > 0:
+        return sp
+    acc_given = bool(np.all(np.isfinite(sp.acc)))
+    acc = np.array(sp.acc) if acc_given else np.zeros(3)
+    age = min(age_s, KEEPALIVE_CARRY_MAX_S)
+    pos = tuple(float(x) for x in np.array(sp.pos) + (vel + 0.5 * acc * age) * age)
+    if age_s >= KEEPALIVE_CARRY_MAX_S:
+        stop = (0.0, 0.0, 0.0)
+        return replace(sp, pos=pos, vel=stop, acc=stop if acc_given else sp.acc)
+    return replace(sp, pos=pos, vel=tuple(float(x) for x in vel + acc * age))
 
 
 class VehicleLink(LinkWaits):
@@ -900,7 +922,7 @@ class VehicleLink(LinkWaits):
         period = min(1.0 / self.cfg.keepalive_hz, 1.0 / (self.cfg.keepalive_vehicle_hz * self._rate.rate))
         if now - self._sp_last_wall >= period:
             self.stats.keepalives += 1
-            self._send_sp(sp)
+            self._send_sp(_carried(sp, (now - self._sp_user_wall) * self._rate.rate))
 
 
 _HANDLERS: dict[str, Callable[[VehicleLink, object], None]] = {
