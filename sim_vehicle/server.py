@@ -268,8 +268,14 @@ class SimServer:
             now = time.monotonic()
             target = sim0 + c.speedup * (now - wall0) if math.isfinite(c.speedup) else f.t + max_burst * dt
             due = min(max_burst, int((target - f.t) / dt + 1e-9))
-            if due > 0:
-                self.step(due, streams=True)
+            for _ in range(due):
+                self.step(1, streams=True)
+                # Datagrams that came in during a catch-up burst are taken at the next step, not
+                # after the burst: a setpoint is carried along its feed-forward from when it is
+                # taken, so one taken late leaves its vehicle behind by its speed times the delay
+                # (up to 0.25 m at 5 m/s), and vehicles whose setpoints fell either side of a
+                # burst flew out of formation.
+                self.poll(0.0)
             if math.isfinite(c.speedup) and (target - f.t) / c.speedup > MAX_LAG_S:
                 wall0, sim0 = time.monotonic(), f.t   # cannot keep up: run slower instead of bursting
                 self.stats.rebases += 1
