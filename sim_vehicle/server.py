@@ -262,7 +262,7 @@ class SimServer:
         c, f = self.config, self.fleet
         dt = f.dt
         wall0, sim0 = time.monotonic(), f.t
-        max_burst = max(1, int(0.05 / dt))   # at most 50 ms of sim per iteration between I/O
+        max_burst = max(1, int(0.05 / dt))   # at most 50 ms of sim between clock checks
         start, sim_start = time.monotonic(), f.t
         while not self._stop.is_set():
             now = time.monotonic()
