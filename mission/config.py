@@ -30,7 +30,10 @@ Schema (required: vehicles.count, formation.shape, target; everything else has a
     rate_hz: 50, dt: 0.01, duration: 40, goal_tolerance: 0.5, seed: 0
     sim: {persona: px4 | ardupilot, base_port, vehicles_per_process, wind, gust_std, gps_noise,
           home: [lat deg, lon deg, alt m]}
-    failsafe: {battery_low: 0.2, failure_tilt: 1.05, failure_descent: 4.5, failure_time: 0.3}
+    origin: [lat deg, lon deg, alt m]   # the ENU frame's origin (default: sim.home if written,
+                                        # else `fly` takes the first vehicle's HOME_POSITION)
+    failsafe: {battery_low: 0.2, failure_tilt: 1.05, failure_descent: 4.5, failure_time: 0.3,
+               coordinator_lost: land | hold}
     geofence: {enabled: false, max_altitude: 120, max_distance: 1000, polygon: [[x, y], ...],
                action: hold | land}
     security: {signing_key: <64 hex chars>}  or  {key_file: path/to/key.hex}   # never printed
@@ -38,12 +41,15 @@ Schema (required: vehicles.count, formation.shape, target; everything else has a
 Param-section keys are the dataclass field names without the unit suffix (see _yaml_name).
 Beyond types and ranges the loader checks the geometry: slots and spawn points at least
 limits.min_separation apart, no spawn point inside an obstacle, no goal inside a static one, and
-that the edge set can be built (auto-rigid passes the formation module's rigidity check).
+that the edge set can be built (auto-rigid passes the formation module's rigidity check), and
+that every start slot, goal and obstacle lies within geofence.max_distance (horizontally) and
+geofence.max_altitude of the origin, whether or not the fence is enabled.
 """
 from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -164,6 +170,9 @@ class FailsafeSpec:
     failure_tilt_rad: float = 1.05
     failure_descent_mps: float = 4.5
     failure_time_s: float = 0.3
+    # What each vehicle does when the coordinator is lost, set on it at start (PX4 COM_OBL_RC_ACT,
+    # ArduPilot FS_GCS_ENABLE): "land", or "hold" for a flight `formation fly --resume` takes over.
+    coordinator_lost: str = "land"
 
 
 @dataclass(frozen=True)
@@ -195,6 +204,9 @@ class Scenario:
     geofence: GeofenceSpec = field(default_factory=GeofenceSpec)
     security: SecuritySpec = field(default_factory=SecuritySpec)
     failsafe: FailsafeSpec = field(default_factory=FailsafeSpec)
+    # lat deg, lon deg, alt m of the ENU origin: the `origin` key or an explicitly written
+    # sim.home; None: `formation fly` takes it from the vehicles (mission.live)
+    origin: Vec3 | None = None
 
     @property
     def goals(self) -> np.ndarray:
@@ -293,7 +305,8 @@ _RANGES = {
 }
 
 _INT_RANGES = {"sim.base_port": (1024, 65535), "sim.vehicles_per_process": (1, MAX_VEHICLES)}
-_CHOICES = {"sim.persona": PERSONAS, "geofence.action": ("hold", "land")}
+_CHOICES = {"sim.persona": PERSONAS, "geofence.action": ("hold", "land"),
+            "failsafe.coordinator_lost": ("land", "hold")}
 
 _MISSING = object()
 
@@ -573,7 +586,7 @@ _OVERRIDE_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]")
 
 _TOP_KEYS = ("name", "method", "param_set", "vehicles", "formation", "target", "obstacles", "field",
              "constraints", "limits", "rate_hz", "dt", "duration", "goal_tolerance", "seed", "sim",
-             "geofence", "security", "failsafe")
+             "geofence", "security", "failsafe", "origin")
 
 
 def _read_yaml(source: str, path: Path):
@@ -732,17 +745,52 @@ def parse_scenario(raw, source: str = "<scenario>", overridden: frozenset[str] =
                  [[round(float(x), 3) for x in spawn[i]], [round(float(x), 3) for x in spawn[j]]])
 
     sim = _parse_sim(ctx, raw.get("sim"), n)
+    origin = _parse_origin(ctx, raw, sim)
+    if origin is not None:
+        sim = dataclasses.replace(sim, home=origin)   # the built-in vehicles start at the origin
     geofence = _parse_geofence(ctx, raw.get("geofence"), spawn, goals)
     security = _parse_security(ctx, raw.get("security"))
     failsafe = _params(ctx, "failsafe", raw.get("failsafe"), FailsafeSpec, {})
 
-    return Scenario(
+    scenario = Scenario(
         name=name, source=source, method=method, param_set=param_set,
         vehicles=VehicleSpec(count=n, spawn=_frozen(spawn)),
         formation=FormationSpec(shape=shape, offsets=_frozen(offsets), spacing_m=spacing),
         target=target, obstacles=obstacles, field=field_p, constraints=constraints, limits=limits,
         rate_hz=rate_hz, dt_s=dt, duration_s=duration, goal_tolerance_m=goal_tol, seed=seed, sim=sim,
-        geofence=geofence, security=security, failsafe=failsafe)
+        geofence=geofence, security=security, failsafe=failsafe, origin=origin)
+    paths = {"slot": spawn_path, "goal": "target"}
+    for label, point in fence_items(scenario):
+        beyond = beyond_bounds(geofence, point)
+        if beyond is not None:
+            kind = label.split()[0]
+            ctx.fail(paths.get(kind, label), f"{label if kind in paths else 'the obstacle'} is {beyond}",
+                     [round(float(x), 3) for x in point])
+    return scenario
+
+
+def fence_items(scenario: Scenario, slot_alt_m: float = 0.0) -> list[tuple[str, np.ndarray]]:
+    """What a mission visits, as (name, ENU point): each start slot (raised by slot_alt_m: `fly`
+    assembles above them), each goal, each obstacle's centre and the points of its path."""
+    items = [(f"slot {i}", p + np.array([0.0, 0.0, slot_alt_m])) for i, p in enumerate(scenario.vehicles.spawn)]
+    items += [(f"goal {i}", p) for i, p in enumerate(scenario.goals)]
+    for k, ob in enumerate(scenario.obstacles):
+        items += [(f"obstacles[{k}]", np.asarray(c, dtype=float))
+                  for c in (ob.center, *(wp[1:] for wp in ob.waypoints))]
+    return items
+
+
+def beyond_bounds(fence: GeofenceSpec, point) -> str | None:
+    """Why an ENU point is outside the fence's bounds about the origin - farther than max_distance
+    horizontally or above max_altitude, enabled or not ("1200 m from the origin - beyond
+    geofence.max_distance 1000 m") - or None."""
+    x, y, z = (float(v) for v in point)
+    dist = math.hypot(x, y)
+    if not dist <= fence.max_distance_m:   # NaN too: a position never known is not inside
+        return f"{dist:.0f} m from the origin - beyond geofence.max_distance {fence.max_distance_m:g} m"
+    if not z <= fence.max_altitude_m:
+        return f"{z:.0f} m above the origin - beyond geofence.max_altitude {fence.max_altitude_m:g} m"
+    return None
 
 
 def _parse_sim(ctx: _Ctx, raw, n: int) -> SimSpec:
@@ -750,11 +798,27 @@ def _parse_sim(ctx: _Ctx, raw, n: int) -> SimSpec:
     if sim.base_port + _PORT_SPAN + n - 1 > 65535:
         ctx.fail("sim.base_port", f"too high for {n} vehicles (listen ports base + {_PORT_SPAN} + i "
                  "must stay <= 65535)", sim.base_port)
-    lat, lon, alt = sim.home
-    if not (-90.0 < lat < 90.0 and -180.0 <= lon <= 180.0 and -1000.0 <= alt <= 10000.0):
-        ctx.fail("sim.home", "must be [lat in (-90, 90), lon in [-180, 180], alt in [-1000, 10000] m]",
-                 list(sim.home))
+    _check_lla(ctx, "sim.home", sim.home)
     return sim
+
+
+def _check_lla(ctx: _Ctx, path: str, lla: Vec3) -> Vec3:
+    lat, lon, alt = lla
+    if not (-90.0 < lat < 90.0 and -180.0 <= lon <= 180.0 and -1000.0 <= alt <= 10000.0):
+        ctx.fail(path, "must be [lat in (-90, 90), lon in [-180, 180], alt in [-1000, 10000] m]", list(lla))
+    return lla
+
+
+def _parse_origin(ctx: _Ctx, raw: dict, sim: SimSpec) -> Vec3 | None:
+    """The `origin` key, else sim.home when the file (or an override) writes it, else None: the
+    default sim.home is PX4 SITL's Zurich, and a fleet elsewhere flown about it is lost."""
+    home_written = isinstance(raw.get("sim"), dict) and "home" in raw["sim"]
+    if "origin" not in raw:
+        return sim.home if home_written else None
+    origin = _check_lla(ctx, "origin", _vec(ctx, "origin", raw["origin"]))
+    if home_written and origin != sim.home:
+        ctx.fail("origin", f"differs from sim.home {list(sim.home)}: give one of them", list(origin))
+    return origin
 
 
 def _parse_geofence(ctx: _Ctx, raw, spawn: np.ndarray, goals: np.ndarray) -> GeofenceSpec:

@@ -349,3 +349,46 @@ def test_signing_key_inline_or_from_file_and_never_shown(tmp_path):
     tree["security"] = {"key_file": "bad.key"}
     msg = error_of(tmp_path, tree)
     assert msg.startswith("security.key_file: the file must hold 64 hex characters") and KEY[:10] not in msg
+
+
+def test_origin_from_the_origin_key_or_a_written_sim_home(tmp_path):
+    assert load_scenario(CONFIGS / "triangle.yaml").origin is None   # `fly` asks the vehicles
+    tree = base()
+    tree["origin"] = [-35.363262, 149.165237, 584]
+    s = load_scenario(write(tmp_path, tree))
+    assert s.origin == s.sim.home == (-35.363262, 149.165237, 584.0)   # also the built-in vehicles' home
+    del tree["origin"]
+    tree["sim"] = {"home": [47.0, 8.0, 400]}
+    assert load_scenario(write(tmp_path, tree)).origin == (47.0, 8.0, 400.0)
+    assert load_scenario(CONFIGS / "triangle.yaml", {"sim.home": [1, 2, 3]}).origin == (1.0, 2.0, 3.0)
+    tree["origin"] = [47.0, 8.5, 400]
+    assert error_of(tmp_path, tree) == ("origin: differs from sim.home [47.0, 8.0, 400.0]: give one of them "
+                                        "(got [47.0, 8.5, 400.0])")
+    del tree["sim"]
+    tree["origin"] = [91, 0, 0]
+    assert error_of(tmp_path, tree).startswith("origin: must be [lat in (-90, 90)")
+
+
+def test_coordinator_lost_defaults_to_land(tmp_path):
+    assert load_scenario(CONFIGS / "triangle.yaml").failsafe.coordinator_lost == "land"
+    tree = base()
+    tree["failsafe"] = {"coordinator_lost": "hold"}
+    assert load_scenario(write(tmp_path, tree)).failsafe.coordinator_lost == "hold"
+    tree["failsafe"] = {"coordinator_lost": "rtl"}
+    assert error_of(tmp_path, tree) == "failsafe.coordinator_lost: must be one of land | hold (got 'rtl')"
+
+
+@pytest.mark.parametrize("change,expected", [
+    (lambda t: t.update(target=[1200, 0, 30]),
+     "target: goal 0 is 1197 m from the origin - beyond geofence.max_distance 1000 m (got [1197.333, 1.333, 30.0])"),
+    (lambda t: t.update(target=[30, 30, 130]),
+     "target: goal 0 is 130 m above the origin - beyond geofence.max_altitude 120 m (got [27.333, 31.333, 130.0])"),
+    (lambda t: t["vehicles"].update(spawn=[[0, 4, 0], [4, 4, 0], [4, 0, 200]]),
+     "vehicles.spawn: slot 2 is 200 m above the origin - beyond geofence.max_altitude 120 m (got [4.0, 0.0, 200.0])"),
+    (lambda t: t["obstacles"].append({"type": "hemisphere", "center": [900, 500, 0], "radius": 5}),
+     "obstacles[1]: the obstacle is 1030 m from the origin - beyond geofence.max_distance 1000 m (got [900.0, 500.0, 0.0])"),
+])
+def test_mission_items_beyond_the_fence_bounds_are_refused_fence_on_or_off(tmp_path, change, expected):
+    tree = base()
+    change(tree)
+    assert error_of(tmp_path, tree) == expected
