@@ -225,13 +225,65 @@ class LinkFleet:
         if failures:
             raise FleetError(step, failures)
 
-    def wait_ready(self, timeout_s: float = 30.0, rate_hz: float | None = None) -> None:
-        """Heartbeat, telemetry streams requested, and a position fix on every vehicle."""
-        def ready(link):
-            strategy = link.wait_heartbeat(timeout_s)
-            link.request_streams(rate_hz)
-            link.wait_until(strategy.is_ready, timeout_s, "a position fix")
-        self._each("wait_ready", ready)
+    def wait_ready(self, timeout_s: float = 30.0, rate_hz: float | None = None, *, prearm: bool = True,
+                   say=None, report_every_s: float = 10.0) -> None:
+        """Wait as a ground station does until every vehicle can be flown: a HEARTBEAT (then its
+        telemetry streams are requested), a position estimate (local and global), a home
+        position and, with ``prearm``, the autopilot's own pre-arm checks passing (SYS_STATUS's
+        PREARM_CHECK bit, when the vehicle reports it). Real autopilots take a while: ArduCopter
+        SITL needs ~40 s for its EKF, PX4 ~30 s before its preflight checks settle.
+
+        ``say(line)`` gets one line per vehicle whenever what it waits for changes, and again every
+        ``report_every_s`` while it waits, with the vehicle's latest STATUSTEXT. LinkTimeout after
+        timeout_s names every vehicle not ready and what it still waits for."""
+        stages = [("a position estimate (LOCAL_POSITION_NED and GLOBAL_POSITION_INT)",
+                   lambda t, s: s.is_ready(t) and bool(np.all(np.isfinite(t.global_lla)))),
+                  ("a home position (HOME_POSITION)", lambda t, s: bool(np.all(np.isfinite(t.home_lla))))]
+        if prearm:
+            stages.append(("its pre-arm checks to pass", lambda t, s: t.armed or t.prearm_ok is not False))
+        start = time.monotonic()
+        streams: dict[int, object] = {}
+        waiting: dict[int, str | None] = {i: "" for i in range(self.n)}
+        last_said = dict.fromkeys(range(self.n), -math.inf)
+
+        def what_missing(i: int) -> str | None:
+            link = self.links[i]
+            strategy = getattr(link, "strategy", None)
+            if strategy is None:
+                if getattr(link, "strategy_error", None) is not None:
+                    raise link.strategy_error
+                return "a HEARTBEAT"
+            if i not in streams:
+                streams[i] = self._pool.submit(link.request_streams, rate_hz)
+            if not streams[i].done():
+                return "its telemetry streams (SET_MESSAGE_INTERVAL)"
+            streams[i].result()   # a link error requesting them is raised here
+            tel = link.telemetry()
+            return next((what for what, ok in stages if not ok(tel, strategy)), None)
+
+        while True:
+            now = time.monotonic()
+            for i in range(self.n):
+                if waiting[i] is None:
+                    continue
+                missing = what_missing(i)
+                if say is not None and (missing != waiting[i] or now - last_said[i] >= report_every_s):
+                    link = self.links[i]
+                    text = link.statustext.latest()
+                    heard = f"; vehicle said: {text.text!r}" if text is not None else ""
+                    kind = getattr(getattr(link, "strategy", None), "name", "autopilot unknown")
+                    say(f"{link.name} ({kind}): " + (f"ready after {now - start:.0f} s" if missing is None else
+                                                     f"waiting for {missing} ({now - start:.0f} s{heard})"))
+                    last_said[i] = now
+                waiting[i] = missing
+            if all(w is None for w in waiting.values()):
+                return
+            if now - start > timeout_s:
+                raise LinkTimeout(f"not ready within {timeout_s:g} s: " + "; ".join(
+                    f"{self.links[i].name} waits for {w}{self.links[i]._last_text()}"
+                    for i, w in waiting.items() if w is not None))
+            with self._cv:
+                self._cv.wait(0.1)
 
     def align(self, timeout_s: float = 10.0) -> np.ndarray:
         """Compute origins_enu (spawn offsets if given, else from global positions); returns it."""

@@ -33,6 +33,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from bridge.autopilots import AutopilotStrategy, UnsupportedAutopilot, strategy_for  # noqa: E402
 from bridge.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
+from bridge.statustext import StatusTexts  # noqa: E402
 from bridge.tlog import GCS_COMPID, GCS_SYSID, TlogWriter  # noqa: E402
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # someone imported mavutil in v1 mode first
@@ -41,6 +42,11 @@ mavlink = mavutil.mavlink
 
 # Shortest wall time a command or parameter round trip is given before it is resent.
 MIN_ROUND_TRIP_S = 0.1
+# TEMPORARILY_REJECTED commands are asked again after this (wall s), doubling up to the max.
+BUSY_BACKOFF_S = 0.5
+BUSY_BACKOFF_MAX_S = 4.0
+# How long a refused command waits for the vehicle's STATUSTEXT saying why (wall s).
+REASON_WAIT_S = 0.3
 # Samples further apart than this are not interpolated between (a gap in the telemetry).
 INTERP_MAX_GAP_S = 1.0
 # Longest a keepalive carries the last setpoint along its feed-forward (vehicle s): see _carried.
@@ -148,6 +154,14 @@ def command_name(command: int) -> str:
     return entry.name if entry is not None else f"MAV_CMD {command}"
 
 
+def prearm_from_sys_status(m) -> bool | None:
+    """SYS_STATUS's pre-arm bit: True/False when the vehicle reports it, None when it does not."""
+    bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+    if not m.onboard_control_sensors_present & bit:
+        return None
+    return bool(m.onboard_control_sensors_health & bit)
+
+
 def result_name(result: int) -> str:
     entry = mavlink.enums["MAV_RESULT"].get(result)
     return entry.name.removeprefix("MAV_RESULT_") if entry is not None else f"RESULT {result}"
@@ -165,6 +179,9 @@ class LinkConfig:
     # Parameter reads/writes are resent more: a set_param is a read then a write, each a round
     # trip, and at 20 % loss each way 36 % of round trips fail (4 attempts: 1.7 % per parameter).
     param_retries: int = 7
+    # TEMPORARILY_REJECTED answers are asked again with back-off this long (wall s): PX4 refuses
+    # to arm for ~30 s after boot while its estimator settles ("Preflight Fail: ...").
+    busy_retry_s: float = 60.0
     stream_rate_hz: float = 50.0              # LOCAL_POSITION_NED / ATTITUDE rate we ask for
     keepalive_hz: float = 20.0                # resend the last setpoint this often when idle (wall) ...
     keepalive_vehicle_hz: float = 5.0         # ... and at least this often in vehicle time (sim speedup)
@@ -174,7 +191,7 @@ class LinkConfig:
         if self.signing_key is not None and len(self.signing_key) != 32:
             raise ValueError(f"signing_key must be 32 bytes, got {len(self.signing_key)}")
         for name in ("heartbeat_timeout_s", "command_timeout_s", "stream_rate_hz", "keepalive_hz", "keepalive_vehicle_hz",
-                     "gcs_heartbeat_hz"):
+                     "gcs_heartbeat_hz", "busy_retry_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"LinkConfig.{name} must be a positive number, got {v!r}")
@@ -340,8 +357,9 @@ class LinkWaits:
         return self._batt[1] / 100.0
 
     def _last_text(self, since: float = -math.inf) -> str:
-        texts = [t for (ts, _, t) in list(self.statustext) if ts >= since]
-        return f"; vehicle said: {texts[-1]!r}" if texts else ""
+        with self._cv:
+            st = self.statustext.latest(since)
+        return f"; vehicle said: {st.text!r}" if st is not None else ""
 
 
 @dataclass(frozen=True)
@@ -370,6 +388,9 @@ class Telemetry:
     pos_clock_s: float            # vehicle clock of the latest LOCAL_POSITION_NED
     last_heard: float             # wall time.monotonic() of the last frame
     lost: bool                    # no HEARTBEAT for heartbeat_timeout_s
+    # SYS_STATUS's MAV_SYS_STATUS_PREARM_CHECK: the autopilot's own pre-arm checks pass (what
+    # QGroundControl shows as "Ready To Fly"); None while the vehicle does not report it
+    prearm_ok: bool | None = None
 
     @property
     def finite(self) -> bool:
@@ -449,7 +470,7 @@ class VehicleLink(LinkWaits):
         self.strategy_error: UnsupportedAutopilot | None = None
         self.stats = LinkStats()
         self.events: list[Event] = []
-        self.statustext: deque[tuple[float, int, str]] = deque(maxlen=32)
+        self.statustext = StatusTexts()
         self._cv = threading.Condition()
         self._cmd_lock = threading.Lock()    # one command in flight per vehicle
         self._pending: dict[int, _Pending] = {}
@@ -470,6 +491,7 @@ class VehicleLink(LinkWaits):
         self._att = (math.nan, math.nan, math.nan)
         self._batt = (math.nan, math.nan)
         self._fix = 0
+        self._prearm: bool | None = None
         self._global = np.full(3, np.nan)
         self._home = np.full(3, np.nan)
         self._home_local = np.full(3, np.nan)
@@ -578,6 +600,7 @@ class VehicleLink(LinkWaits):
         v = m.voltage_battery * 1e-3 if m.voltage_battery != 65535 else math.nan
         pct = float(m.battery_remaining) if m.battery_remaining >= 0 else math.nan
         self._batt = (v, pct)
+        self._prearm = prearm_from_sys_status(m)
 
     def _on_battery(self, m) -> None:
         volts = [c for c in m.voltages if c != 65535]
@@ -612,8 +635,7 @@ class VehicleLink(LinkWaits):
         self._param_waits.discard(name)
 
     def _on_statustext(self, m) -> None:
-        text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
-        self.statustext.append((time.monotonic(), m.severity, text.rstrip("\x00")))
+        self.statustext.add(time.monotonic(), m.severity, m.text, getattr(m, "id", 0), getattr(m, "chunk_seq", 0))
 
     def _check_lost(self, now: float) -> None:
         with self._cv:
@@ -641,7 +663,8 @@ class VehicleLink(LinkWaits):
                 battery_v=self._batt[0], battery_pct=self._batt[1], gps_fix_type=self._fix,
                 global_lla=self._global.copy(), home_lla=self._home.copy(),
                 home_local_ned=self._home_local.copy(), clock_s=self._clock,
-                pos_clock_s=self._pos_clock, last_heard=self._last_heard, lost=self._lost)
+                pos_clock_s=self._pos_clock, last_heard=self._last_heard, lost=self._lost,
+                prearm_ok=self._prearm)
 
     def sample_at(self, clock_s: float) -> tuple[np.ndarray, np.ndarray, float, float]:
         """(pos_enu, vel_enu, tilt, sample clock) of the latest samples at or before clock_s.
@@ -682,7 +705,13 @@ class VehicleLink(LinkWaits):
         ``confirmed`` (checked under the telemetry lock on every frame) is the command's effect
         seen in telemetry, e.g. the HEARTBEAT's mode: once it holds the command succeeded even if
         its ACK was lost. Without it a lost ACK on a lossy link costs a full command_timeout_s
-        (wall; K x that in a simulator's time at speedup K) and a resend."""
+        (wall; K x that in a simulator's time at speedup K) and a resend. A resend refused
+        because the first copy already acted (ArduCopter answers a second NAV_TAKEOFF with FAILED
+        while the first one climbs) counts as done once ``confirmed`` holds within a round trip.
+
+        TEMPORARILY_REJECTED (PX4 refuses to arm while its preflight checks settle; a busy
+        autopilot) is asked again with back-off for up to cfg.busy_retry_s; DENIED, FAILED and the
+        rest end at once, with the vehicle's own reason (its latest STATUSTEXT) in the error."""
         name = command_name(command)
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
         if len(p) != 7:
@@ -691,38 +720,77 @@ class VehicleLink(LinkWaits):
         retries = self.cfg.command_retries if retries is None else retries
         with self._cmd_lock:
             started = time.monotonic()
-            for attempt in range(retries + 1):
-                pending = _Pending()
-                with self._cv:
-                    self._pending[command] = pending
-                if attempt:
-                    self.stats.command_retries += 1
-                self.send_msg(self.mav.command_long_encode(self.sysid, component, command, attempt, *p))
-                deadline = time.monotonic() + timeout_s
-                with self._cv:
-                    while pending.result is None:
-                        if confirmed is not None and confirmed():
-                            self._pending.pop(command, None)
-                            return
-                        left = deadline - time.monotonic()
-                        if left <= 0:
-                            if not pending.progress:
-                                break
-                            deadline = time.monotonic() + timeout_s  # IN_PROGRESS: keep waiting
-                            pending.progress = False
-                            continue
-                        self._cv.wait(left)
-                    self._pending.pop(command, None)
-                if pending.result is None:
-                    continue
-                if pending.result == mavlink.MAV_RESULT_ACCEPTED:
+            busy_until = started + self.cfg.busy_retry_s
+            backoff = BUSY_BACKOFF_S
+            attempt = 0
+            while attempt <= retries:
+                result = self._command_once(command, component, attempt, p, timeout_s, confirmed)
+                if result == mavlink.MAV_RESULT_ACCEPTED:
                     return
+                if result is None:
+                    attempt += 1
+                    continue
+                if attempt and confirmed is not None and self._confirmed_within(confirmed, timeout_s):
+                    return
+                if result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED and time.monotonic() + backoff < busy_until:
+                    self.note("busy", f"{name} temporarily rejected{self._last_text(started)}; asking again "
+                              f"in {backoff:g} s")
+                    time.sleep(backoff)
+                    backoff = min(2.0 * backoff, BUSY_BACKOFF_MAX_S)
+                    attempt = 0
+                    continue
                 self.stats.command_failures += 1
-                raise CommandError(self.sysid, name, result_name(pending.result),
-                                   self._last_text(started).removeprefix("; "))
+                raise CommandError(self.sysid, name, result_name(result),
+                                   self._reason_since(started).removeprefix("; "))
             self.stats.command_failures += 1
             raise CommandError(self.sysid, name, "TIMEOUT",
                                f"no COMMAND_ACK after {retries + 1} attempts of {timeout_s:g} s")
+
+    def _command_once(self, command: int, component: int, attempt: int, p: list[float], timeout_s: float,
+                      confirmed: Callable[[], bool] | None) -> int | None:
+        """Send one COMMAND_LONG; its MAV_RESULT, ACCEPTED if ``confirmed`` held first, None on silence."""
+        pending = _Pending()
+        with self._cv:
+            self._pending[command] = pending
+        if attempt:
+            self.stats.command_retries += 1
+        self.send_msg(self.mav.command_long_encode(self.sysid, component, command, attempt, *p))
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            try:
+                while pending.result is None:
+                    if confirmed is not None and confirmed():
+                        return mavlink.MAV_RESULT_ACCEPTED
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        if not pending.progress:
+                            return None
+                        deadline = time.monotonic() + timeout_s  # IN_PROGRESS: keep waiting
+                        pending.progress = False
+                        continue
+                    self._cv.wait(left)
+                return pending.result
+            finally:
+                self._pending.pop(command, None)
+
+    def _confirmed_within(self, confirmed: Callable[[], bool], timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while not confirmed():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cv.wait(left)
+            return True
+
+    def _reason_since(self, started: float) -> str:
+        """The vehicle's explanation of a refusal: autopilots send it as a STATUSTEXT around the
+        ACK, sometimes just after it, so wait a moment for one that is not there yet."""
+        deadline = time.monotonic() + REASON_WAIT_S
+        with self._cv:
+            while self.statustext.latest(started) is None and time.monotonic() < deadline:
+                self._cv.wait(max(0.0, deadline - time.monotonic()))
+        return self._last_text(started)
 
     def _round_trip_timeout(self) -> float:
         """command_timeout_s of the vehicle's time, in wall seconds: a simulator at speedup K

@@ -26,7 +26,6 @@ import select
 import socket
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 
 import numpy as np
@@ -42,8 +41,10 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from bridge.autopilots import AutopilotStrategy, UnsupportedAutopilot, strategy_for  # noqa: E402
 from bridge.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
+from bridge.statustext import StatusTexts  # noqa: E402
 from bridge.link import (ClockRate, CommandError, Event, LinkWaits, LinkConfig, LinkError, LinkStats,  # noqa: E402
-                         LinkTimeout, SampleRing, SeqLossCounter, Telemetry, _tilt, parse_datagram, sample_from)
+                         LinkTimeout, SampleRing, SeqLossCounter, Telemetry, _tilt, parse_datagram,
+                         prearm_from_sys_status, sample_from)
 from bridge.tlog import TlogWriter  # noqa: E402
 
 # MAVSDK logs every STATUSTEXT and discovery at debug/info level to stdout; keep warnings and errors
@@ -91,7 +92,7 @@ class MavsdkLink(LinkWaits):
         self.name = f"vehicle ? on {url}"
         self.stats = LinkStats()
         self.events: list[Event] = []
-        self.statustext: deque[tuple[float, int, str]] = deque(maxlen=32)
+        self.statustext = StatusTexts()
         self.strategy: AutopilotStrategy | None = None
         self.strategy_error: UnsupportedAutopilot | None = None
         self._cv = threading.Condition()
@@ -107,6 +108,7 @@ class MavsdkLink(LinkWaits):
         self._att = (math.nan, math.nan, math.nan)
         self._batt = (math.nan, math.nan)
         self._fix = 0
+        self._prearm: bool | None = None
         self._global, self._home = np.full(3, np.nan), np.full(3, np.nan)
         self._home_local = np.full(3, np.nan)
         self._clock = self._pos_clock = self._last_heard = self._last_hb = math.nan
@@ -277,8 +279,9 @@ class MavsdkLink(LinkWaits):
                     self._mode = mode
                     self._event("mode", mode)
         elif mtype == "STATUSTEXT":
-            text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
-            self.statustext.append((time.monotonic(), m.severity, text.rstrip("\x00")))
+            self.statustext.add(time.monotonic(), m.severity, m.text, getattr(m, "id", 0), getattr(m, "chunk_seq", 0))
+        elif mtype == "SYS_STATUS":
+            self._prearm = prearm_from_sys_status(m)
         elif mtype == "HOME_POSITION":
             self._home_local = np.array([m.x, m.y, m.z], dtype=float)
 
@@ -357,7 +360,7 @@ class MavsdkLink(LinkWaits):
                 battery_v=self._batt[0], battery_pct=self._batt[1], gps_fix_type=self._fix,
                 global_lla=self._global.copy(), home_lla=self._home.copy(),
                 home_local_ned=self._home_local.copy(), clock_s=self._clock, pos_clock_s=self._pos_clock,
-                last_heard=self._last_heard, lost=self._lost)
+                last_heard=self._last_heard, lost=self._lost, prearm_ok=self._prearm)
 
     def sample_at(self, clock_s: float):
         with self._cv:

@@ -5,6 +5,7 @@ import os
 import socket
 import struct
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -168,9 +169,9 @@ def _free_port():
 def rig():
     made = []
 
-    def make(**kw):
+    def make(cfg=LinkConfig(command_timeout_s=0.2, command_retries=2), **kw):
         port = _free_port()
-        conn = MavConnection(f"udpin:127.0.0.1:{port}", LinkConfig(command_timeout_s=0.2, command_retries=2))
+        conn = MavConnection(f"udpin:127.0.0.1:{port}", cfg)
         fake = FakeAutopilot(port, **kw)
         made.append((conn, fake))
         return conn, fake
@@ -216,6 +217,71 @@ def test_command_acked_after_a_lost_first_attempt(rig):
     link = _linked(conn, fake)
     link.command(M.MAV_CMD_DO_SET_MODE, [1, 6, 0])
     assert link.stats.command_retries == 1 and link.stats.command_failures == 0
+
+
+def _chunked_statustext(fake, sysid, text, text_id=7):
+    """Send text as PX4/ArduPilot do: 50-character STATUSTEXT chunks sharing one id."""
+    chunks = [text[k:k + 50] for k in range(0, len(text), 50)]
+    for seq, chunk in enumerate(chunks):
+        fake.send(sysid, M.MAVLink_statustext_message(M.MAV_SEVERITY_CRITICAL, chunk.encode(), text_id, seq))
+
+
+def test_temporarily_rejected_is_asked_again_until_accepted(rig, monkeypatch):
+    monkeypatch.setattr("bridge.link.BUSY_BACKOFF_S", 0.05)
+    answers = iter([M.MAV_RESULT_TEMPORARILY_REJECTED] * 3 + [M.MAV_RESULT_ACCEPTED])
+    conn, fake = rig(ack=lambda s, m: next(answers))
+    link = _linked(conn, fake)
+    link.command(M.MAV_CMD_COMPONENT_ARM_DISARM, [1])
+    sent = [m for m in fake.received if m.get_type() == "COMMAND_LONG"]
+    assert len(sent) == 4 and link.stats.command_failures == 0
+    assert sum(ev.name == "busy" for ev in link.events) == 3
+
+
+def test_temporarily_rejected_past_the_busy_time_fails_with_the_vehicles_whole_reason(rig, monkeypatch):
+    monkeypatch.setattr("bridge.link.BUSY_BACKOFF_S", 0.05)
+    reason = "Preflight Fail: vertical velocity unstable, wait for the estimator to settle"   # > 50 chars
+
+    def ack(sysid, m):
+        _chunked_statustext(fake, sysid, reason)
+        return M.MAV_RESULT_TEMPORARILY_REJECTED
+    conn, fake = rig(cfg=LinkConfig(command_timeout_s=0.2, command_retries=2, busy_retry_s=0.3), ack=ack)
+    link = _linked(conn, fake)
+    t0 = time.monotonic()
+    with pytest.raises(CommandError, match="TEMPORARILY_REJECTED") as ei:
+        link.command(M.MAV_CMD_COMPONENT_ARM_DISARM, [1])
+    assert time.monotonic() - t0 < 2.0
+    assert reason in str(ei.value)   # reassembled from its two chunks, not a fragment
+
+
+def test_denied_ends_at_once_with_a_reason_sent_just_after_the_ack(rig):
+    conn, fake = rig(ack=lambda s, m: M.MAV_RESULT_DENIED)
+    link = _linked(conn, fake)
+    orig = fake.ack
+
+    def ack_then_text(sysid, m):
+        threading.Timer(0.05, _chunked_statustext, (fake, sysid, "Arming denied: throttle not zero")).start()
+        return orig(sysid, m)
+    fake.ack = ack_then_text
+    with pytest.raises(CommandError, match="DENIED.*Arming denied: throttle not zero"):
+        link.command(M.MAV_CMD_COMPONENT_ARM_DISARM, [1])
+    assert len([m for m in fake.received if m.get_type() == "COMMAND_LONG"]) == 1
+
+
+def test_a_resend_refused_because_the_first_copy_acted_counts_as_done(rig):
+    # ArduCopter: the first NAV_TAKEOFF's ACK is late, the resend is answered FAILED while it climbs
+    climbing = threading.Event()
+
+    def ack(sysid, m):
+        if m.confirmation == 0:
+            threading.Timer(0.1, climbing.set).start()
+            return None
+        return M.MAV_RESULT_FAILED
+    conn, fake = rig(ack=ack)
+    link = _linked(conn, fake)
+    link.command(M.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, math.nan, 0, 0, 2.0], confirmed=climbing.is_set)
+    assert link.stats.command_failures == 0
+    with pytest.raises(CommandError, match="FAILED"):   # refused and never seen acting: a failure
+        link.command(M.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, math.nan, 0, 0, 2.0], confirmed=lambda: False)
 
 
 def test_params_px4_bytewise(rig):
