@@ -22,6 +22,7 @@ class ArduCopterStrategy(AutopilotStrategy):
     offboard_mode = "GUIDED"
     hold_mode = "BRAKE"
     land_mode = "LAND"
+    rtl_mode = "RTL"
     # GUIDED holds its last position target when the coordinator is gone; BRAKE/LOITER: a pilot's or
     # a failsafe's hold
     takeover_modes = frozenset({"BRAKE", "LOITER", "GUIDED"})
@@ -44,6 +45,16 @@ class ArduCopterStrategy(AutopilotStrategy):
                 "FENCE_ALT_MAX": min(max(max_alt_m, 10.0), 1000.0),
                 "FENCE_RADIUS": min(max(max_dist_m, 30.0), 10000.0),
                 "FENCE_ENABLE": 1}
+
+    # FS_GCS_ENABLE (Copter 4.x): 0 off, 1 RTL, 3 SmartRTL or RTL, 4 SmartRTL or land, 5 land,
+    # 6 DO_LAND_START or RTL, 7 brake or land; FS_GCS_TIMEOUT 2-120 s (default 5)
+    def coordinator_loss_params(self, action: str) -> dict[str, float]:
+        # GUIDED holds a position target for ever, so the GCS failsafe is what notices a lost
+        # coordinator: its heartbeats (from SYSID_MYGCS, 255: the link's) stop. Off, GUIDED holds.
+        if action == "hold":
+            return {"FS_GCS_ENABLE": 0}
+        return {"FS_GCS_TIMEOUT": 5.0, "FS_GCS_ENABLE": 5}
+
     takeoff_tolerance = 0.9   # take-off done at this fraction of the commanded altitude
 
     def decode_mode(self, base_mode: int, custom_mode: int) -> str:

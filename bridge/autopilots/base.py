@@ -52,6 +52,7 @@ class AutopilotStrategy(ABC):
     offboard_mode: ClassVar[str]          # the mode in which external setpoints are followed
     hold_mode: ClassVar[str]
     land_mode: ClassVar[str]
+    rtl_mode: ClassVar[str]
     # Modes `formation fly --resume` takes an airborne vehicle over from: the holds a lost
     # coordinator leaves it in, and the offboard mode itself. Never LAND, RTL or a manual mode:
     # there the autopilot or a pilot decided.
@@ -94,6 +95,11 @@ class AutopilotStrategy(ABC):
         """The dialect's parameters (name -> value, in the order to set them) for its own geofence:
         max altitude above its home, max horizontal distance from its home, and the breach action
         ("hold" | "land"). Values are clipped into the dialect's parameter ranges."""
+
+    @abstractmethod
+    def coordinator_loss_params(self, action: str) -> dict[str, float]:
+        """The dialect's parameters (name -> value, in the order to set them) that make the vehicle
+        itself "land" or "hold" once the coordinator is gone (its setpoints or heartbeats stop)."""
 
     @abstractmethod
     def encode_param(self, value: float, param_type: int) -> float:

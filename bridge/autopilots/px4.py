@@ -36,6 +36,7 @@ class PX4Strategy(AutopilotStrategy):
     offboard_mode = "OFFBOARD"
     hold_mode = "AUTO.LOITER"
     land_mode = "AUTO.LAND"
+    rtl_mode = "AUTO.RTL"
     # AUTO.LOITER: COM_OBL_RC_ACT's default after offboard loss; OFFBOARD: within COM_OF_LOSS_T of it
     takeover_modes = frozenset({"AUTO.LOITER", "OFFBOARD"})
     land_params = (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan)  # NaN = current position
@@ -54,6 +55,15 @@ class PX4Strategy(AutopilotStrategy):
         return {"GF_ACTION": self._FENCE_ACTIONS[action],
                 "GF_MAX_VER_DIST": min(max(max_alt_m, 0.1), 1000.0),
                 "GF_MAX_HOR_DIST": min(max(max_dist_m, 0.1), 10000.0)}
+
+    # COM_OBL_RC_ACT (v1.15 commander params): 0 Position, 1 Altitude, 2 Stabilized, 3 Return,
+    # 4 Land, 5 Hold, 6 Terminate, 7 Disarm. Hold, not the default Position: that needs a pilot,
+    # and AUTO.LOITER is what `formation fly --resume` takes over from.
+    _OBL_ACTIONS = {"land": 4, "hold": 5}
+
+    def coordinator_loss_params(self, action: str) -> dict[str, float]:
+        # COM_OF_LOSS_T: PX4's default 1 s without setpoints, whatever the vehicle had
+        return {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": self._OBL_ACTIONS[action]}
 
     # PX4 wants the stream running for a while before it accepts OFFBOARD (vehicle seconds).
     offboard_prestream_s = 1.0
