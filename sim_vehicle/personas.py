@@ -224,7 +224,7 @@ class PX4(Persona):
         _p("MPC_Z_VEL_MAX_DN", "f", 1.5, 0.5, 4.0, "m/s", "max descent rate"),
         _p("MPC_TILTMAX_AIR", "f", 20.0, 5.0, 89.0, "deg", "max tilt in air (~0.35 rad)"),
         _p("COM_OF_LOSS_T", "f", 1.0, 0.0, 60.0, "s", "offboard setpoint loss timeout"),
-        _p("COM_OBL_RC_ACT", "i", 0, 0, 5, "", "offboard loss action: 0-2,5 hold, 3 return, 4 land"),
+        _p("COM_OBL_RC_ACT", "i", 0, 0, 7, "", "offboard loss action: 0-2,5 hold, 3 return, 4 land, 6 terminate, 7 disarm"),
         _p("COM_DISARM_LAND", "f", 2.0, -1.0, 20.0, "s", "auto-disarm delay after landing (<0 off)"),
         _p("COM_DISARM_PRFLT", "f", 10.0, -1.0, 60.0, "s", "auto-disarm if no takeoff after arming (<0 off)"),
         _p("RTL_RETURN_ALT", "f", 30.0, 0.0, 150.0, "m", "return altitude above home"),
@@ -290,9 +290,10 @@ class PX4(Persona):
         return default_rel if math.isnan(param7) else param7 - home_alt_amsl
 
     def offboard_loss_actions(self, store):
-        # no RC in the simulator: position/altitude/manual fall back to hold
-        return _lookup((Action.HOLD, Action.HOLD, Action.HOLD, Action.RTL, Action.LAND, Action.HOLD),
-                       store.col("COM_OBL_RC_ACT"))
+        # no RC in the simulator: position/altitude/stabilized fall back to hold; disarming in the
+        # air (7) is a termination here as there
+        return _lookup((Action.HOLD, Action.HOLD, Action.HOLD, Action.RTL, Action.LAND, Action.HOLD,
+                        Action.TERMINATE, Action.TERMINATE), store.col("COM_OBL_RC_ACT"))
 
     def fence(self, store):
         alt = store.col("GF_MAX_VER_DIST")
@@ -343,7 +344,7 @@ class ArduPilot(Persona):
         _p("FENCE_ALT_MAX", "f", 100.0, 10.0, 1000.0, "m", "fence max altitude"),
         _p("FENCE_RADIUS", "f", 300.0, 30.0, 10000.0, "m", "fence radius around home"),
         _p("FENCE_ACTION", "i", 1, 0, 5, "", "0 report, 1 RTL, 2 land, 3 RTL, 4 brake, 5 RTL"),
-        _p("FS_GCS_ENABLE", "i", 0, 0, 5, "", "GCS heartbeat loss: 0 off, 1-4 RTL, 5 land"),
+        _p("FS_GCS_ENABLE", "i", 0, 0, 7, "", "GCS heartbeat loss: 0 off, 1-4 and 6 RTL, 5 land, 7 brake"),
         _p("FS_GCS_TIMEOUT", "f", 5.0, 2.0, 120.0, "s", "GCS heartbeat loss timeout"),
         _p("BATT_CAPACITY", "i", 5000, 100, 100000, "mAh", "battery capacity"),
         _p("SYSID_THISMAV", "i", 1, 1, 255, "", "system id (read only here)"),
@@ -410,7 +411,9 @@ class ArduPilot(Persona):
 
     def gcs_loss(self, store):
         en = store.col("FS_GCS_ENABLE")
-        act = _lookup((Action.NONE, Action.RTL, Action.RTL, Action.RTL, Action.RTL, Action.LAND), en)
+        # 3/4 SmartRTL and 6 DO_LAND_START fall back to RTL without a path or a mission
+        act = _lookup((Action.NONE, Action.RTL, Action.RTL, Action.RTL, Action.RTL, Action.LAND, Action.RTL,
+                       Action.HOLD), en)
         return np.where(en > 0, store.col("FS_GCS_TIMEOUT"), np.inf), act
 
     def disarm_delays(self, store, mode):
