@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -149,7 +150,9 @@ def _fault_args(sp) -> None:
 
 
 EXIT_CODES = """exit codes: 0 done (reached; --land-only: every vehicle down and disarmed), 1 the vehicles
-could not be flown or commanded, 2 bad config, 3 not reached, 4 not every vehicle landed and
+could not be flown or commanded (once any was armed: every armed one landed first), 2 bad config,
+or a vehicle, start slot, goal or obstacle beyond geofence.max_distance / max_altitude of the
+origin (nothing armed), 3 not reached, 4 not every vehicle landed and
 disarmed in time (after a mission that reached, --land-only, or a refused --resume), 5 --resume
 refused: a vehicle was on the ground or in a mode not to take over from (LAND, RTL, manual), so no
 formation was flown; the airborne ones were landed and every vehicle is disarmed"""
@@ -164,7 +167,7 @@ def _exit_code(report: dict) -> int:
 
 def cmd_fly(args) -> int:
     from bridge.fleet import TakeOverRefused
-    from mission.live import fly_over_links
+    from mission.live import BeyondBounds, fly_over_links
     scenario = _load(args)
     resume = "fly" if args.resume else "land" if args.land_only else None
     # its own default directory: a resumed flight must not overwrite the lost one's tlog
@@ -174,7 +177,11 @@ def cmd_fly(args) -> int:
         report = fly_over_links(scenario, out_dir, args.endpoint, spawned=False, speedup=args.speedup,
                                 backend=args.backend, overrides=_overrides(args),
                                 assemble_alt_m=None if args.no_assemble else args.assemble_alt,
-                                progress=Progress(scenario.duration_s, scenario.name), resume=resume)
+                                progress=Progress(scenario.duration_s, scenario.name), resume=resume,
+                                origin=args.origin, assemble_timeout_s=args.assemble_timeout)
+    except BeyondBounds as e:
+        print(f"formation: {e}", file=sys.stderr)
+        return 2
     except TakeOverRefused as e:
         print(f"formation: not resumed, no formation flown: {str(e)[:2000]}", file=sys.stderr)
         print(f"formation: landed vehicle(s) {e.landed}; " + (f"landing incomplete: {e.landing_error[:1000]}"
@@ -249,6 +256,27 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number (got {text!r})") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be > 0 (got {text!r})")
+    return value
+
+
+def _lat_lon_alt(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, alt = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be LAT,LON,ALT (got {text!r})") from None
+    if not (-90.0 < lat < 90.0 and -180.0 <= lon <= 180.0 and -1000.0 <= alt <= 10000.0):
+        raise argparse.ArgumentTypeError(f"must be lat in (-90, 90), lon in [-180, 180], alt in "
+                                         f"[-1000, 10000] m (got {text!r})")
+    return lat, lon, alt
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="formation", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -292,7 +320,12 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--speedup", type=float, default=1.0, help="the vehicles' sim speedup, if simulated (timeouts)")
     f.add_argument("--assemble-alt", type=float, default=5.0,
                    help="altitude above the start slots the vehicles assemble at [m]")
+    f.add_argument("--assemble-timeout", type=_positive, default=120.0, metavar="S",
+                   help="wall seconds each assembly phase may take before every vehicle is landed (default 120)")
     f.add_argument("--no-assemble", action="store_true", help="vehicles already stand on their slots")
+    f.add_argument("--origin", type=_lat_lon_alt, metavar="LAT,LON,ALT",
+                   help="the scenario frame's origin (deg, deg, m AMSL); default: the config's origin or "
+                        "sim.home, else the first vehicle's HOME_POSITION")
     restart = f.add_mutually_exclusive_group()
     restart.add_argument("--resume", action="store_true",
                          help="after a lost coordinator: take over vehicles holding in the air (PX4 AUTO.LOITER/OFFBOARD, "

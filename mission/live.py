@@ -6,6 +6,13 @@ the ground; ArduPilot: GUIDED + NAV_TAKEOFF) -> [fly: assemble onto the start sl
 the sidecar replay needs. The report's flight metrics are computed from the tlog (mission.replay),
 so `formation replay DIR/flight.tlog` gives the same numbers. Ctrl-C lands the vehicles first.
 
+`fly` flies about an origin (_origin: --origin, the config's, else the first vehicle's
+HOME_POSITION) and arms nothing unless every vehicle, start slot, goal and obstacle lies within
+the fence's bounds about it (BeyondBounds); it sets each vehicle's own reaction to a lost
+coordinator (failsafe.coordinator_lost). Once arming began, any error - a vehicle refusing,
+the assembly timing out, a link failing, Ctrl-C - lands every armed vehicle (its hold where LAND
+fails) and waits until they are disarmed before the error goes on.
+
 `fly --resume` replaces engage + assembly with LinkFleet.take_over (vehicles a lost coordinator
 left holding in the air: back to OFFBOARD/GUIDED, never armed) and flies the mission from where
 they are; `fly --land-only` only lands every armed vehicle.
@@ -26,11 +33,11 @@ from pathlib import Path
 import numpy as np
 
 from bridge.fault_proxy import FaultProxy, Impairment, Route
-from bridge.fleet import LinkFleet, TakeOverRefused, open_links
+from bridge.fleet import FleetError, LinkFleet, TakeOverRefused, open_links
 from bridge.link import LinkConfig, LinkError
 from bridge.tlog import TlogWriter, direction_of, read_tlog
 from mission.assembly import assign_slots, plan_assembly
-from mission.config import Scenario
+from mission.config import Scenario, beyond_bounds, fence_items
 from mission.coordinator import make_controller
 from mission.geofence import Geofence, SetpointFence
 from mission.launcher import PX4_LISTEN_OFFSET, SimVehicles
@@ -47,6 +54,10 @@ STALE_S = 0.75
 
 def _say(msg: str) -> None:
     print(f"formation: {msg}", file=sys.stderr, flush=True)
+
+
+class BeyondBounds(Exception):
+    """A vehicle or a mission item is beyond the fence's bounds about the origin; nothing was armed."""
 
 
 def setpoint_timing(tlog: Path, sysids: list[int], speedup: float) -> dict:
@@ -94,6 +105,90 @@ def _apply_fence(fleet: LinkFleet, scenario: Scenario) -> None:
         for name, value in params.items():
             link.set_param(name, value)
         link.note("geofence", ", ".join(f"{k}={v:g}" for k, v in params.items()))
+
+
+def _apply_coordinator_loss(fleet: LinkFleet, scenario: Scenario) -> None:
+    """Set what each vehicle does by itself once the coordinator is gone (failsafe.coordinator_lost)."""
+    action = scenario.failsafe.coordinator_lost
+    for link in fleet.links:
+        if not hasattr(link, "set_param"):  # the MAVSDK link has no parameter access
+            link.note("params_skipped", f"coordinator-loss action ({action}) left at the autopilot's")
+            continue
+        params = link.strategy.coordinator_loss_params(action)
+        for name, value in params.items():
+            link.set_param(name, value)
+        link.note("coordinator_lost", f"{action}: " + ", ".join(f"{k}={v:g}" for k, v in params.items()))
+
+
+def _origin(fleet: LinkFleet, scenario: Scenario, origin, spawned: bool) -> tuple[tuple, str]:
+    """The scenario frame's geodetic origin and where it came from."""
+    if spawned:
+        return scenario.sim.home, "sim.home (the built-in vehicles' home)"
+    if origin is not None:
+        return tuple(origin), "--origin"
+    if scenario.origin is not None:
+        return scenario.origin, f"{scenario.source} (origin / sim.home)"
+    first = fleet.links[0]   # the lowest system id
+    tel = first.wait_until(lambda t: np.all(np.isfinite(t.home_lla)), 10.0,
+                           "HOME_POSITION (the origin of the scenario frame)")
+    return tuple(float(v) for v in tel.home_lla), f"vehicle {first.sysid}'s HOME_POSITION"
+
+
+def _check_bounds(fleet: LinkFleet, scenario: Scenario, origin: tuple, slot_alt_m: float) -> None:
+    """BeyondBounds naming the first vehicle (where it is now) or mission item beyond the fence's
+    bounds about the origin (fence enabled or not): a wrong origin flies a fleet far away."""
+    items = [(f"vehicle {lk.sysid}", lk.telemetry().pos_enu + fleet.origins_enu[i]) for i, lk in enumerate(fleet.links)]
+    items += [(f"start {name}" if name.startswith("slot") else name, p) for name, p in fence_items(scenario, slot_alt_m)]
+    at = f"the origin ({origin[0]:.2f},{origin[1]:.2f},{origin[2]:.0f})"
+    for name, point in items:
+        beyond = beyond_bounds(scenario.geofence, point)
+        if beyond is not None:
+            raise BeyondBounds(f"{name} is {beyond.replace('the origin', at, 1)}; nothing armed")
+
+
+def _hold_instead(link, land_error: Exception) -> str:
+    """Where LAND failed: the autopilot's hold, else its RTL (said on stderr); returns what was done."""
+    strategy = link.strategy
+    tries = [(strategy.hold_mode, link.hold)]
+    if hasattr(link, "set_mode"):   # the MAVSDK link has hold() but no mode by name
+        tries.append((strategy.rtl_mode, lambda: link.set_mode(strategy.rtl_mode)))
+    error = land_error
+    for mode, switch in tries:
+        try:
+            switch()
+        except Exception as e:   # tried in turn; the last one is reported
+            error = e
+            continue
+        link.stop_streaming()
+        _say(f"vehicle {link.sysid}: LAND failed ({str(land_error)[:200]}): switched to {mode} instead")
+        return f"LAND failed, {mode} instead"
+    return f"LAND and {' and '.join(m for m, _ in tries)} failed ({str(error)[:200]})"
+
+
+def _land_after_error(fleet: LinkFleet, speedup: float, error: BaseException) -> None:
+    """No error once arming began leaves a vehicle without a plan: LAND every armed one (its hold
+    where LAND fails) and wait until each is disarmed; one line per vehicle says what was done."""
+    why = "interrupted" if isinstance(error, KeyboardInterrupt) else f"{str(error)[:300] or type(error).__name__}"
+    _say(f"{why}; landing every armed vehicle")
+    done = {lk.sysid: "LAND" if lk.telemetry().armed else "was not armed" for lk in fleet.links}
+    for i, link in enumerate(fleet.links):
+        if fleet.released[i]:
+            done[link.sysid] = f"left to its own failsafe ({link.telemetry().mode})"
+        elif link.lost:
+            done[link.sysid] = "silent: not commanded"
+    try:
+        fleet.land_all()
+    except FleetError as e:
+        for link in fleet.links:
+            if link.sysid in e.failures:
+                done[link.sysid] = _hold_instead(link, e.failures[link.sysid])
+    try:
+        fleet.wait_disarmed(timeout_s=max(60.0, 120.0 / speedup))
+    except LinkError:
+        pass   # the lines below say which vehicles are still armed
+    for link in fleet.links:
+        tel = link.telemetry()
+        _say(f"vehicle {link.sysid}: {done[link.sysid]}; " + (f"still armed in {tel.mode}" if tel.armed else "disarmed"))
 
 
 def _assemble(fleet: LinkFleet, scenario: Scenario, altitude_m: float, layer_spacing_m: float,
@@ -155,10 +250,12 @@ def _land(fleet: LinkFleet, speedup: float, command: bool = True) -> str | None:
 
 def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, spawned: bool,
                    speedup: float, backend: str, overrides: dict, link_cfg: LinkConfig = LinkConfig(),
-                   assemble_alt_m: float | None = None, progress=None, resume: str | None = None) -> dict:
+                   assemble_alt_m: float | None = None, progress=None, resume: str | None = None,
+                   origin: tuple | None = None, assemble_timeout_s: float = 120.0) -> dict:
     """resume=None: engage from the ground; "fly": take the vehicles over in the air and fly the
     mission (TakeOverRefused, after landing the airborne ones, if not every vehicle can be taken);
-    "land": land every armed vehicle and return {"landed": sysids, "landing_error": ...}."""
+    "land": land every armed vehicle and return {"landed": sysids, "landing_error": ...}.
+    origin: (lat, lon, alt) of the scenario frame (--origin), before the config's (see _origin)."""
     if resume not in (None, "fly", "land"):
         raise ValueError(f"resume must be None, 'fly' or 'land', got {resume!r}")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -166,23 +263,34 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
     n = scenario.vehicles.count
     if scenario.security.signing_key is not None and link_cfg.signing_key is None:
         link_cfg = dataclasses.replace(link_cfg, signing_key=scenario.security.signing_key)
+    # ArduPilot's GCS failsafe (FS_GCS_TIMEOUT) counts in the vehicle's time: one heartbeat per
+    # vehicle second at any sim speedup
+    link_cfg = dataclasses.replace(link_cfg, gcs_heartbeat_hz=max(link_cfg.gcs_heartbeat_hz, speedup))
     with TlogWriter(tlog_path) as tlog:
         _say(f"connecting to {n} vehicle(s) on {', '.join(endpoints[:3])}{' ...' if len(endpoints) > 3 else ''}")
         links = open_links(endpoints, n, backend=backend, cfg=link_cfg, tlog=tlog)
         # A coordinator more than two cycles behind its vehicles steers on their latest instant
         # instead of replaying the backlog: stale setpoints would reach the vehicles in a burst.
         fleet = LinkFleet(links, spawn_enu=scenario.vehicles.spawn if spawned else None,
-                          home_lla=scenario.sim.home, max_lag_s=2.0 / scenario.rate_hz,
-                          stale_s=STALE_S)
+                          max_lag_s=2.0 / scenario.rate_hz, stale_s=STALE_S)
+        rescue = False   # set once arming begins: from then on an error lands every armed vehicle
         try:
             fleet.wait_ready(rate_hz=max(link_cfg.stream_rate_hz, scenario.rate_hz))
             if resume == "land":
                 armed = [lk.sysid for lk in fleet.links if lk.telemetry().armed]
                 _say(f"landing vehicle(s) {armed}" if armed else "no vehicle armed: nothing to land")
                 return {"landed": armed, "landing_error": _land(fleet, speedup), "tlog": tlog_path.name}
+            origin, origin_from = _origin(fleet, scenario, origin, spawned)
+            _say(f"origin {origin[0]:.7f},{origin[1]:.7f},{origin[2]:.2f} from {origin_from}")
+            fleet.home_lla = origin
             fleet.align()
+            assembling = assemble_alt_m is not None and resume is None
+            _check_bounds(fleet, scenario, origin, assemble_alt_m if assembling else 0.0)
             _apply_onboard_limits(fleet, scenario)
             _apply_fence(fleet, scenario)
+            if not spawned:   # `run`'s built-in vehicles keep the simulator's (hold; after an outage the coordinator lands them)
+                _apply_coordinator_loss(fleet, scenario)
+            rescue = True
             if resume == "fly":
                 _say("vehicles ready; taking over (offboard/guided from their hold in the air, no arming)")
                 try:
@@ -196,9 +304,10 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
             else:
                 _say("vehicles ready; engaging (arm + offboard/guided)")
                 fleet.engage(takeoff_alt_m=2.0)
-            if assemble_alt_m is not None and resume is None:
+            if assembling:
                 fleet.start_clock()
-                scenario = _assemble(fleet, scenario, assemble_alt_m, layer_spacing_m=2.0, timeout_s=120.0)
+                scenario = _assemble(fleet, scenario, assemble_alt_m, layer_spacing_m=2.0,
+                                     timeout_s=assemble_timeout_s)
             fleet.start_clock()
             meta = FlightMeta(config=scenario.source, overrides=overrides, sysids=fleet.sysids,
                               origins_enu=fleet.origins_enu.tolist(), t0_boot_s=fleet.t0_boot_s.tolist(),
@@ -227,6 +336,10 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
             meta = dataclasses.replace(meta, events=fleet.events() + meta.events)
             meta.save(meta_path_for(tlog_path))
             link_stats = fleet.link_stats()
+        except BaseException as e:
+            if rescue and not isinstance(e, TakeOverRefused):   # a refused take-over landed its own
+                _land_after_error(fleet, speedup, e)
+            raise
         finally:
             fleet.close()
     traj = trajectory_from_tlog(tlog_path, meta)
@@ -244,6 +357,7 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
                      "requested_speedup": speedup,
                      "held": bool(wall > 0 and mission_s / wall >= 0.95 * speedup)},
         "tlog": tlog_path.name,
+        "origin": {"lla": list(origin), "from": origin_from},
         "landing_error": landing_error,
     }
     if interrupted:
