@@ -1,0 +1,143 @@
+"""`formation fly` never arms a fleet set up about the wrong origin, and never leaves an armed one
+without a plan. Three sim-vehicles (speedup 5) per test, watched by a pymavlink ground station
+(MavClient, system id 250, on the vehicles' listen ports) that reads their heartbeats throughout.
+
+- far origin: ArduPilot-persona vehicles at ArduPilot SITL's home (-35.36, 149.17), a config
+  whose sim.home is PX4's Zurich: exit 2, one line naming vehicle 1 and its distance, nothing
+  armed (no ARM command sent, every heartbeat disarmed);
+- origin from the vehicles: PX4-persona vehicles there and triangle.yaml (no home): the origin is
+  vehicle 1's HOME_POSITION, said at start; the fleet assembles and flies (cut at 3 s, so exit 3);
+- an error after arming: the assembly times out (ArduPilot, --assemble-timeout 0.5 s) or Ctrl-C
+  mid-assembly (PX4): every vehicle that was in the air is landed and disarmed when `fly` exits
+  (1 and 130), and stderr says per vehicle what was done.
+"""
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+
+from bridge.autopilots import strategy_for
+from bridge.tlog import direction_of, read_tlog
+from simproc import start_sim, watch_vehicles
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[2]
+TRIANGLE = REPO / "configs" / "triangle.yaml"
+SPEEDUP = 5.0
+ARDUPILOT_HOME = "-35.363262,149.165237,584"   # ArduPilot SITL's default home (CMAC, Canberra)
+mav = mavutil.mavlink
+
+
+def fly(config, sim, *args: str, out: Path) -> subprocess.Popen:
+    endpoints = [a for i in range(3) for a in ("--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}")]
+    return subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", str(config), *endpoints,
+                             "--speedup", str(SPEEDUP), "--out", str(out), *args],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+class Watch:
+    """Every heartbeat's armed flag and the highest altitude seen, per vehicle, while pumping."""
+
+    def __init__(self, clients):
+        self.clients = clients
+        self.armed_ever = [False] * len(clients)
+        self.peak_alt = [0.0] * len(clients)
+
+    def pump(self, wall_s: float = 0.01) -> None:
+        for i, c in enumerate(self.clients):
+            c.pump(wall_s)
+            self.armed_ever[i] |= c.armed()
+            self.peak_alt[i] = max(self.peak_alt[i], -c.latest["LOCAL_POSITION_NED"].z)
+
+    def until(self, pred, what: str, wall_s: float) -> None:
+        end = time.monotonic() + wall_s
+        while not pred():
+            assert time.monotonic() < end, f"{what} not within {wall_s:g} s wall"
+            self.pump()
+
+    def finish(self, proc: subprocess.Popen, wall_s: float = 120.0) -> tuple[str, str]:
+        """Wait for `fly` while reading the vehicles (their sockets must not fill), then read the
+        heartbeats the vehicles sent after it exited."""
+        self.until(lambda: proc.poll() is not None, "formation fly exiting", wall_s)
+        out, err = proc.communicate()
+        for c in self.clients:
+            c.latest.pop("HEARTBEAT", None)
+        self.until(lambda: all("HEARTBEAT" in c.latest for c in self.clients), "a heartbeat after the exit", 10.0)
+        return out, err
+
+
+def test_far_origin_exits_2_with_nothing_armed(tmp_path):
+    config = tmp_path / "zurich_triangle.yaml"
+    config.write_text(TRIANGLE.read_text() + "sim: {home: [47.397742, 8.545594, 488]}\n")
+    with start_sim(count=3, persona="ardupilot", speedup=SPEEDUP, extra=("--home", ARDUPILOT_HOME)) as sim, \
+            watch_vehicles(sim, 3) as clients:
+        watch = Watch(clients)
+        out, err = watch.finish(fly(config, sim, out=tmp_path / "out"))
+    refusal = [line for line in err.splitlines() if "nothing armed" in line]
+    assert len(refusal) == 1 and refusal[0] == err.strip().splitlines()[-1], err
+    assert refusal[0].startswith("formation: vehicle 1 is "), err
+    assert "m from the origin (47.40,8.55,488) - beyond geofence.max_distance 1000 m; nothing armed" in refusal[0]
+    assert int(refusal[0].split()[4]) > 16_000_000       # Canberra to Zurich, 16,500 km
+    assert not any(watch.armed_ever), "a vehicle was armed"
+    sent = [r.msg for r in read_tlog(tmp_path / "out" / "flight.tlog", types={"COMMAND_LONG"})
+            if direction_of(r.msg) == "out"]
+    assert not [m for m in sent if m.command in (mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_DO_SET_MODE,
+                                                 mav.MAV_CMD_NAV_TAKEOFF)], sent
+
+
+def test_origin_from_the_first_vehicles_home(tmp_path):
+    out = tmp_path / "out"
+    with start_sim(count=3, persona="px4", speedup=SPEEDUP, extra=("--home", ARDUPILOT_HOME)) as sim, \
+            watch_vehicles(sim, 3) as clients:
+        watch = Watch(clients)
+        home = clients[0].latest.get("HOME_POSITION") or clients[0].wait(
+            lambda: clients[0].latest.get("HOME_POSITION"), "vehicle 1's HOME_POSITION")
+        proc = fly(TRIANGLE, sim, "--duration", "3", out=out)
+        _, err = watch.finish(proc)
+    assert proc.returncode == 3, err[-3000:]       # cut short of the goal at 3 s, landed and disarmed
+    said = [line for line in err.splitlines() if line.startswith("formation: origin ")]
+    assert len(said) == 1 and said[0].endswith("from vehicle 1's HOME_POSITION"), err[-3000:]
+    report = json.loads((out / "report.json").read_text())
+    lat, lon, alt = report["origin"]["lla"]
+    assert report["origin"]["from"] == "vehicle 1's HOME_POSITION"
+    assert (lat, lon, alt) == pytest.approx((home.latitude * 1e-7, home.longitude * 1e-7, home.altitude * 1e-3),
+                                            abs=1e-6)
+    assert report["landing_error"] is None and all(watch.armed_ever) and min(watch.peak_alt) > 4.0
+    assert not any(c.armed() for c in clients)
+
+
+@pytest.mark.parametrize("persona,how,code", [("ardupilot", "assembly timeout", 1), ("px4", "Ctrl-C", 130)])
+def test_an_error_after_arming_lands_every_vehicle(tmp_path, persona, how, code):
+    spawn = [a for p in ("0,0,0", "3,0,0", "6,0,0") for a in ("--spawn", p)]   # in a row, off the slots
+    with start_sim(count=3, persona=persona, speedup=SPEEDUP, extra=spawn) as sim, \
+            watch_vehicles(sim, 3) as clients:
+        watch = Watch(clients)
+        if how == "assembly timeout":
+            proc = fly(TRIANGLE, sim, "--assemble-timeout", "0.5", out=tmp_path)
+        else:
+            proc = fly(TRIANGLE, sim, out=tmp_path)
+            # mid-assembly: every vehicle in the air, the first phase under way
+            watch.until(lambda: min(watch.peak_alt) > 3.0 or proc.poll() is not None, "the climb", 60.0)
+            proc.send_signal(signal.SIGINT)
+        _, err = watch.finish(proc)
+    assert proc.returncode == code, err[-3000:]
+    strategy = strategy_for(clients[0].latest["HEARTBEAT"].autopilot, 1)
+    assert all(watch.armed_ever) and min(watch.peak_alt) > 1.0, watch.peak_alt
+    # every vehicle down and disarmed when `fly` exits
+    assert not any(c.armed() for c in clients), [strategy.decode_mode(c.latest["HEARTBEAT"].base_mode,
+                                                                      c.latest["HEARTBEAT"].custom_mode)
+                                                 for c in clients]
+    assert all(-c.latest["LOCAL_POSITION_NED"].z < 0.3 for c in clients)
+    assert ("interrupted; landing every armed vehicle" if how == "Ctrl-C"
+            else "not reached within 0.5 s") in err, err[-3000:]
+    for sysid in (1, 2, 3):
+        assert f"formation: vehicle {sysid}: LAND; disarmed" in err, err[-3000:]
+    lands = {r.msg.target_system for r in read_tlog(tmp_path / "flight.tlog", types={"COMMAND_LONG"})
+             if direction_of(r.msg) == "out" and r.msg.command == mav.MAV_CMD_NAV_LAND}
+    assert lands == {1, 2, 3}
