@@ -1,22 +1,22 @@
 """The coordinator lost mid-flight: `formation fly` killed with SIGKILL while the formation climbs.
 
-Three PX4-persona sim-vehicles (speedup 4) stand on configs/triangle.yaml's start slots;
-`formation fly --no-assemble` flies them; a separate pymavlink ground station (MavClient, on the
-vehicles' listen ports, system id 250) watches. Once every vehicle is above 5 m the coordinator is
-killed. Then, in vehicle time (time_boot_ms): every vehicle leaves OFFBOARD within
-COM_OF_LOSS_T + 0.5 s of the last setpoint it was sent, lands and disarms - none keeps flying.
+Three sim-vehicles (speedup 4, PX4 and ArduPilot personas) stand on configs/triangle.yaml's start
+slots; `formation fly --no-assemble` flies them with the default `failsafe.coordinator_lost: land`;
+a separate pymavlink ground station (MavClient, on the vehicles' listen ports, system id 250)
+watches. Once every vehicle is above 5 m the coordinator is killed. Then, in vehicle time
+(time_boot_ms), every vehicle leaves OFFBOARD/GUIDED for its land mode on its own, lands and
+disarms - none keeps flying:
 
-PX4's offboard-loss action is COM_OBL_RC_ACT; its default (0, like 1, 2 and 5 without RC) is
-*hold*, and the PX4 persona's AUTO.LOITER hovers until the battery is empty, as PX4 does. A
-formation must come down when its coordinator is gone, so the test sets COM_OBL_RC_ACT = 4 (land)
-on every vehicle before the flight, as an operator of this stack should (see the README).
+- PX4: within COM_OF_LOSS_T (1 s) + 0.5 s of the last setpoint it was sent (COM_OBL_RC_ACT = 4,
+  set by `fly`; PX4's default 0 hovers until the battery is empty);
+- ArduPilot: GUIDED holds a position target for ever, so its GCS failsafe lands it
+  FS_GCS_TIMEOUT (5 s) after the last ground-station HEARTBEAT (FS_GCS_ENABLE = 5, set by `fly`).
 
 The tlog written up to the kill (flushed per record) stays readable and replays.
 """
 import json
 import os
 import signal
-import struct
 import subprocess
 import sys
 import time
@@ -25,6 +25,7 @@ from pathlib import Path
 import pytest
 from pymavlink import mavutil
 
+from bridge.autopilots import ArduCopterStrategy, PX4Strategy
 from bridge.tlog import direction_of, read_tlog
 from simproc import MavClient, start_sim, watch_vehicles
 
@@ -34,46 +35,29 @@ REPO = Path(__file__).resolve().parents[2]
 TRIANGLE = str(REPO / "configs" / "triangle.yaml")
 SPEEDUP = 4.0
 SLOTS = ("0,4,0", "4,4,0", "4,0,0")      # triangle.yaml's vehicles.spawn (ENU)
-COM_OF_LOSS_T = 1.0                     # the PX4 persona's default
-LAND = 4                                # COM_OBL_RC_ACT: 4 = land
 AIRBORNE_M = 5.0
 mav = mavutil.mavlink
+# per persona: the strategy, what stops (setpoints / GCS heartbeats) and how long the vehicle waits
+# for them (COM_OF_LOSS_T / FS_GCS_TIMEOUT, both set by `fly`), its STATUSTEXT then, and its final
+# landing speed (MPC_LAND_SPEED / LAND_SPEED, the personas' defaults)
+PERSONAS = {
+    "px4": (PX4Strategy(), "SET_POSITION_TARGET_LOCAL_NED", 1.0, "offboard setpoints lost", 0.7),
+    "ardupilot": (ArduCopterStrategy(), "HEARTBEAT", 5.0, "GCS lost", 0.5),
+}
 
 
-def set_px4_int_param(client: MavClient, name: str, value: int) -> None:
-    """PARAM_SET of a PX4 INT32 parameter (bytewise encoding), confirmed by the PARAM_VALUE echo."""
-    raw = struct.unpack("<f", struct.pack("<i", value))[0]
-    client.latest.pop("PARAM_VALUE", None)
+@pytest.mark.parametrize("persona", PERSONAS)
+def test_killed_coordinator_vehicles_fail_safe_and_land(tmp_path, persona):
+    strategy, stream, loss_t, text, land_speed = PERSONAS[persona]
 
-    def echoed():
-        m = client.latest.get("PARAM_VALUE")
-        return m is not None and m.param_id == name and struct.unpack("<i", struct.pack("<f", m.param_value))[0] == value
-    for _ in range(5):
-        client.mav.param_set_send(client.target_system, 1, name.encode(), raw, mav.MAV_PARAM_TYPE_INT32)
-        try:
-            client.wait(echoed, f"{name}={value} echoed", wall_timeout=1.0)
-            return
-        except AssertionError:
-            continue
-    raise AssertionError(f"{name} not set to {value}")
-
-
-def mode_of(client: MavClient) -> str:
-    hb = client.latest.get("HEARTBEAT")
-    if hb is None:
-        return "UNKNOWN"
-    main, sub = (hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF
-    return {6: "OFFBOARD", 3: "POSCTL"}.get(main) or {(4, 3): "AUTO.LOITER", (4, 6): "AUTO.LAND",
-                                                      (4, 5): "AUTO.RTL"}.get((main, sub), f"{main}/{sub}")
-
-
-def test_killed_coordinator_vehicles_fail_safe_and_land(tmp_path):
+    def mode_of(client: MavClient) -> str:
+        hb = client.latest.get("HEARTBEAT")
+        return "UNKNOWN" if hb is None else strategy.decode_mode(hb.base_mode, hb.custom_mode)
     out = tmp_path / "fly"
     wall0 = time.monotonic()
     extra = [a for s in SLOTS for a in ("--spawn", s)]
-    with start_sim(count=3, persona="px4", speedup=SPEEDUP, extra=extra) as sim, watch_vehicles(sim, 3) as clients:
+    with start_sim(count=3, persona=persona, speedup=SPEEDUP, extra=extra) as sim, watch_vehicles(sim, 3) as clients:
         for c in clients:
-            set_px4_int_param(c, "COM_OBL_RC_ACT", LAND)
             # HEARTBEAT at 20 Hz (vehicle time), so the mode change is timed to 50 ms
             c.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_HEARTBEAT, 50_000,
                       expect=mav.MAV_RESULT_ACCEPTED)
@@ -93,7 +77,7 @@ def test_killed_coordinator_vehicles_fail_safe_and_land(tmp_path):
                 assert time.monotonic() < end, "vehicles not airborne within 60 s wall"
                 for c in clients:
                     c.pump(0.01)
-            assert all(mode_of(c) == "OFFBOARD" for c in clients)
+            assert all(mode_of(c) == strategy.offboard_mode for c in clients)
             os.kill(proc.pid, signal.SIGKILL)
             kill_clock = [c.t for c in clients]
             proc.wait(timeout=10)
@@ -108,24 +92,29 @@ def test_killed_coordinator_vehicles_fail_safe_and_land(tmp_path):
         touched = [None] * 3
         disarmed = [None] * 3
         peak_alt = list(kill_alt)
-        end = time.monotonic() + 45.0
+        end = time.monotonic() + 90.0     # a loaded machine runs the sims slower than SPEEDUP
         while not all(disarmed):
-            assert time.monotonic() < end, f"not all disarmed: {disarmed}, modes {[mode_of(c) for c in clients]}"
+            assert time.monotonic() < end, (f"not all disarmed: {disarmed}, modes {[mode_of(c) for c in clients]}, "
+                                            f"altitudes {[round(-c.latest['LOCAL_POSITION_NED'].z, 2) for c in clients]}, "
+                                            f"peaks {peak_alt}, left at {left_offboard}, clock {[c.t for c in clients]}")
             for i, c in enumerate(clients):
                 c.pump(0.005)
                 peak_alt[i] = max(peak_alt[i], -c.latest["LOCAL_POSITION_NED"].z)
-                if left_offboard[i] is None and mode_of(c) != "OFFBOARD":
+                if left_offboard[i] is None and mode_of(c) != strategy.offboard_mode:
                     left_offboard[i] = (c.t, mode_of(c))
                 ext = c.latest.get("EXTENDED_SYS_STATE")
                 if touched[i] is None and ext is not None and ext.landed_state == mav.MAV_LANDED_STATE_ON_GROUND:
                     touched[i] = c.t
                 if disarmed[i] is None and not c.armed():
                     disarmed[i] = c.t
+                    # ArduPilot disarms at touchdown in LAND, maybe before its next landed state
+                    touched[i] = touched[i] if touched[i] is not None else c.t
                     assert -c.latest["LOCAL_POSITION_NED"].z < 0.3, "disarmed in the air"
         texts = [list(c.texts) for c in clients]
 
-    # the last setpoint each vehicle was sent, in its clock: the tlog (flushed per record) pairs
-    # each outgoing setpoint with the latest telemetry from that vehicle before it
+    # the last setpoint (PX4) or GCS heartbeat (ArduPilot, to every vehicle) each vehicle was sent,
+    # in its clock: the tlog (flushed per record) pairs each outgoing message with the latest
+    # telemetry from that vehicle before it
     meta = json.loads((out / "flight.json").read_text())
     assert meta["t_end_s"] is None                    # written at mission start, never finished
     clock = {}
@@ -134,8 +123,10 @@ def test_killed_coordinator_vehicles_fail_safe_and_land(tmp_path):
         m = rec.msg
         if direction_of(m) == "in" and hasattr(m, "time_boot_ms"):
             clock[m.get_srcSystem()] = m.time_boot_ms * 1e-3
-        elif m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and m.target_system in clock:
-            last_sp[m.target_system] = clock[m.target_system]
+        elif direction_of(m) == "out" and m.get_type() == stream:
+            for sysid in [m.target_system] if stream != "HEARTBEAT" else list(clock):
+                if sysid in clock:
+                    last_sp[sysid] = clock[sysid]
     figures = []
     for i in range(3):
         sysid = i + 1
@@ -145,16 +136,16 @@ def test_killed_coordinator_vehicles_fail_safe_and_land(tmp_path):
                         "kill_clock_s": kill_clock[i], "failsafe_after_s": round(delay, 3), "mode": mode,
                         "touchdown_after_s": round(touched[i] - t_fs, 2) if touched[i] else None,
                         "disarmed_after_s": round(disarmed[i] - t_fs, 2)})
-    print("coordinator loss:", json.dumps(figures), f"wall {time.monotonic() - wall0:.1f} s")
+    print(f"coordinator loss ({persona}):", json.dumps(figures), f"wall {time.monotonic() - wall0:.1f} s")
     for f, t in zip(figures, texts):
         assert f["last_setpoint_s"] <= f["kill_clock_s"] + 0.1
-        # failsafe no earlier than COM_OF_LOSS_T and within COM_OF_LOSS_T + 0.5 s of the last setpoint
-        assert COM_OF_LOSS_T - 0.1 <= f["failsafe_after_s"] <= COM_OF_LOSS_T + 0.5, figures
-        assert f["mode"] == "AUTO.LAND", figures
-        assert any("offboard setpoints lost" in x for x in t), t
-        # it came down from where its climb took it (landing at MPC_LAND_SPEED 0.7 m/s, plus
-        # braking the climb and the land detector) and disarmed (COM_DISARM_LAND 2 s)
-        assert f["touchdown_after_s"] is not None and f["touchdown_after_s"] <= f["peak_alt_m"] / 0.7 + 5.0, figures
+        # failsafe no earlier than the vehicle's timeout and within 0.5 s more of the last message
+        assert loss_t - 0.1 <= f["failsafe_after_s"] <= loss_t + 0.5, figures
+        assert f["mode"] == strategy.land_mode, figures
+        assert any(text in x for x in t), t
+        # it came down from where its climb took it (the final landing speed, plus braking the
+        # climb and the land detector) and disarmed
+        assert f["touchdown_after_s"] is not None and f["touchdown_after_s"] <= f["peak_alt_m"] / land_speed + 5.0, figures
         assert f["disarmed_after_s"] >= f["touchdown_after_s"]
 
     # the tlog up to the kill replays: a report with samples, marked incomplete
