@@ -1,7 +1,8 @@
 """A restarted coordinator takes over airborne vehicles (`formation fly --resume`), or lands them.
 
-One set of three PX4-persona sim-vehicles (speedup 4, triangle.yaml's start slots, default
-COM_OBL_RC_ACT: hold after offboard loss) serves every test; a pymavlink ground station
+One set of three PX4-persona sim-vehicles (speedup 4, triangle.yaml's start slots) serves every
+test, flown with triangle.yaml plus `failsafe: {coordinator_lost: hold}` (`formation fly` sets
+COM_OBL_RC_ACT = 5 on each vehicle: hold after offboard loss, for a restart to take over); a pymavlink ground station
 (MavClient, system id 250, on the vehicles' listen ports) watches them and, for the short tests,
 puts them in the air itself (arm + NAV_TAKEOFF: AUTO.LOITER at MIS_TAKEOFF_ALT).
 
@@ -59,16 +60,18 @@ def pump_until(clients, pred, what: str, wall_s: float = 60.0):
 
 
 @pytest.fixture(scope="module")
-def sim():
+def sim(tmp_path_factory):
+    hold = tmp_path_factory.mktemp("config") / "triangle_hold.yaml"
+    hold.write_text(Path(TRIANGLE).read_text() + "failsafe: {coordinator_lost: hold}\n")
     extra = [a for s in SLOTS for a in ("--spawn", s)]
     with start_sim(count=3, persona="px4", speedup=SPEEDUP, extra=extra) as proc, \
             watch_vehicles(proc, 3, need=("LOCAL_POSITION_NED", "HEARTBEAT", "EXTENDED_SYS_STATE")) as clients:
         endpoints = [a for i in range(3) for a in ("--endpoint", f"udpin:127.0.0.1:{proc.send_port(i)}")]
-        yield clients, endpoints
+        yield clients, endpoints, hold
 
 
-def formation(*args: str, out: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", TRIANGLE, "--speedup", str(SPEEDUP),
+def formation(config: Path, *args: str, out: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", str(config), "--speedup", str(SPEEDUP),
                              *args, "--out", str(out)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
 
@@ -105,9 +108,9 @@ def commands_sent(records) -> list:
 
 
 def test_resume_takes_over_hovering_vehicles_and_flies_the_mission(sim, tmp_path):
-    clients, endpoints = sim
+    clients, endpoints, config = sim
     wall0 = time.monotonic()
-    first = formation("--no-assemble", *endpoints, out=tmp_path / "lost")
+    first = formation(config, "--no-assemble", *endpoints, out=tmp_path / "lost")
     try:
         def climbing():
             assert first.poll() is None, first.stdout.read()[-3000:]
@@ -121,7 +124,7 @@ def test_resume_takes_over_hovering_vehicles_and_flies_the_mission(sim, tmp_path
             first.kill()
             first.wait()
     wall_kill = time.monotonic()
-    # PX4's default offboard-loss action: hold, hovering (until the battery runs out)
+    # coordinator_lost: hold - PX4's offboard-loss hold, hovering (until the battery runs out)
     pump_until(clients, lambda: all(mode_of(c) == "AUTO.LOITER" for c in clients), "the failsafe hold", 10.0)
     assert all(c.armed() and alt_of(c) > KILL_ALT_M - 1.0 for c in clients), [alt_of(c) for c in clients]
     assert all(c.latest["EXTENDED_SYS_STATE"].landed_state == mav.MAV_LANDED_STATE_IN_AIR for c in clients)
@@ -129,7 +132,7 @@ def test_resume_takes_over_hovering_vehicles_and_flies_the_mission(sim, tmp_path
 
     wall_resume, epoch_resume = time.monotonic(), time.time()
     out = tmp_path / "resumed"
-    resumed = formation("--resume", *endpoints, out=out)
+    resumed = formation(config, "--resume", *endpoints, out=out)
     output = finish(resumed, clients)
     wall_done = time.monotonic()
     assert resumed.returncode == 0, output[-3000:]
@@ -179,11 +182,11 @@ def test_resume_takes_over_hovering_vehicles_and_flies_the_mission(sim, tmp_path
 
 
 def test_resume_with_a_vehicle_on_the_ground_lands_the_others(sim, tmp_path):
-    clients, endpoints = sim
+    clients, endpoints, config = sim
     flying, grounded = clients[:2], clients[2]
     take_off(flying)
     assert not grounded.armed()
-    proc = formation("--resume", *endpoints, out=tmp_path)
+    proc = formation(config, "--resume", *endpoints, out=tmp_path)
     output = finish(proc, clients)
     assert proc.returncode == 5, output[-3000:]
     assert "vehicle 3: disarmed" in output and "landed vehicle(s) [1, 2]" in output, output[-3000:]
@@ -196,9 +199,9 @@ def test_resume_with_a_vehicle_on_the_ground_lands_the_others(sim, tmp_path):
 
 
 def test_land_only_lands_airborne_vehicles(sim, tmp_path):
-    clients, endpoints = sim
+    clients, endpoints, config = sim
     take_off(clients)
-    proc = formation("--land-only", *endpoints, out=tmp_path)
+    proc = formation(config, "--land-only", *endpoints, out=tmp_path)
     output = finish(proc, clients)
     assert proc.returncode == 0, output[-3000:]
     assert "landed [1, 2, 3]: every vehicle disarmed" in output, output[-3000:]
