@@ -178,7 +178,8 @@ def cmd_fly(args) -> int:
                                 backend=args.backend, overrides=_overrides(args),
                                 assemble_alt_m=None if args.no_assemble else args.assemble_alt,
                                 progress=Progress(scenario.duration_s, scenario.name), resume=resume,
-                                origin=args.origin, assemble_timeout_s=args.assemble_timeout)
+                                ready_timeout_s=args.ready_timeout, origin=args.origin,
+                                assemble_timeout_s=args.assemble_timeout)
     except BeyondBounds as e:
         print(f"formation: {e}", file=sys.stderr)
         return 2
@@ -318,6 +319,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--out", help="output directory (default out/<scenario>-fly, -resume, -land)")
     f.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink", help="link implementation")
     f.add_argument("--speedup", type=float, default=1.0, help="the vehicles' sim speedup, if simulated (timeouts)")
+    f.add_argument("--ready-timeout", type=float, default=180.0, metavar="S",
+                   help="wall seconds to wait for every vehicle's position estimate, home and pre-arm checks "
+                        "(real autopilots: ArduCopter ~40 s after boot, PX4 ~30 s); default 180")
     f.add_argument("--assemble-alt", type=float, default=5.0,
                    help="altitude above the start slots the vehicles assemble at [m]")
     f.add_argument("--assemble-timeout", type=_positive, default=120.0, metavar="S",

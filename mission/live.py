@@ -251,7 +251,8 @@ def _land(fleet: LinkFleet, speedup: float, command: bool = True) -> str | None:
 def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, spawned: bool,
                    speedup: float, backend: str, overrides: dict, link_cfg: LinkConfig = LinkConfig(),
                    assemble_alt_m: float | None = None, progress=None, resume: str | None = None,
-                   origin: tuple | None = None, assemble_timeout_s: float = 120.0) -> dict:
+                   ready_timeout_s: float = 30.0, origin: tuple | None = None,
+                   assemble_timeout_s: float = 120.0) -> dict:
     """resume=None: engage from the ground; "fly": take the vehicles over in the air and fly the
     mission (TakeOverRefused, after landing the airborne ones, if not every vehicle can be taken);
     "land": land every armed vehicle and return {"landed": sysids, "landing_error": ...}.
@@ -261,6 +262,8 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
     out_dir.mkdir(parents=True, exist_ok=True)
     tlog_path = out_dir / "flight.tlog"
     n = scenario.vehicles.count
+    # an autopilot still settling (TEMPORARILY_REJECTED) is asked again as long as we wait for it
+    link_cfg = dataclasses.replace(link_cfg, busy_retry_s=max(link_cfg.busy_retry_s, ready_timeout_s))
     if scenario.security.signing_key is not None and link_cfg.signing_key is None:
         link_cfg = dataclasses.replace(link_cfg, signing_key=scenario.security.signing_key)
     # ArduPilot's GCS failsafe (FS_GCS_TIMEOUT) counts in the vehicle's time: one heartbeat per
@@ -268,14 +271,16 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
     link_cfg = dataclasses.replace(link_cfg, gcs_heartbeat_hz=max(link_cfg.gcs_heartbeat_hz, speedup))
     with TlogWriter(tlog_path) as tlog:
         _say(f"connecting to {n} vehicle(s) on {', '.join(endpoints[:3])}{' ...' if len(endpoints) > 3 else ''}")
-        links = open_links(endpoints, n, backend=backend, cfg=link_cfg, tlog=tlog)
+        links = open_links(endpoints, n, backend=backend, cfg=link_cfg, tlog=tlog, timeout_s=ready_timeout_s)
         # A coordinator more than two cycles behind its vehicles steers on their latest instant
         # instead of replaying the backlog: stale setpoints would reach the vehicles in a burst.
         fleet = LinkFleet(links, spawn_enu=scenario.vehicles.spawn if spawned else None,
                           max_lag_s=2.0 / scenario.rate_hz, stale_s=STALE_S)
         rescue = False   # set once arming begins: from then on an error lands every armed vehicle
         try:
-            fleet.wait_ready(rate_hz=max(link_cfg.stream_rate_hz, scenario.rate_hz))
+            # a resumed or landing flight finds its vehicles armed: their pre-arm checks do not matter
+            fleet.wait_ready(ready_timeout_s, rate_hz=max(link_cfg.stream_rate_hz, scenario.rate_hz),
+                             prearm=resume is None, say=_say)
             if resume == "land":
                 armed = [lk.sysid for lk in fleet.links if lk.telemetry().armed]
                 _say(f"landing vehicle(s) {armed}" if armed else "no vehicle armed: nothing to land")

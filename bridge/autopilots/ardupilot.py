@@ -74,15 +74,26 @@ class ArduCopterStrategy(AutopilotStrategy):
     def decode_param(self, raw: float, param_type: int) -> float:
         return float(round(raw)) if param_type in self._INT_TYPES else float(raw)
 
+    # REQUEST_DATA_STREAM rate of everything else, as a ground station's log wants it.
+    background_stream_hz = 1
+
     def request_streams(self, link: "VehicleLink", rate_hz: float) -> list[str]:
-        # ArduPilot sends little on a non-GCS port: ask both ways (newer firmware honours
-        # SET_MESSAGE_INTERVAL, older only REQUEST_DATA_STREAM, which has no reply).
+        # ArduPilot streams nothing but HEARTBEAT until asked. The messages the coordinator uses
+        # come by SET_MESSAGE_INTERVAL (Copter >= 4.0); the stream groups only at a ground
+        # station's 1 Hz: all groups at the coordinator's rate are ~25 messages x 50 Hz per
+        # vehicle (x the SITL speedup in wall time), and decoding them starved the coordinator
+        # (3-4 setpoints per wall second for three ArduCopter SITL at speedup 3).
         link.send_msg(link.mav.request_data_stream_encode(
-            link.sysid, 1, mavlink.MAV_DATA_STREAM_ALL, max(1, int(round(rate_hz))), 1))
+            link.sysid, 1, mavlink.MAV_DATA_STREAM_ALL, self.background_stream_hz, 1))
         return super().request_streams(link, rate_hz)
 
     def takeoff(self, link: "VehicleLink", alt_m: float) -> None:
-        link.command(mavlink.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, math.nan, 0, 0, float(alt_m)])
+        # Climbing is the command's effect: a resend after a slow ACK is answered FAILED while
+        # the first copy already lifts the vehicle ("can't takeoff again").
+        z0 = link.telemetry().pos_enu[2]
+        link.command(mavlink.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, math.nan, 0, 0, float(alt_m)],
+                     confirmed=lambda: (link.telemetry().landed_state in ("TAKEOFF", "IN_AIR")
+                                        or link.telemetry().pos_enu[2] - z0 > 0.2 * alt_m))
 
     def start_offboard(self, link: "VehicleLink", timeout_s: float) -> None:
         link.set_mode(self.offboard_mode, timeout_s)
