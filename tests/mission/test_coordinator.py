@@ -12,7 +12,8 @@ from mission.coordinator import Coordinator, make_controller
 from mission.formation import rigidity_report
 from mission.runner import LOST_AFTER_S, FleetSetpoint, FleetState, fly_mission
 
-from fastflights import flight, scenario
+from fastflights import SilentAfter, flight, fly, scenario
+
 
 def test_triangle_tuned_meets_the_targets():
     _, m, _ = flight("triangle")
@@ -82,23 +83,9 @@ def test_remove_vehicle_rebuilds_a_rigid_graph_and_closes_ranks():
         c.remove_vehicle(9)
 
 
-class _Dropout(InProcessFleet):
-    """Vehicle 1's telemetry turns to NaN after 2 s (a dead link)."""
-
-    def state(self) -> FleetState:
-        st = super().state()
-        if st.t >= 2.0:
-            pos = st.pos.copy()
-            pos[1] = np.nan
-            return dataclasses.replace(st, pos=pos)
-        return st
-
-
 def test_lost_vehicle_is_dropped_and_the_rest_fly_on():
-    sc = scenario("triangle", duration=5.0)
-    fleet = _Dropout(sc)
-    ctrl = make_controller(sc, fleet.state().pos)
-    traj = fly_mission(sc, fleet, ctrl)
+    # vehicle 1's telemetry turns to NaN after 2 s (a dead link)
+    _, ctrl, traj = fly(scenario("triangle", duration=5.0), SilentAfter, vehicle=1, t_from=2.0)
     assert [e["vehicle"] for e in traj.events] == [1] and traj.events[0]["event"] == "dropped"
     assert abs(traj.events[0]["t"] - (2.0 + LOST_AFTER_S)) < 0.03            # NaN from t = 2 s
     assert not traj.active[-1, 1] and traj.active[-1, [0, 2]].all()
@@ -107,44 +94,16 @@ def test_lost_vehicle_is_dropped_and_the_rest_fly_on():
     assert traj.pos[-1, [0, 2], 2].min() > 3.0                               # still climbing
 
 
-class _Glitch(InProcessFleet):
-    """Vehicle 1 reports NaN for 0.2 s (a telemetry glitch, not a loss)."""
-
-    def state(self) -> FleetState:
-        st = super().state()
-        if 2.0 <= st.t < 2.2:
-            pos = st.pos.copy()
-            pos[1] = np.nan
-            return dataclasses.replace(st, pos=pos)
-        return st
-
-
 def test_telemetry_glitch_is_not_a_loss():
-    sc = scenario("triangle", duration=4.0)
-    fleet = _Glitch(sc)
-    ctrl = make_controller(sc, fleet.state().pos)
-    traj = fly_mission(sc, fleet, ctrl)
+    # vehicle 1 reports NaN for 0.2 s (a telemetry glitch, not a loss)
+    _, ctrl, traj = fly(scenario("triangle", duration=4.0), SilentAfter, vehicle=1, t_from=2.0, t_to=2.2)
     assert traj.events == () and ctrl.active.all() and ctrl.edges.shape == (3, 2)
     assert np.all(np.isfinite(traj.pos[-1]))
 
 
-class _PentagonLoss(InProcessFleet):
-    """Pentagon vehicle 2 goes silent at 8 s."""
-
-    def state(self) -> FleetState:
-        st = super().state()
-        if st.t >= 8.0:
-            pos = st.pos.copy()
-            pos[2] = np.nan
-            return dataclasses.replace(st, pos=pos)
-        return st
-
-
 def test_pentagon_loses_a_vehicle_survivors_close_ranks_and_arrive():
     sc = scenario("pentagon")
-    fleet = _PentagonLoss(sc)
-    ctrl = make_controller(sc, fleet.state().pos)
-    traj = fly_mission(sc, fleet, ctrl)
+    _, ctrl, traj = fly(sc, SilentAfter, vehicle=2, t_from=8.0)      # vehicle 2 goes silent at 8 s
     keep = np.flatnonzero(ctrl.active)
     assert keep.tolist() == [0, 1, 3, 4]
     assert np.linalg.norm(traj.pos[-1, keep] - ctrl.goals[keep], axis=1).max() < 0.5

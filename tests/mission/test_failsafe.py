@@ -8,40 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.inproc import InProcessFleet
 from mission.config import load_scenario
 from mission.coordinator import make_controller
 from mission.formation import rigidity_rank
 from mission.runner import fly_mission
 
+from fastflights import FaultyFleet, NoisyFleet
+
 PENTAGON = Path(__file__).resolve().parents[2] / "configs" / "pentagon.yaml"
-
-
-class FaultyFleet(InProcessFleet):
-    """In-process vehicles whose telemetry says, from `t_fault` on: vehicle `low` has 15 % battery
-    left; vehicle `tumbling` is tilted 1.3 rad; vehicle `sinking` descends at 6 m/s."""
-
-    def __init__(self, scenario, t_fault, low=None, tumbling=None, sinking=None):
-        super().__init__(scenario)
-        self.t_fault, self.low, self.tumbling, self.sinking = t_fault, low, tumbling, sinking
-        self.retired = []
-
-    def state(self):
-        st = super().state()
-        battery = np.full(self.n, 0.9)
-        tilt, vel = st.tilt.copy(), st.vel.copy()
-        if st.t >= self.t_fault:
-            if self.low is not None:
-                battery[self.low] = 0.15
-            if self.tumbling is not None:
-                tilt[self.tumbling] = 1.3
-            if self.sinking is not None:
-                vel[self.sinking, 2] = -6.0
-        return dataclasses.replace(st, battery=battery, tilt=tilt, vel=vel)
-
-    def retire(self, i, reason):
-        self.retired.append((round(self.quads.t, 3), i, reason))
-        super().retire(i, reason)
 
 
 @pytest.fixture(scope="module")
@@ -90,15 +64,8 @@ def test_position_noise_does_not_reach_the_reference(scenario):
     """0.1 m of white noise on every reported position: the reference formation (what is sent)
     keeps its shape once it has pulled together from the noisy start positions, since the
     measured positions enter only through the leash's 1 m deadband."""
-    rng = np.random.default_rng(0)
-
-    class Noisy(InProcessFleet):
-        def state(self):
-            st = super().state()
-            return dataclasses.replace(st, pos=st.pos + rng.normal(0.0, 0.1, st.pos.shape))
-
     scenario = dataclasses.replace(scenario, duration_s=12.0)   # past the avoidance manoeuvre
-    fleet = Noisy(scenario)
+    fleet = NoisyFleet(scenario, noise_m=0.1)
     controller = make_controller(scenario, fleet.state().pos)
     sent = []
     step = controller.step
@@ -115,3 +82,16 @@ def test_position_noise_does_not_reach_the_reference(scenario):
     # 1.3 mm measured after 2 s (the avoidance manoeuvre's own deformation), 20x below the noise
     assert shape[traj.t >= 2.0].max() < 5e-3
     assert not [e for e in traj.events if e["event"] == "dropped"]
+
+
+def test_gusts_and_gps_noise_flown_in_process():
+    """configs/triangle.yaml in gusts (std 1.5 m/s, the same seeded physics sim-vehicle flies) with
+    0.1 m of white noise on the reported positions (sim-vehicle --gps-noise): the goal is reached,
+    nobody is dropped or comes too close, and the formation error measured on the noisy positions
+    is the noise's (clean ~0.01 m), not the flight's. The UDP flight with the same disturbances is
+    tests/integration/test_disturbances.py."""
+    from fastflights import flight
+    traj, m, _ = flight("triangle", (("sim.gust_std", 1.5),), noise_m=0.1)
+    assert m["reached"] and not [e for e in traj.events if e["event"] == "dropped"]
+    assert m["min_separation_m"] >= 1.0 and m["min_clearance_m"] >= 0.5
+    assert m["formation_error_max_m"] <= 4 * 0.1
