@@ -4,6 +4,8 @@
         sim.base_port   # vehicle i sends to base_port+i, listens on base_port+40+i
 
 `MavClient` is a minimal pymavlink ground station for tests that wait in vehicle time.
+`formation(...)` / `formation_popen(...)` run the `formation` command (python -m mission.cli) from
+the repository root, as every integration test does.
 
 Base ports are picked at random in 20000-40000 (steps of 100, never PX4's 14540, so tests can run
 next to each other and next to a real SITL) and checked free by binding all 2 x count ports.
@@ -17,6 +19,7 @@ import os
 import random
 import re
 import select
+import signal
 import socket
 import subprocess
 import sys
@@ -27,9 +30,56 @@ from pathlib import Path
 
 from pymavlink import mavutil
 
-from bridge.tlog import read_tlog
+from bridge.tlog import direction_of, read_tlog
 
 READY_TIMEOUT_S = 15.0
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs"
+TRIANGLE = str(CONFIGS / "triangle.yaml")
+TRIANGLE_SLOTS = ("0,4,0", "4,4,0", "4,0,0")      # triangle.yaml's vehicles.spawn (ENU)
+
+
+def formation(*args, timeout: float = 240.0) -> subprocess.CompletedProcess:
+    """`formation ARGS...` to completion (text output captured); TimeoutExpired past `timeout` s wall.
+
+    On the timeout it is interrupted (SIGINT: `formation run` stops the sim-vehicle processes it
+    started, in their own sessions) before it is killed: a SIGKILLed `formation run` leaves its
+    vehicles simulating at full speed, loading the machine for every test after it."""
+    proc = formation_popen(*args, merge_stderr=False)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        stop(proc)
+        raise
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def stop(proc: subprocess.Popen, grace_s: float = 15.0) -> None:
+    """Interrupt a `formation` process (it lands, then stops what it started; a second interrupt
+    cuts the landing short, the clean-up still runs), then kill it."""
+    for sig, wait_s in ((signal.SIGINT, grace_s), (signal.SIGINT, 5.0), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+        if proc.poll() is not None:
+            break
+        proc.send_signal(sig)
+        try:
+            proc.communicate(timeout=wait_s)
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def formation_popen(*args, merge_stderr: bool = True) -> subprocess.Popen:
+    """`formation ARGS...` started in the background (text pipes; stderr into stdout unless told)."""
+    return subprocess.Popen([sys.executable, "-m", "mission.cli", *map(str, args)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT if merge_stderr else subprocess.PIPE,
+                            text=True)
+
+
+def spawn_args(slots) -> list[str]:
+    """sim-vehicle --spawn arguments for ENU slots given as "e,n,u" strings or (e, n, u) rows."""
+    out = []
+    for s in slots:
+        out += ["--spawn", s if isinstance(s, str) else ",".join(f"{float(v):.6g}" for v in s)]
+    return out
 
 
 # sim-vehicle's startup line per vehicle
@@ -283,3 +333,34 @@ def latest_mission_time(out, sysid: int = 1) -> float:
         if rec.msg.get_srcSystem() == sysid:
             latest = rec.msg.time_boot_ms * 1e-3 - t0
     return latest
+
+
+def mission_setpoint_gaps(out) -> dict[int, float]:
+    """Per system id: the largest gap between two setpoints sent to that vehicle during the mission
+    of the flight in DIR `out`, in the vehicle's own clock (each outgoing SET_POSITION_TARGET_LOCAL_NED
+    stamped with the latest time_boot_ms received from it before it in the tlog; flight.json's
+    mission start and end). Unlike the report's wall gap x requested speedup, this is what the
+    vehicle saw, whatever speedup the loaded machine achieved."""
+    out = Path(out)
+    meta = json.loads((out / "flight.json").read_text())
+    t0 = dict(zip(meta["sysids"], meta["t0_boot_s"]))
+    t_end = meta.get("t_end_s")
+    clock: dict[int, float] = {}
+    last: dict[int, float] = {}
+    gaps = {s: 0.0 for s in meta["sysids"]}
+    for rec in read_tlog(out / "flight.tlog", types={"LOCAL_POSITION_NED", "ATTITUDE",
+                                                      "SET_POSITION_TARGET_LOCAL_NED"}):
+        m = rec.msg
+        if direction_of(m) == "out":
+            s = m.target_system
+            if m.get_type() != "SET_POSITION_TARGET_LOCAL_NED" or s not in clock:
+                continue
+            t = clock[s] - t0[s]
+            if t < 0.0 or (t_end is not None and t > t_end):
+                continue
+            if s in last:
+                gaps[s] = max(gaps[s], t - last[s])
+            last[s] = t
+        elif m.get_srcSystem() in t0:
+            clock[m.get_srcSystem()] = max(clock.get(m.get_srcSystem(), 0.0), m.time_boot_ms * 1e-3)
+    return gaps
