@@ -11,22 +11,18 @@ The three others reconfigure twice (a rigid edge set each time) and fly on witho
 """
 import contextlib
 import json
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 from pymavlink import mavutil
 
 from mission.config import load_scenario
-from simproc import latest_mission_time, start_sim
+from simproc import CONFIGS, formation_popen, latest_mission_time, mission_setpoint_gaps, spawn_args, start_sim
 
 pytestmark = pytest.mark.slow
 
-REPO = Path(__file__).resolve().parents[2]
-PENTAGON = REPO / "configs" / "pentagon.yaml"
+PENTAGON = CONFIGS / "pentagon.yaml"
 SPEEDUP = 2.0
 FAIL_AT_S = 8.0
 LOW, BROKEN = 3, 4
@@ -35,29 +31,27 @@ DURATION_S = 14.0
 
 def test_low_battery_and_motor_failure_leave_the_formation(tmp_path):
     scenario = load_scenario(PENTAGON)
-    spawn = [",".join(f"{v:.6g}" for v in p) for p in scenario.vehicles.spawn]
+    spawn = scenario.vehicles.spawn
     with contextlib.ExitStack() as stack:
-        crew = stack.enter_context(start_sim(count=3, speedup=SPEEDUP, extra=[
-            a for k in range(3) for a in ("--spawn", spawn[k])]))
+        crew = stack.enter_context(start_sim(count=3, speedup=SPEEDUP, extra=spawn_args(spawn[:3])))
         low = stack.enter_context(start_sim(count=1, speedup=SPEEDUP, extra=(
-            "--instance", LOW, "--spawn", spawn[LOW], "--param", "SIM_BAT_DRAIN=13", "--param", "SIM_BAT_MIN_PCT=5")))
+            "--instance", LOW, *spawn_args(spawn[LOW:LOW + 1]), "--param", "SIM_BAT_DRAIN=13",
+            "--param", "SIM_BAT_MIN_PCT=5")))
         broken = stack.enter_context(start_sim(count=1, speedup=SPEEDUP, extra=(
-            "--instance", BROKEN, "--spawn", spawn[BROKEN], "--param", "SYS_FAILURE_EN=1")))
+            "--instance", BROKEN, *spawn_args(spawn[BROKEN:BROKEN + 1]), "--param", "SYS_FAILURE_EN=1")))
         endpoints = []
         for sim, i in [(crew, 0), (crew, 1), (crew, 2), (low, 0), (broken, 0)]:
             endpoints += ["--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}"]
         # the mission is cut at 14 s: both faults are handled by 10 s, and that the survivors finish a
         # mission after losing vehicles is test_vehicle_loss's (a full flight costs 15 s more)
-        fly = subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", str(PENTAGON), "--no-assemble",
-                                "--speedup", str(SPEEDUP), "--duration", str(DURATION_S), *endpoints,
-                                "--out", str(tmp_path)],
-                               cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        fly = formation_popen("fly", PENTAGON, "--no-assemble", "--speedup", SPEEDUP, "--duration", DURATION_S,
+                              *endpoints, "--out", tmp_path)
         stack.callback(lambda: fly.poll() is None and fly.kill())
         deadline = time.monotonic() + 90
         while (t_fail_lo := latest_mission_time(tmp_path, BROKEN + 1)) < FAIL_AT_S:
             assert fly.poll() is None, fly.stdout.read()[-3000:]
             assert time.monotonic() < deadline, "the mission never reached t = 8 s"
-            time.sleep(0.05)   # polling a file: wall time only paces the polling
+            time.sleep(0.1)    # polling a file (read whole each time: not too often); wall time only paces it
         # a second ground station on the vehicle's listen port, as MAVSDK's Failure plugin would be;
         # the vehicle answers it (and starts streaming to it) once it hears the command
         gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{broken.listen_port(0)}", source_system=254,
@@ -80,9 +74,15 @@ def test_low_battery_and_motor_failure_leave_the_formation(tmp_path):
     assert dropped[LOW]["detail"].startswith("battery low")
     assert 4.0 <= dropped[LOW]["t"] <= 12.0                # 10.4 s armed; armed 1-4 s before t = 0
     assert dropped[BROKEN]["detail"].startswith("failure: ")       # tumbling or sinking: both seen
-    # ~0.7 s to tumble past 60 deg (the sim unit test) or ~1.1 s to sink at 4.5 m/s, then 0.3 s
+    # ~0.7 s to tumble past 60 deg (the sim unit test) or ~1.1 s to sink at 4.5 m/s, then 0.3 s,
+    # judged at a coordinator cycle: 1.5 s on an idle machine. t_fail_lo is the newest telemetry in
+    # the tlog before the injection, and both that record and the judging cycle come late by however
+    # long the ground station stalled: the bound adds the largest setpoint gap the crew saw in its
+    # own clock (tests/simproc.py), as test_vehicle_loss does.
+    stall_s = max(g for s, g in mission_setpoint_gaps(tmp_path).items() if s <= 3)
     detection_s = dropped[BROKEN]["t"] - t_fail_lo
-    assert dropped[BROKEN]["t"] - t_fail_hi > 0.5 and detection_s <= 1.5, (t_fail_lo, t_fail_hi, dropped[BROKEN])
+    assert dropped[BROKEN]["t"] - t_fail_hi > 0.5 and detection_s <= 1.5 + stall_s, (
+        t_fail_lo, t_fail_hi, dropped[BROKEN], stall_s)
     # both were told to land (the retired event); the survivors flew on, never too close
     retired = {e["sysid"] for e in report["events"] if e["event"] == "retired"}
     assert retired == {LOW + 1, BROKEN + 1}
