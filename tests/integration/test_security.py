@@ -22,14 +22,19 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav2
-from simproc import MavClient, free_base_port
+from simproc import (REPO, TRIANGLE_SLOTS, MavClient, formation, formation_popen, free_base_port, spawn_args,
+                     start_sim, stop)
 
 from bridge.tlog import direction_of, read_tlog
 
 pytestmark = pytest.mark.slow
 M = mavutil.mavlink
-REPO = Path(__file__).resolve().parents[2]
 SPEEDUP = 4.0
+# The signed `formation run` is cut at 12 s of mission (climbing out, then around the obstacle):
+# that the rogue cannot arm, disarm, move or mode-switch a vehicle is shown from engaging to
+# landing either way; that the triangle is reached is test_formation_run's (signing changes no
+# setpoint), a full flight costs ~15 s more here.
+SIGNED_RUN_S = 12.0
 FAR_NED = (80.0, -60.0, -45.0)          # where the rogue wants the vehicles (outside the mission)
 
 
@@ -116,9 +121,8 @@ def test_signed_formation_flies_and_a_rogue_cannot_touch_it(tmp_path):
     cfg.write_text((REPO / "configs" / "triangle.yaml").read_text() + "security: {key_file: fleet.key}\n")
     base = free_base_port(3)
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "mission.cli", "run", str(cfg), "--speedup", str(SPEEDUP),
-                             "--base-port", str(base), "--out", str(out)], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = formation_popen("run", cfg, "--speedup", SPEEDUP, "--base-port", base, "--duration", SIGNED_RUN_S,
+                           "--out", out, merge_stderr=False)
     rogue = Rogue({i + 1: base + 40 + i for i in range(3)})
     cmdlines: list[tuple[int, str]] = []
     try:
@@ -139,15 +143,16 @@ def test_signed_formation_flies_and_a_rogue_cannot_touch_it(tmp_path):
         stdout, stderr = proc.communicate(timeout=150)
     finally:
         rogue.stop()
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 0, stderr[-3000:]
+        stop(proc)          # interrupted, so it stops the vehicles it started (tests/simproc.py)
+    assert proc.returncode == 3, stderr[-3000:]        # 3: cut short of the goal, landed and disarmed
     assert all(not os.path.exists(kf) for kf in key_files), "temporary key file left behind"
 
     report = json.loads((out / "report.json").read_text())
     meta = json.loads((out / "flight.json").read_text())
-    assert report["reached"] and report["min_separation_m"] >= 1.0
+    assert report["landing_error"] is None and report["min_separation_m"] >= 1.0
+    assert report["duration_s"] >= SIGNED_RUN_S - 0.1
+    traj = np.load(out / "trajectory.npz")
+    assert np.all(traj["pos"][-1, :, 2] > 10.0), traj["pos"][-1]      # flew the mission's climb out
     t_end = meta["t_end_s"]
     # no rogue-driven mode change or disarm during the mission; the coordinator did arm, engage,
     # fly and land every vehicle (its own commands and setpoints were signed and accepted)
@@ -249,20 +254,17 @@ def test_bad_key_file_is_refused_without_showing_it(tmp_path):
 
 def test_formation_fly_takes_the_key_from_the_scenario(tmp_path):
     """`formation fly` signs with the scenario's key too (vehicles started by hand with the key file)."""
-    from simproc import start_sim
     key_path, key = _key_file(tmp_path)
     signed = tmp_path / "signed_triangle.yaml"
     signed.write_text((REPO / "configs" / "triangle.yaml").read_text() + "security: {key_file: fleet.key}\n")
-    spawn = [a for p in ("0,4,0", "4,4,0", "4,0,0") for a in ("--spawn", p)]   # triangle.yaml's slots
     with start_sim(count=3, persona="px4", speedup=SPEEDUP,
-                   extra=("--signing-key-file", str(key_path), *spawn)) as sim:
+                   extra=("--signing-key-file", str(key_path), *spawn_args(TRIANGLE_SLOTS))) as sim:
         endpoints = []
         for i in range(3):
             endpoints += ["--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}"]
         # 6 s of mission: the signed link is the point here, the flight to the goal is the test above's
-        res = subprocess.run([sys.executable, "-m", "mission.cli", "fly", str(signed), *endpoints, "--speedup",
-                              str(SPEEDUP), "--no-assemble", "--duration", "6", "--out", str(tmp_path / "out")],
-                             cwd=REPO, capture_output=True, text=True, timeout=150)
+        res = formation("fly", signed, *endpoints, "--speedup", SPEEDUP, "--no-assemble", "--duration", 6,
+                        "--out", tmp_path / "out", timeout=150)
         assert res.returncode == 3, res.stderr[-3000:]      # 3: cut short of the goal, landed and disarmed
     r = json.loads((tmp_path / "out" / "report.json").read_text())
     assert r["mode"] == "fly" and r["landing_error"] is None
