@@ -48,6 +48,7 @@ def test_unknown_backend_and_bad_spawn_are_clear_errors():
         open_links(["udpin:127.0.0.1:1"], 2, backend="mavsdk")
 
 
+@pytest.mark.slow   # a two-vehicle flight (engage, 8 s of mission, landing) per backend x persona
 @pytest.mark.parametrize("persona", ["px4", "ardupilot"])
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_fleet_flight_clock_and_tlog(sim_vehicle, tmp_path, backend, persona):

@@ -44,6 +44,7 @@ def wait_vehicle_s(link, seconds, what="vehicle time"):
     link.wait_until(lambda t: t.clock_s - c0 >= seconds, 10 + 2 * seconds / SPEEDUP, what)
 
 
+@pytest.mark.slow   # a flight (take-off, setpoint, hover, landing) per backend x persona
 @pytest.mark.parametrize("persona", PERSONAS)
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_fly_sequence(sim_vehicle, link_factory, tmp_path, backend, persona):

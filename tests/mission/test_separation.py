@@ -32,7 +32,11 @@ def test_there_are_shipped_scenarios():
     assert len(CONFIGS) >= 8
 
 
-@pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
+BIG = {"swarm10.yaml", "swarm100.yaml"}   # the longest in-process flights: full suite only (marked slow)
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in BIG else p for p in CONFIGS],
+                         ids=[p.stem for p in CONFIGS])
 def test_shipped_scenario_keeps_min_separation(path):
     scenario = load_scenario(path)
     limit = scenario.limits.min_separation_m
