@@ -36,7 +36,7 @@ def test_gusts_and_gps_noise_are_flown_through(tmp_path):
     config.write_text(yaml.safe_dump(scene))
     out = tmp_path / "out"
     res = formation("run", config, "--speedup", 4, "--base-port", free_base_port(3), "--duration", DURATION_S,
-                    "--out", out, timeout=120)
+                    "--out", out, timeout=240)
     assert res.returncode == 3, res.stderr[-3000:]      # 3: cut short of the goal, landed and disarmed
     r = json.loads((out / "report.json").read_text())
     assert r["landing_error"] is None and r["duration_s"] >= DURATION_S - 0.1

@@ -150,15 +150,28 @@ def test_truncated_tlog_replays_up_to_the_cut(flights, tmp_path):
 
 def test_fly_ardupilot_vehicles_in_guided(tmp_path):
     """`formation fly` against three already-running ArduPilot-persona vehicles standing in a row:
-    assemble onto the triangle's slots, fly the mission in GUIDED, land."""
+    assemble onto the triangle's slots, fly the mission in GUIDED, land.
+
+    The mission is cut at 8 s: assembling and GUIDED are the point here; that the triangle is
+    reached over UDP is the shared flight's (test_udp_run_flies_the_triangle), in-process the
+    targets' (a full mission costs ~15 s more here)."""
+    import numpy as np
     with start_sim(count=3, persona="ardupilot", speedup=SPEEDUP) as sim:
         endpoints = []
         for i in range(3):
             endpoints += ["--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}"]
-        res = formation("fly", TRIANGLE, *endpoints, "--speedup", str(SPEEDUP), "--out", str(tmp_path))
-        assert res.returncode == 0, res.stderr[-3000:]
+        res = formation("fly", TRIANGLE, *endpoints, "--speedup", SPEEDUP, "--duration", 8, "--out", tmp_path)
+        assert res.returncode == 3, res.stderr[-3000:]     # 3: cut short of the goal, landed and disarmed
     r = json.loads((tmp_path / "report.json").read_text())
-    assert r["mode"] == "fly" and r["reached"]
-    assert r["min_clearance_m"] >= 0.5
+    assert r["mode"] == "fly" and r["landing_error"] is None
+    assert r["min_clearance_m"] >= 0.5 and r["min_separation_m"] >= 1.0
     modes = {e["detail"] for e in r["events"] if e["event"] == "mode"}
     assert "GUIDED" in modes
+    kinds = {(e["sysid"], e["event"]) for e in r["events"]}
+    assert all({(s, "armed"), (s, "disarmed")} <= kinds for s in (1, 2, 3)), kinds
+    # the mission started from the triangle's slots (assembled there from the row), then climbed
+    traj = np.load(tmp_path / "trajectory.npz")
+    slots = load_scenario(TRIANGLE).vehicles.spawn[:, :2]
+    d = np.linalg.norm(traj["pos"][0, :, None, :2] - slots[None], axis=-1)      # vehicle x slot
+    assert sorted(d.argmin(axis=1)) == [0, 1, 2] and d.min(axis=1).max() < 0.5, traj["pos"][0]
+    assert np.all(traj["pos"][-1, :, 2] > traj["pos"][0, :, 2] + 3.0)
