@@ -240,7 +240,7 @@ class LinkFleet:
                    lambda t, s: s.is_ready(t) and bool(np.all(np.isfinite(t.global_lla)))),
                   ("a home position (HOME_POSITION)", lambda t, s: bool(np.all(np.isfinite(t.home_lla))))]
         if prearm:
-            stages.append(("its pre-arm checks to pass", lambda t, s: t.armed or t.prearm_ok is not False))
+            stages.append(("its pre-arm checks to pass", lambda t, s: not s.prearm_blocks(t)))
         start = time.monotonic()
         streams: dict[int, object] = {}
         waiting: dict[int, str | None] = {i: "" for i in range(self.n)}

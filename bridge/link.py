@@ -154,12 +154,14 @@ def command_name(command: int) -> str:
     return entry.name if entry is not None else f"MAV_CMD {command}"
 
 
-def prearm_from_sys_status(m) -> bool | None:
-    """SYS_STATUS's pre-arm bit: True/False when the vehicle reports it, None when it does not."""
+def prearm_from_sys_status(m, strategy: AutopilotStrategy | None) -> bool | None:
+    """SYS_STATUS's pre-arm bit as the vehicle's dialect reports it (None: not reported)."""
     bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
-    if not m.onboard_control_sensors_present & bit:
-        return None
-    return bool(m.onboard_control_sensors_health & bit)
+    present = bool(m.onboard_control_sensors_present & bit)
+    healthy = bool(m.onboard_control_sensors_health & bit)
+    if strategy is None:
+        return healthy if present else None
+    return strategy.prearm_ok(present, healthy)
 
 
 def result_name(result: int) -> str:
@@ -600,7 +602,7 @@ class VehicleLink(LinkWaits):
         v = m.voltage_battery * 1e-3 if m.voltage_battery != 65535 else math.nan
         pct = float(m.battery_remaining) if m.battery_remaining >= 0 else math.nan
         self._batt = (v, pct)
-        self._prearm = prearm_from_sys_status(m)
+        self._prearm = prearm_from_sys_status(m, self.strategy)
 
     def _on_battery(self, m) -> None:
         volts = [c for c in m.voltages if c != 65535]
@@ -840,6 +842,7 @@ class VehicleLink(LinkWaits):
         pid = self._param_id(name)
         timeout_s = self._round_trip_timeout() if timeout_s is None else timeout_s
         raw = strategy.encode_param(value, param_type)
+        kept = None
         for _ in range(self.cfg.param_retries + 1):
             with self._cv:
                 self._params.pop(name, None)
@@ -849,10 +852,14 @@ class VehicleLink(LinkWaits):
             if got is None:
                 continue
             now = strategy.decode_param(*got)
-            if not math.isclose(now, float(value), rel_tol=1e-6, abs_tol=1e-6):
-                raise CommandError(self.sysid, f"PARAM_SET {name}={value}", "REJECTED",
-                                   f"the vehicle kept {now}{self._last_text()}")
-            return now
+            if math.isclose(now, float(value), rel_tol=1e-6, abs_tol=1e-6):
+                return now
+            # The old value may be a late answer to an earlier read or write of ours (a slow
+            # autopilot, a resend): only a vehicle that keeps answering it refused the value.
+            kept = now
+        if kept is not None:
+            raise CommandError(self.sysid, f"PARAM_SET {name}={value}", "REJECTED",
+                               f"the vehicle kept {kept}{self._last_text()}")
         raise CommandError(self.sysid, f"PARAM_SET {name}={value}", "TIMEOUT", "no PARAM_VALUE echo")
 
     def _param_id(self, name: str) -> bytes:

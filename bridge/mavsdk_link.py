@@ -281,7 +281,7 @@ class MavsdkLink(LinkWaits):
         elif mtype == "STATUSTEXT":
             self.statustext.add(time.monotonic(), m.severity, m.text, getattr(m, "id", 0), getattr(m, "chunk_seq", 0))
         elif mtype == "SYS_STATUS":
-            self._prearm = prearm_from_sys_status(m)
+            self._prearm = prearm_from_sys_status(m, self.strategy)
         elif mtype == "HOME_POSITION":
             self._home_local = np.array([m.x, m.y, m.z], dtype=float)
 

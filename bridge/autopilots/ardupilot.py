@@ -26,6 +26,7 @@ class ArduCopterStrategy(AutopilotStrategy):
     # GUIDED holds its last position target when the coordinator is gone; BRAKE/LOITER: a pilot's or
     # a failsafe's hold
     takeover_modes = frozenset({"BRAKE", "LOITER", "GUIDED"})
+    arming_modes = frozenset({"STABILIZE", "ACRO", "ALT_HOLD", "LOITER", "POSHOLD", "SPORT", "DRIFT", "GUIDED"})
     land_params = (0.0, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0)  # lat/lon 0 = current position
     # GUIDED type_masks 3576 (pos), 3527 (vel), 3520 (pos+vel), 3072 (pos+vel+acc)
     setpoint_parts = frozenset({(True, False, False), (False, True, False), (True, True, False),

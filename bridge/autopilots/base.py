@@ -63,6 +63,9 @@ class AutopilotStrategy(ABC):
     yaw_ok: ClassVar[bool] = True
     min_setpoint_rate_hz: ClassVar[float] = 2.0
     setpoint_loss: ClassVar[str]          # what the autopilot does when setpoints stop (for reports)
+    # High-rate messages the dialect streams unasked that nobody here reads: switched off, as
+    # decoding them (x the SITL speedup in wall time) takes the coordinator's CPU.
+    unused_fast_streams: ClassVar[tuple[int, ...]] = ()
     # Int parameters are sent as floats on the wire; how is dialect-specific.
     _INT_TYPES = frozenset({mavlink.MAV_PARAM_TYPE_UINT8, mavlink.MAV_PARAM_TYPE_INT8,
                             mavlink.MAV_PARAM_TYPE_UINT16, mavlink.MAV_PARAM_TYPE_INT16,
@@ -132,7 +135,25 @@ class AutopilotStrategy(ABC):
             except CommandError as e:
                 refused.append(str(e))
                 link.note("stream_refused", str(e))
+        for msg_id in self.unused_fast_streams:
+            try:   # the coordinator reads none of them; an autopilot that does not send it may refuse
+                link.set_message_interval(msg_id, 0.0)
+            except CommandError:
+                pass
         return refused
+
+    # Modes the autopilot arms in: elsewhere (LAND after a flight) its pre-arm verdict says only
+    # "not in this mode", which the engage sequence's own mode change resolves.
+    arming_modes: ClassVar[frozenset[str]]
+
+    def prearm_blocks(self, tel: "Telemetry") -> bool:
+        """True while the vehicle's own pre-arm checks say it cannot be armed yet."""
+        return not tel.armed and tel.prearm_ok is False and tel.mode in self.arming_modes
+
+    def prearm_ok(self, present: bool, healthy: bool) -> bool | None:
+        """The autopilot's own pre-arm verdict from SYS_STATUS's PREARM_CHECK bits (None: not
+        reported). MAVLink's rule: present says the check exists, health says it passes."""
+        return healthy if present else None
 
     def is_ready(self, tel: "Telemetry") -> bool:
         """A position fix: local position and a 3D GPS fix (or a global position) are known."""

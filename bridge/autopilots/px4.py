@@ -39,6 +39,7 @@ class PX4Strategy(AutopilotStrategy):
     rtl_mode = "AUTO.RTL"
     # AUTO.LOITER: COM_OBL_RC_ACT's default after offboard loss; OFFBOARD: within COM_OF_LOSS_T of it
     takeover_modes = frozenset({"AUTO.LOITER", "OFFBOARD"})
+    arming_modes = frozenset(_MODES) - {"AUTO.LAND", "AUTO.RTL"}
     land_params = (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan)  # NaN = current position
     setpoint_parts = frozenset({(True, False, False), (False, True, False), (False, False, True),
                                 (True, True, False), (True, True, True)})
@@ -64,6 +65,15 @@ class PX4Strategy(AutopilotStrategy):
     def coordinator_loss_params(self, action: str) -> dict[str, float]:
         # COM_OF_LOSS_T: PX4's default 1 s without setpoints, whatever the vehicle had
         return {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": self._OBL_ACTIONS[action]}
+
+    def prearm_ok(self, present: bool, healthy: bool) -> bool | None:
+        # PX4 (v1.14, v1.15 SITL) sets the PREARM_CHECK bit in health only, never in present
+        return healthy
+
+    # PX4's onboard link streams these at 30-50 Hz (323 frames/s per vehicle in all, measured on
+    # PX4 SITL): the coordinator needs LOCAL_POSITION_NED and ATTITUDE of them.
+    unused_fast_streams = (mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+                           mavlink.MAVLINK_MSG_ID_ODOMETRY)
 
     # PX4 wants the stream running for a while before it accepts OFFBOARD (vehicle seconds).
     offboard_prestream_s = 1.0

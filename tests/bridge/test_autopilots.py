@@ -110,6 +110,7 @@ class FakeAutopilot:
         self.ack = ack or (lambda sysid, m: M.MAV_RESULT_ACCEPTED)
         self.received = []
         self.params = {"MIS_TAKEOFF_ALT": (2.5, M.MAV_PARAM_TYPE_REAL32), "COM_OBL_RC_ACT": (0, M.MAV_PARAM_TYPE_INT32)}
+        self.params_frozen = False   # True: answer every PARAM_SET with the value kept
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -146,10 +147,12 @@ class FakeAutopilot:
                     raw = PX4Strategy().encode_param(v, t)
                     self.send(tgt, M.MAVLink_param_value_message(name.encode(), raw, t, len(self.params), 0))
                 elif m.get_type() == "PARAM_SET":
-                    v = PX4Strategy().decode_param(m.param_value, m.param_type)
-                    self.params[m.param_id] = (v, m.param_type)
-                    self.send(tgt, M.MAVLink_param_value_message(m.param_id.encode(), m.param_value,
-                                                                 m.param_type, len(self.params), 0))
+                    if not self.params_frozen:
+                        self.params[m.param_id] = (PX4Strategy().decode_param(m.param_value, m.param_type),
+                                                   m.param_type)
+                    v, t = self.params[m.param_id]
+                    self.send(tgt, M.MAVLink_param_value_message(m.param_id.encode(), PX4Strategy().encode_param(v, t),
+                                                                 t, len(self.params), 0))
 
     def close(self):
         self._stop.set()
@@ -284,6 +287,19 @@ def test_a_resend_refused_because_the_first_copy_acted_counts_as_done(rig):
         link.command(M.MAV_CMD_NAV_TAKEOFF, [0, 0, 0, math.nan, 0, 0, 2.0], confirmed=lambda: False)
 
 
+def test_param_set_waits_out_a_late_answer_with_the_old_value_and_names_a_real_refusal(rig):
+    conn, fake = rig()
+    link = _linked(conn, fake)
+    assert link.get_param("MIS_TAKEOFF_ALT") == pytest.approx(2.5)
+    stale = M.MAVLink_param_value_message(b"MIS_TAKEOFF_ALT", 2.5, M.MAV_PARAM_TYPE_REAL32, 2, 0)
+    fake.send(1, stale)   # e.g. PX4's late answer to a resent read, arriving as the write goes out
+    assert link.set_param("MIS_TAKEOFF_ALT", 4.0) == pytest.approx(4.0)
+    # a vehicle that answers every write with its old value refused it
+    fake.params_frozen = True
+    with pytest.raises(CommandError, match=r"PARAM_SET MIS_TAKEOFF_ALT=6.0 failed: REJECTED \(the vehicle kept 4.0"):
+        link.set_param("MIS_TAKEOFF_ALT", 6.0)
+
+
 def test_params_px4_bytewise(rig):
     conn, fake = rig()
     link = _linked(conn, fake)
@@ -381,3 +397,20 @@ def test_sample_ring_lookup_wraparound_reorder_and_reboot():
     assert ring.at(0.1)[1] == 7 and ring.at(1.7) is not None and ring.at(1.7)[1] == 7
     ring.append(2.5, (9,))                    # 2.4 s later: a telemetry gap is held, not bridged
     assert ring.at(1.3)[1] == 7 and ring.at(2.5)[1] == 9
+
+
+def test_prearm_verdict_per_dialect_and_only_in_modes_that_arm():
+    px4, ap = PX4Strategy(), ArduCopterStrategy()
+    # PX4 v1.15 SITL sets PREARM_CHECK in health only; MAVLink's rule (ArduPilot) needs present too
+    assert px4.prearm_ok(present=False, healthy=True) is True
+    assert px4.prearm_ok(present=False, healthy=False) is False
+    assert ap.prearm_ok(present=False, healthy=False) is None
+    assert ap.prearm_ok(present=True, healthy=False) is False
+
+    class Tel:
+        def __init__(self, mode, ok, armed=False):
+            self.mode, self.prearm_ok, self.armed = mode, ok, armed
+    assert ap.prearm_blocks(Tel("GUIDED", False))
+    assert not ap.prearm_blocks(Tel("LAND", False))     # after a flight: engage switches to GUIDED first
+    assert not ap.prearm_blocks(Tel("GUIDED", None)) and not ap.prearm_blocks(Tel("GUIDED", False, armed=True))
+    assert px4.prearm_blocks(Tel("POSCTL", False)) and not px4.prearm_blocks(Tel("AUTO.LAND", False))
