@@ -109,7 +109,7 @@ class LeaderFollower(_Baseline):
         idx = self._idx
         goals = self.goals[idx]
         drag = self.scenario.limits.drag_per_s
-        f_goal = self._separation(q) + self._leash(q, meas, follow)
+        f_goal = self._separation(q) + self._leash(q, v, meas, follow)
         f_avoid = np.zeros_like(q)
         g_l, av_l = self.field.force(q[:1], v[:1], goals[:1], ts, self.dt, idx[:1])
         f_goal[:1] += g_l - drag * v[:1]
@@ -155,7 +155,7 @@ class VirtualStructure(_Baseline):
         v_b = np.broadcast_to(self.body_vel, slots.shape)
         g, av = self.field.force(slots, v_b, goals, ts, self.dt, idx)
         f_goal = (g.mean(axis=0, keepdims=True) - self.scenario.limits.drag_per_s * self.body_vel
-                  + self._leash(q, meas, follow).mean(axis=0, keepdims=True))
+                  + self._leash(q, v, meas, follow).mean(axis=0, keepdims=True))
         f_avoid = av.sum(axis=0, keepdims=True)
         # slots keep their spacing, so the body needs no separation projection
         self.body_pos, self.body_vel, self.body_acc, self._body_a_ext = self._integrate(
@@ -176,7 +176,7 @@ class BehaviorBased(_Baseline):
         g, av = self.field.force(q, v, self.goals[idx], ts, self.dt, idx)
         f_form = K_FORM * (q.mean(axis=0) + self.offsets[idx] - q) + D_FORM * (v.mean(axis=0) - v)
         f_goal = (W_GOAL * g + W_FORM * f_form + W_SEP * self._separation(q)
-                  - self.scenario.limits.drag_per_s * v + self._leash(q, meas, follow))
+                  - self.scenario.limits.drag_per_s * v + self._leash(q, v, meas, follow))
         q, v, acc, self._a_ext[idx] = self._integrate(q, v, f_goal, W_AVOID * av, self._a_ext[idx])
         return q, v, acc
 

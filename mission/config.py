@@ -33,7 +33,7 @@ Schema (required: vehicles.count, formation.shape, target; everything else has a
     origin: [lat deg, lon deg, alt m]   # the ENU frame's origin (default: sim.home if written,
                                         # else `fly` takes the first vehicle's HOME_POSITION)
     failsafe: {battery_low: 0.2, failure_tilt: 1.05, failure_descent: 4.5, failure_time: 0.3,
-               coordinator_lost: land | hold}
+               coordinator_lost: land | hold, separation_guard: 0.5}
     geofence: {enabled: false, max_altitude: 120, max_distance: 1000, polygon: [[x, y], ...],
                action: hold | land}
     security: {signing_key: <64 hex chars>}  or  {key_file: path/to/key.hex}   # never printed
@@ -173,6 +173,9 @@ class FailsafeSpec:
     # What each vehicle does when the coordinator is lost, set on it at start (PX4 COM_OBL_RC_ACT,
     # ArduPilot FS_GCS_ENABLE): "land", or "hold" for a flight `formation fly --resume` takes over.
     coordinator_lost: str = "land"
+    # Two vehicles whose *measured* positions come closer than this are braked and pushed apart
+    # whatever the reference says (mission.guard): the last line when timing or tracking fails.
+    separation_guard_m: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -300,7 +303,7 @@ _RANGES = {
     "formation.spacing": _Range(0.0, 1e4, lo_open=True),
     "sim.gust_std": _Range(0.0, 10.0), "sim.gps_noise": _Range(0.0, 50.0),   # sim-vehicle's ranges
     "failsafe.battery_low": _Range(0.0, 1.0), "failsafe.failure_tilt": _Range(0.0, np.pi, lo_open=True),
-    "failsafe.failure_time": _NONNEG, "failsafe.failure_descent": _POS,
+    "failsafe.failure_time": _NONNEG, "failsafe.failure_descent": _POS, "failsafe.separation_guard": _NONNEG,
     "geofence.max_altitude": _POS, "geofence.max_distance": _POS,
 }
 

@@ -45,6 +45,7 @@ from mission.runner import FleetSetpoint, FleetState
 LEASH_DEADBAND_M = 1.0
 LEASH_GAIN = 4.0          # 1/s^2
 LEASH_MAX_M = 3.0         # hard limit: the reference is kept within this of its measured vehicle
+LEASH_MIN_SPEED_MPS = 0.1 # below this the reference has no direction of motion: the leash is symmetric
 # After a reconfiguration the constraint lengths move from the current distances to the new
 # desired ones on a trapezoidal profile (rate and its change limited), so the survivors close
 # ranks smoothly: the stiff constraints turn any step in a length into a jolt.
@@ -167,7 +168,7 @@ class Coordinator:
             ts = t + k * self.dt
             f_goal, f_avoid = self.field.force(q, v, goals, ts, self.dt, idx)
             f_goal += separation_force(q, lim.min_separation_m, sc.field.separation_gain)
-            f_goal += self._leash(q, meas, follow) - lim.drag_per_s * v
+            f_goal += self._leash(q, v, meas, follow) - lim.drag_per_s * v
             # Goal seeking is capped per vehicle to what it can fly (the quadratic attraction
             # is tens of m/s^2 far out); avoidance stays whole so that, spread over a rigid
             # formation, one member's repulsion still outweighs the others' capped pull.
@@ -201,23 +202,35 @@ class Coordinator:
         return FleetSetpoint(pos=pos, vel=vel, acc=acc_out)
 
     @staticmethod
-    def _hard_leash(q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray):
-        """Clamp the reference to LEASH_MAX_M of its vehicle, dropping the velocity that would
-        take it farther (only reached when a vehicle cannot fly what it is sent)."""
+    def _lead(q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray) -> np.ndarray:
+        """How far each reference runs ahead of its vehicle: q - meas without the part where the
+        vehicle is *ahead* along the reference's motion. A vehicle overshooting its reference
+        (a real autopilot's own shaping, stale setpoints) is brought back by its own position
+        loop; dragging the reference along with it feeds the overshoot back into the setpoints
+        (seen on ArduCopter SITL: references dragged up to 75 m above a 30 m goal)."""
         e = np.where(follow[:, None], q - meas, 0.0)
+        speed = np.linalg.norm(v, axis=1, keepdims=True)
+        u = np.where(speed > LEASH_MIN_SPEED_MPS, v / np.maximum(speed, 1e-9), 0.0)
+        return e - np.minimum((e * u).sum(axis=1, keepdims=True), 0.0) * u
+
+    @classmethod
+    def _hard_leash(cls, q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray):
+        """Clamp the reference to LEASH_MAX_M ahead of its vehicle, dropping the velocity that
+        would take it farther (only reached when a vehicle cannot fly what it is sent)."""
+        e = cls._lead(q, v, meas, follow)
         dist = np.linalg.norm(e, axis=1)
         out = dist > LEASH_MAX_M
         if not out.any():
             return q, v
         u = e[out] / dist[out, None]
         q, v = q.copy(), v.copy()
-        q[out] = meas[out] + LEASH_MAX_M * u
+        q[out] -= (dist[out] - LEASH_MAX_M)[:, None] * u
         v[out] -= np.maximum((v[out] * u).sum(axis=1), 0.0)[:, None] * u
         return q, v
 
-    @staticmethod
-    def _leash(q: np.ndarray, meas: np.ndarray, follow: np.ndarray) -> np.ndarray:
-        e = np.where(follow[:, None], q - meas, 0.0)
+    @classmethod
+    def _leash(cls, q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray) -> np.ndarray:
+        e = cls._lead(q, v, meas, follow)
         dist = np.linalg.norm(e, axis=1)
         pull = LEASH_GAIN * np.maximum(dist - LEASH_DEADBAND_M, 0.0) / np.maximum(dist, 1e-9)
         return -pull[:, None] * e

@@ -14,6 +14,7 @@ import numpy as np
 
 from mission.config import Scenario
 from mission.geofence import SetpointFence
+from mission.guard import SeparationGuard
 from mission.trajectory import FormationSegment, Trajectory
 
 # Recording continues this long after every vehicle is within goal tolerance, so settle time
@@ -113,6 +114,7 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller,
     segments: list[FormationSegment] = []
     has_ref = hasattr(controller, "ref_pos")
     fence = SetpointFence.from_scenario(scenario)   # None without a geofence: nothing is clamped
+    guard = SeparationGuard(fs.separation_guard_m)
     state = sanitize(fleet.state())
     t0 = state.t
     settled_since = None
@@ -153,6 +155,8 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller,
         sp = controller.step(t, rel)
         if fence is not None:   # no setpoint leaves the fence; the first clamp per vehicle is an event
             sp = fence.apply(sp, t, events, vel_meas=rel.vel)
+        # last: measured vehicles too close are braked apart whatever the reference (or fence) says
+        sp = guard.apply(rel, sp, active & rel.healthy, t, events)
         step_ms.append((time.perf_counter() - c0) * 1e3)
         fleet.send(sp)
         ts.append(t)
