@@ -527,7 +527,8 @@ class LinkFleet:
             if not np.all(np.isfinite(local[i])) or self.released[i]:
                 continue  # NaN row, or failed safe: do not command this vehicle
             v = vel[i] if np.all(np.isfinite(vel[i])) else None
-            a = acc[i] if self.use_acc and v is not None and np.all(np.isfinite(acc[i])) else None
+            a = (acc[i] if self.use_acc and v is not None and np.all(np.isfinite(acc[i]))
+                 and getattr(getattr(link, "strategy", None), "acceleration_feedforward", True) else None)
             if v is not None:
                 # Latency compensation: the setpoint is for mission time self._t, but the vehicle
                 # is already further on its clock (our compute + the link); move the position along

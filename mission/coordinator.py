@@ -54,6 +54,11 @@ RECONFIG_ACCEL_MPS2 = 0.25
 # A ground station that falls behind its vehicles (load, a slow link) skips cycles; the reference
 # then catches up on vehicle time, at most this many periods at once so a long stall is not replayed.
 MAX_CATCHUP_PERIODS = 5
+# The Coordinator catches up with sub-steps up to this many times dt_s long instead of more of
+# them: a step that costs more the further behind it is falls further behind (on ArduCopter SITL
+# at speedup 3 a 10-sub-step catch-up cost 66 ms a cycle and the reference ran at half speed).
+# The constraint step is linearly implicit, so the longer sub-step stays stable.
+CATCHUP_DT_FACTOR = 4
 
 
 class Coordinator:
@@ -86,6 +91,15 @@ class Coordinator:
         elapsed = 1.0 / self.scenario.rate_hz if self._t is None else t - self._t
         self._t = t
         return int(np.clip(round(elapsed / self.dt), 1, MAX_CATCHUP_PERIODS * self.n_sub))
+
+    def _catchup(self, t: float) -> tuple[int, float]:
+        """(sub-steps, their length) to vehicle time t: on time exactly the method's dt; behind,
+        the same time span in sub-steps at most CATCHUP_DT_FACTOR x dt long."""
+        n = self._substeps(t)
+        if n <= self.n_sub:
+            return n, self.dt
+        m = max(self.n_sub, int(np.ceil(n / CATCHUP_DT_FACTOR)))
+        return m, n * self.dt / m
 
     # ---- formation graph ---------------------------------------------------------------------
     def _rebuild(self, mode: str, explicit=(), from_current: bool = False) -> None:
@@ -159,21 +173,21 @@ class Coordinator:
         follow = np.asarray(state.healthy, dtype=bool)[idx] & np.all(np.isfinite(meas), axis=1)
         meas = np.where(follow[:, None], meas, 0.0)     # rows not followed are masked below
         coupled = self.dynamics.edges.shape[0] > 0
-        n_steps = self._substeps(t)
+        n_steps, dt = self._catchup(t)
         if coupled and self._length_rate is not None:
-            self._ramp_lengths(n_steps * self.dt)
+            self._ramp_lengths(n_steps * dt)
         lim = sc.limits
         a_ext_prev = self._a_ext[idx]
         for k in range(n_steps):
-            ts = t + k * self.dt
-            f_goal, f_avoid = self.field.force(q, v, goals, ts, self.dt, idx)
+            ts = t + k * dt
+            f_goal, f_avoid = self.field.force(q, v, goals, ts, dt, idx)
             f_goal += separation_force(q, lim.min_separation_m, sc.field.separation_gain)
             f_goal += self._leash(q, v, meas, follow) - lim.drag_per_s * v
             # Goal seeking is capped per vehicle to what it can fly (the quadratic attraction
             # is tens of m/s^2 far out); avoidance stays whole so that, spread over a rigid
             # formation, one member's repulsion still outweighs the others' capped pull.
             f_goal = speed_governor(limit_acceleration(f_goal, v, lim), v, lim)
-            a_corr, (a_goal, a_avoid) = self.dynamics.split_step(q, v, np.stack([f_goal, f_avoid]), self.dt)
+            a_corr, (a_goal, a_avoid) = self.dynamics.split_step(q, v, np.stack([f_goal, f_avoid]), dt)
             if coupled:
                 # One member's repulsion would pitch or yaw the whole formation about its centroid:
                 # the avoidance response keeps no rigid rotation (goal seeking keeps it, as that
@@ -186,12 +200,12 @@ class Coordinator:
             s = feasible_scale(a_ext, v, lim, offset=a_corr)
             s = s.min(axis=0, keepdims=True) if coupled else s
             a_ext = a_ext * s[:, [0, 0, 1]]
-            a_ext = rate_limit(a_ext, a_ext_prev, lim.jerk_max_mps3 * self.dt, uniform=coupled)
+            a_ext = rate_limit(a_ext, a_ext_prev, lim.jerk_max_mps3 * dt, uniform=coupled)
             a_ext_prev = a_ext
             acc = limit_acceleration(a_corr + a_ext, v, lim)
-            v_new = limit_speed(v + acc * self.dt, lim)
-            acc = (v_new - v) / self.dt
-            q, v = enforce_separation(q + v_new * self.dt, v_new, lim.min_separation_m)
+            v_new = limit_speed(v + acc * dt, lim)
+            acc = (v_new - v) / dt
+            q, v = enforce_separation(q + v_new * dt, v_new, lim.min_separation_m)
         q, v = self._hard_leash(q, v, meas, follow)
         self._a_ext[idx] = a_ext_prev
         self.ref_pos[idx], self.ref_vel[idx], self.ref_acc[idx] = q, v, acc

@@ -31,6 +31,11 @@ class ArduCopterStrategy(AutopilotStrategy):
     # GUIDED type_masks 3576 (pos), 3527 (vel), 3520 (pos+vel), 3072 (pos+vel+acc)
     setpoint_parts = frozenset({(True, False, False), (False, True, False), (True, True, False),
                                 (True, True, True)})
+    # GUIDED takes pos+vel+acc as a trajectory its own kinematic shaping (AC_PosControl
+    # input_pos_vel_accel_*) converges onto under WPNAV/PSC acceleration limits, advancing the
+    # target by its acceleration between setpoints: the reference's 5 m/s^2 climb feed-forward
+    # made ArduCopter SITL overshoot to 9.7 m/s against a 4-5 m/s target. Position + velocity only.
+    acceleration_feedforward = False
     setpoint_loss = "position targets are held; velocity/acceleration targets stop after GUID_TIMEOUT"
 
     def velocity_limit_params(self, xy_mps: float, up_mps: float, down_mps: float) -> dict[str, float]:

@@ -61,6 +61,8 @@ class AutopilotStrategy(ABC):
     # (pos, vel, acc) combinations the dialect follows; yaw can be added to each when yaw_ok
     setpoint_parts: ClassVar[frozenset[tuple[bool, bool, bool]]]
     yaw_ok: ClassVar[bool] = True
+    # Whether the coordinator's acceleration feed-forward goes into the setpoints it streams.
+    acceleration_feedforward: ClassVar[bool] = True
     min_setpoint_rate_hz: ClassVar[float] = 2.0
     setpoint_loss: ClassVar[str]          # what the autopilot does when setpoints stop (for reports)
     # High-rate messages the dialect streams unasked that nobody here reads: switched off, as
