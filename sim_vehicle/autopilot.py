@@ -636,6 +636,8 @@ class Autopilot:
 
     def _cmd_interval(self, i: int, msg_id: float, interval_us: float) -> int:
         name = _ID_TO_STREAM.get(int(msg_id)) if math.isfinite(msg_id) else None
+        if name is None and interval_us == -1 and int(msg_id) in mav.mavlink_map:
+            return ACCEPTED   # switching off a message it never sends: nothing to do (a GCS trims PX4's streams)
         if name is None:
             raise CommandRejected(f"SET_MESSAGE_INTERVAL: message {msg_id:g} not streamable", UNSUPPORTED)
         if not math.isfinite(interval_us) or (interval_us < 0 and interval_us != -1):

@@ -549,3 +549,11 @@ def test_random_messages_never_raise(persona):
         if rng.random() < 0.1:
             rig.sim.step(5, streams=True)
     assert np.all(np.isfinite(rig.sim.fleet.pos))
+
+
+def test_switching_off_a_message_it_never_sends_is_accepted():
+    # a ground station trims PX4's onboard streams (HIGHRES_IMU, ODOMETRY) on every vehicle
+    rig = Rig("px4")
+    assert rig.cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_HIGHRES_IMU, -1) == mav.MAV_RESULT_ACCEPTED
+    assert rig.cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_HIGHRES_IMU, 1e5) == mav.MAV_RESULT_UNSUPPORTED
+    assert rig.cmd(mav.MAV_CMD_SET_MESSAGE_INTERVAL, 99999, -1) == mav.MAV_RESULT_UNSUPPORTED
