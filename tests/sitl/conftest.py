@@ -1,0 +1,28 @@
+"""The `sitl` tier: flights against real PX4 and ArduCopter SITL (see sitlproc.py).
+
+Not part of the main suite: these tests run only when `-m sitl` is asked for (CI does, after the
+main suite), and skip with the reason when ../shared/sitl is not there."""
+import os
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))   # the sitl tests import sitlproc
+
+import sitlproc  # noqa: E402
+
+
+def pytest_collection_modifyitems(config, items):
+    if "sitl" in (config.getoption("markexpr") or ""):
+        return
+    here = [it for it in items if it.get_closest_marker("sitl")]
+    if here:
+        config.hook.pytest_deselected(items=here)
+        items[:] = [it for it in items if not it.get_closest_marker("sitl")]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _sitl_available():
+    why = sitlproc.available()
+    if why:
+        pytest.skip(why)
