@@ -8,7 +8,7 @@ real-autopilot targets, measured on the vehicles' own positions and clocks.
 import pytest
 
 import sitlproc
-from flights import assert_flown, fly, kill_mid_mission, listen, wait_all_disarmed
+from flights import armed_after, assert_flown, fly, kill_mid_mission
 
 pytestmark = pytest.mark.sitl
 
@@ -26,12 +26,7 @@ def test_arducopter_far_origin_exits_2_with_nothing_armed(arducopter3, tmp_path)
     proc = fly(arducopter3, tmp_path / "far", "--origin", "47.397742,8.545594,488", timeout=300)
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "from the origin" in proc.stderr and "nothing" in proc.stderr, proc.stderr[-2000:]
-    conns = listen(arducopter3)
-    try:
-        assert wait_all_disarmed(conns, 10.0) == {1: False, 2: False, 3: False}
-    finally:
-        for c in conns:
-            c.close()
+    assert armed_after(arducopter3, 10.0) == {1: False, 2: False, 3: False}
 
 
 def test_arducopter_triangle_speedup_3_origin_from_the_vehicles(arducopter3, tmp_path):
@@ -42,10 +37,5 @@ def test_arducopter_triangle_speedup_3_origin_from_the_vehicles(arducopter3, tmp
 
 def test_arducopter_lost_coordinator_lands_every_vehicle(arducopter3, tmp_path):
     kill_mid_mission(arducopter3, tmp_path / "killed")
-    conns = listen(arducopter3)
-    try:
-        # FS_GCS_TIMEOUT (5 s of vehicle time), then LAND from a few metres, at speedup 3
-        assert wait_all_disarmed(conns, 90.0) == {1: False, 2: False, 3: False}
-    finally:
-        for c in conns:
-            c.close()
+    # FS_GCS_TIMEOUT (5 s of vehicle time), then LAND from a few metres, at speedup 3
+    assert armed_after(arducopter3, 90.0) == {1: False, 2: False, 3: False}

@@ -10,7 +10,7 @@ import time
 import pytest
 
 import sitlproc
-from flights import FORMATION_KEPT_M, assert_flown, fly, hold_config, kill_mid_mission, listen, wait_all_disarmed
+from flights import FORMATION_KEPT_M, armed_after, assert_flown, fly, hold_config, kill_mid_mission
 from simproc import formation
 
 pytestmark = pytest.mark.sitl
@@ -48,12 +48,7 @@ def test_px4_mavsdk_backend_flies_the_triangle(px4_3, tmp_path):
 
 def test_px4_lost_coordinator_lands_by_default_and_holds_for_resume(px4_3, tmp_path):
     kill_mid_mission(px4_3, tmp_path / "killed")
-    conns = listen(px4_3)
-    try:
-        assert wait_all_disarmed(conns, 90.0) == {4 + k + 1: False for k in range(3)}
-    finally:
-        for c in conns:
-            c.close()
+    assert armed_after(px4_3, 90.0) == {4 + k + 1: False for k in range(3)}
     # with `hold` the formation waits in the air for a restarted coordinator
     cfg = hold_config(tmp_path)
     kill_mid_mission(px4_3, tmp_path / "killed-hold", config=cfg)
