@@ -1,7 +1,11 @@
 """The `sitl` tier: flights against real PX4 and ArduCopter SITL (see sitlproc.py).
 
 Not part of the main suite: these tests run only when `-m sitl` is asked for (CI does, after the
-main suite), and skip with the reason when ../shared/sitl is not there."""
+main suite), and skip with the reason when ../shared/sitl is not there.
+
+A module starts its fleet once (an EKF needs ~40 s / ~30 s of vehicle time before it flies) and
+flies it through several tests, each ending landed and disarmed; it is stopped before the next
+module starts its own, so two fleets never share the 2 cores."""
 import os
 import sys
 

@@ -1,10 +1,4 @@
-"""`formation fly` against real ArduCopter SITL at speedup 3: the real-autopilot issue's acceptance flights.
-
-The fleet is started once for this module (an EKF needs ~40 s / ~30 s of vehicle time before it
-flies) and flown through several tests, each ending landed and disarmed; it is stopped before the
-next module starts its own, so two fleets never share the 2 cores. Quality bounds are the
-real-autopilot targets, measured on the vehicles' own positions and clocks.
-"""
+"""`formation fly` against real ArduCopter SITL x3 at speedup 3, one fleet for the module (see conftest.py)."""
 import pytest
 
 import sitlproc
