@@ -3,13 +3,12 @@
 (a) the coordinator: it never sends a setpoint outside the fence; it clamps (margin 1 m), reports
     one "geofence_clamp" event per vehicle, and sets each vehicle's own fence (GF_*) from the
     scenario. Once through `formation run` with a YAML scenario whose path climbs above the fence
-    (configs/fenced_triangle.yaml), once through run_live with a target above the fence (which the
-    loader refuses as a config error, so that scenario is built in code).
+    (configs/fenced_triangle.yaml). A goal above the fence is refused before anything flies, by the
+    loader (tests/mission/test_config.py) and by `formation fly` (tests/integration/test_fly_safety.py).
 (b) the vehicle: a pymavlink ground station flies a vehicle with GF_MAX_VER_DIST set above the
     fence in OFFBOARD (or ArduPilot GUIDED with FENCE_*); it breaches, and holds or lands per
     GF_ACTION / FENCE_ACTION, saying so in a STATUSTEXT.
 """
-import dataclasses
 import json
 import math
 import subprocess
@@ -78,25 +77,6 @@ def test_formation_run_clamps_a_path_that_climbs_above_the_fence(tmp_path):
     assert not any("Geofence" in t for t in _statustexts(tmp_path))      # the vehicles' fence never had to act
     print(f"fenced_triangle: ceiling {ceiling} m, highest setpoint {sent[:, 2].max():.3f} m, "
           f"highest vehicle {max(top.values()):.3f} m, settle {r['settle_time_s']} s")
-
-
-def test_target_above_the_fence_is_clamped_and_never_exceeded(tmp_path):
-    from mission.live import run_live
-    base = load_scenario(REPO / "configs" / "triangle.yaml", {"sim.base_port": free_base_port(3), "duration": 24})
-    ceiling = 12.0                        # the target is at 30 m
-    fence = dataclasses.replace(base.geofence, enabled=True, max_altitude_m=ceiling, max_distance_m=100.0)
-    scenario = dataclasses.replace(base, geofence=fence)
-    r = run_live(scenario, tmp_path, speedup=SPEEDUP, backend="pymavlink", overrides={})
-    assert not r["reached"]               # it cannot be: the goal is outside the fence
-    clamps = [e for e in r["events"] if e["event"] == "geofence_clamp"]
-    assert sorted(e["vehicle"] for e in clamps) == [0, 1, 2]
-    sent = _sent_setpoints_enu(tmp_path)
-    assert sent[:, 2].max() <= ceiling
-    top = _telemetry_altitudes(tmp_path)
-    assert max(top.values()) <= ceiling, top
-    assert min(top.values()) >= ceiling - 1.5          # they did fly up to the clamped ceiling
-    print(f"target 30 m, ceiling {ceiling} m: highest setpoint {sent[:, 2].max():.3f} m, "
-          f"highest vehicle {max(top.values()):.3f} m")
 
 
 def _param(gcs: MavClient, name: str, value: float, ptype=M.MAV_PARAM_TYPE_REAL32):

@@ -44,26 +44,30 @@ def test_killed_vehicle_is_dropped_and_the_rest_finish(tmp_path):
                               *endpoints, "--out", tmp_path)
         stack.callback(lambda: fly.poll() is None and fly.kill())
         deadline = time.monotonic() + 90
-        while (t_now := latest_mission_time(tmp_path)) < KILL_AT_S:
+        while latest_mission_time(tmp_path) < KILL_AT_S:
             assert fly.poll() is None, fly.stdout.read()[-3000:]
             assert time.monotonic() < deadline, "the mission never reached t = 8 s"
             time.sleep(0.2)    # polling a file (read whole each time: not too often); wall time only paces it
         os.kill(doomed.process.pid, signal.SIGKILL)
-        t_kill = latest_mission_time(tmp_path)
         out, _ = fly.communicate(timeout=180)
         assert fly.returncode == 3, out[-3000:]     # 3: the mission ended before the goal (cut short)
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["landing_error"] is None
     lost = [e for e in report["events"] if e["event"] == "dropped"]
     assert [e["vehicle"] for e in lost] == [LOST_VEHICLE]
-    detection_s = lost[0]["t"] - t_kill
+    # measured from the killed vehicle's last telemetry (its own clock, mission time): what the
+    # tlog says it last sent, not when the test got round to sending the kill
+    t_silent = latest_mission_time(tmp_path, LOST_VEHICLE + 1)
+    assert t_silent >= KILL_AT_S - 0.5
+    detection_s = lost[0]["t"] - t_silent
     # silent STALE_S of its own clock: unhealthy; LOST_AFTER_S later: dropped (1.25 s), judged at a
-    # coordinator cycle; 1.5 s on an idle machine. t_kill is the newest telemetry in the tlog when
-    # the kill was sent, and both that record and the judging cycle come late by however long the
+    # coordinator cycle; 1.5 s on an idle machine. The judging cycle comes late by however long the
     # ground station stalled (1.525 s measured with one CPU-bound job beside the suite): the bound
-    # adds the largest setpoint gap the survivors saw in their own clock (tests/simproc.py).
+    # adds the largest setpoint gap the survivors saw in their own clock (tests/simproc.py). Never
+    # before it fell silent for most of that (the clocks of two processes drift a little apart).
     stall_s = max(g for s, g in mission_setpoint_gaps(tmp_path).items() if s != LOST_VEHICLE + 1)
-    assert 0.0 < detection_s <= STALE_S + LOST_AFTER_S + 0.25 + stall_s, (detection_s, stall_s)
+    assert 0.5 * (STALE_S + LOST_AFTER_S) < detection_s <= STALE_S + LOST_AFTER_S + 0.25 + stall_s, \
+        (detection_s, stall_s)
     # the survivors flew on towards their new slots without coming closer than the minimum separation
     assert report["min_separation_m"] >= scenario.limits.min_separation_m
     traj = np.load(tmp_path / "trajectory.npz")
