@@ -6,7 +6,8 @@ local frame whose origin is on the ground (z = 0 is the ground, z > 0 is below i
 nothing couples vehicles, so row i never depends on row j.
 
 Integration: exact first-order motor lag, semi-implicit Euler for translation and
-body rates, exponential-map quaternion update; fixed step dt (250 Hz default).
+body rates, exponential-map quaternion update; fixed step dt (250 Hz default), compiled
+per vehicle in sim_vehicle.kernels.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim_vehicle.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
+from sim_vehicle.kernels import physics_step
 
 _U64 = np.uint64
 
@@ -98,32 +100,6 @@ def quat_to_euler(q: np.ndarray) -> np.ndarray:
     return np.stack([roll, pitch, yaw], axis=-1)
 
 
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    """Inverse of unit quaternions (n, 4)."""
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a * b of (n, 4) quaternions [w, x, y, z]."""
-    aw, ax, ay, az = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
-    bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
-    out = np.empty((a.shape[0], 4))
-    out[:, 0] = aw * bw - ax * bx - ay * by - az * bz
-    out[:, 1] = aw * bx + ax * bw + ay * bz - az * by
-    out[:, 2] = aw * by - ax * bz + ay * bw + az * bx
-    out[:, 3] = aw * bz + ax * by - ay * bx + az * bw
-    return out
-
-
-def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (n, 3) arrays (np.cross costs ~10x more for small n)."""
-    out = np.empty((a.shape[0], 3))
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
-
-
 class QuadFleet:
     """N independent quadrotors; state is public, mutable numpy arrays (one row per vehicle).
 
@@ -192,57 +168,25 @@ class QuadFleet:
         return self.acc - np.array([0.0, 0.0, GRAVITY_MPS2])
 
     def step(self, motor_cmd: np.ndarray) -> None:
-        """Advance every vehicle by dt with normalised motor commands (n, 4), clipped to [0, 1]."""
+        """Advance every vehicle by dt with normalised motor commands (n, 4), clipped to [0, 1]
+        (NaN: motor off, it would poison the state for good).
+
+        Per vehicle (sim_vehicle.kernels.physics_step, compiled): exact first-order motor lag;
+        thrust along -z body plus linear drag on the velocity relative to the air; semi-implicit
+        Euler for velocity, position and body rates (with the gyroscopic term); exponential-map
+        quaternion update. On the ground (z >= 0) a vehicle neither sinks, slides nor tips over.
+        """
         cmd = np.asarray(motor_cmd, dtype=float)
         if cmd.shape != (self.n, 4):
             raise ValueError(f"motor_cmd must have shape ({self.n}, 4), got {cmd.shape}")
-        # NaN would poison the state for good; treat it as motor off.
-        cmd = np.clip(np.nan_to_num(cmd, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
-        dt, af = self.dt, self.airframe
-
-        self.motor += (cmd - self.motor) * self._lag
-        wrench = self.thrust_n() @ self._alloc.T  # (n, 4): T, tau_x, tau_y, tau_z
-        rot = self.rotation()
-
         if self.wind.gust_std_mps > 0:
             noise = _normal_noise(self.seed, self._vehicle_ids, self.step_count)
             self.gust_ned *= self._gust_phi
             self.gust_ned += self.wind.gust_std_mps * np.sqrt(1 - self._gust_phi ** 2) * noise
-        drag = -self._drag * (self.vel - self.air_velocity_ned)
-        thrust_ned = -rot[:, :, 2] * wrench[:, :1]  # thrust along -z body
-        acc = (thrust_ned + drag) / af.mass_kg
-        acc[:, 2] += GRAVITY_MPS2
-
-        # Ground: a vehicle resting on it stays put while the net force pushes it down.
-        resting = (self.pos[:, 2] >= 0.0) & (acc[:, 2] >= 0.0)
-        acc[resting] = 0.0
-        self.vel[resting] = 0.0
-
-        torque = wrench[:, 1:]
-        j_omega = self._inertia * self.omega
-        omega_dot = (torque - cross3(self.omega, j_omega)) / self._inertia
-        self.omega += omega_dot * dt
-        self.vel += acc * dt
-        self.pos += self.vel * dt
-
-        half = 0.5 * self.omega * dt  # exponential map of the body-rate increment
-        angle = np.sqrt(np.einsum("ni,ni->n", half, half))
-        dq = np.empty((self.n, 4))
-        dq[:, 0] = np.cos(angle)
-        dq[:, 1:] = half * np.sinc(angle / np.pi)[:, None]
-        q = quat_mul(self.quat, dq)
-        self.quat[:] = q / np.sqrt(np.einsum("ni,ni->n", q, q))[:, None]
-
-        # Touchdown or resting: no sinking, no sliding, no tipping over on the ground.
-        ground = self.pos[:, 2] >= 0.0
-        if np.any(ground):
-            self.pos[ground, 2] = 0.0
-            self.vel[ground] = 0.0
-            acc[ground] = 0.0
-            self.omega[ground] = 0.0
-            yaw = quat_to_euler(self.quat[ground])[:, 2]
-            self.quat[ground] = quat_from_euler(np.zeros_like(yaw), np.zeros_like(yaw), yaw)
-        self.on_ground[:] = ground
-        self.acc[:] = acc
+        af = self.airframe
+        physics_step(np.ascontiguousarray(cmd), self.pos, self.vel, self.quat, self.omega, self.motor,
+                     self.motor_health, self.air_velocity_ned, self.acc, self.on_ground,
+                     self._lag, self._alloc, self._inertia, self._drag, float(af.mass_kg),
+                     float(af.max_thrust_per_motor_n), self.dt)
         self.step_count += 1
         self.t = self.step_count * self.dt
