@@ -100,12 +100,12 @@ def cmd_run(args) -> int:
     scenario = _load(args)
     out_dir = Path(args.out) if args.out else _default_out(scenario, "-fast" if args.fast else "")
     if args.fast:
-        report = run_fast(scenario, out_dir)
+        report = run_fast(scenario, out_dir, plots=args.plots)
     else:
         from mission.live import run_live
         report = run_live(scenario, out_dir, speedup=args.speedup, backend=args.backend,
                           overrides=_overrides(args), progress=Progress(scenario.duration_s, scenario.name),
-                          link_faults=_impairment(args) if args.link_faults else None)
+                          link_faults=_impairment(args) if args.link_faults else None, plots=args.plots)
     _print_summary(report, out_dir)
     return _exit_code(report)
 
@@ -179,7 +179,7 @@ def cmd_fly(args) -> int:
                                 assemble_alt_m=None if args.no_assemble else args.assemble_alt,
                                 progress=Progress(scenario.duration_s, scenario.name), resume=resume,
                                 ready_timeout_s=args.ready_timeout, origin=args.origin,
-                                assemble_timeout_s=args.assemble_timeout)
+                                assemble_timeout_s=args.assemble_timeout, plots=args.plots)
     except BeyondBounds as e:
         print(f"formation: {e}", file=sys.stderr)
         return 2
@@ -288,6 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--method", choices=METHODS, help="override the scenario's method")
         sp.add_argument("--seed", type=int, help="override the scenario's seed")
         sp.add_argument("--duration", type=float, help="override the run length [s]")
+        sp.add_argument("--no-plots", dest="plots", action="store_false",
+                        help="write report.json, the tlog and trajectory.npz, but no PNG plots")
 
     r = sub.add_parser("run", help="fly a scenario with the built-in simulated vehicles")
     scenario_args(r)

@@ -252,7 +252,7 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
                    speedup: float, backend: str, overrides: dict, link_cfg: LinkConfig = LinkConfig(),
                    assemble_alt_m: float | None = None, progress=None, resume: str | None = None,
                    ready_timeout_s: float = 30.0, origin: tuple | None = None,
-                   assemble_timeout_s: float = 120.0) -> dict:
+                   assemble_timeout_s: float = 120.0, plots: bool = True) -> dict:
     """resume=None: engage from the ground; "fly": take the vehicles over in the air and fly the
     mission (TakeOverRefused, after landing the airborne ones, if not every vehicle can be taken);
     "land": land every armed vehicle and return {"landed": sysids, "landing_error": ...}.
@@ -367,11 +367,11 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
     }
     if interrupted:
         raise KeyboardInterrupt
-    return write_outputs(out_dir, traj, scenario, controller.edges, controller.desired, extra=extra)
+    return write_outputs(out_dir, traj, scenario, controller.edges, controller.desired, extra=extra, plots=plots)
 
 
 def run_live(scenario: Scenario, out_dir: Path, *, speedup: float, backend: str, overrides: dict,
-             progress=None, link_faults: Impairment | None = None) -> dict:
+             progress=None, link_faults: Impairment | None = None, plots: bool = True) -> dict:
     """`formation run`: start the built-in vehicles the scenario asks for and fly it over UDP.
 
     With ``link_faults`` a FaultProxy sits between the vehicles and the coordinator: the vehicles
@@ -392,7 +392,7 @@ def run_live(scenario: Scenario, out_dir: Path, *, speedup: float, backend: str,
             _say(f"fault proxy on ports {proxy_base}..{proxy_base + n - 1}: {link_faults}")
         urls = sorted({e.url for e in sims.endpoints()}, key=lambda u: int(u.rsplit(':', 1)[1]))
         report = fly_over_links(scenario, out_dir, urls, spawned=True, speedup=speedup, backend=backend,
-                                overrides=overrides, progress=progress)
+                                overrides=overrides, progress=progress, plots=plots)
         if proxy is not None:
             report["fault_proxy"] = {"impairment": dataclasses.asdict(link_faults), "routes": proxy.stats()}
             write_json_atomic(out_dir / "report.json", report)

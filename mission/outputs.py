@@ -13,7 +13,6 @@ import numpy as np
 from mission.config import Scenario
 from mission.metrics import compute_metrics, time_series
 from mission.obstacles import Obstacles
-from mission.plots import write_plots
 from mission.report import write_json_atomic
 from mission.trajectory import Trajectory
 
@@ -46,6 +45,7 @@ def write_outputs(out_dir: str | Path, traj: Trajectory, scenario: Scenario, edg
         report.update(extra)
     traj.save(out / "trajectory.npz")
     if plots:
+        from mission.plots import write_plots   # matplotlib takes ~1.5 s to import: only when plotting
         series = time_series(traj, scenario, edges, desired)
         obstacles = Obstacles.from_specs(scenario.obstacles)
         centers = [np.array([obstacles.centers(t)[k] for t in traj.t]) for k in range(len(scenario.obstacles))]

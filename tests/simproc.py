@@ -39,13 +39,13 @@ TRIANGLE = str(CONFIGS / "triangle.yaml")
 TRIANGLE_SLOTS = ("0,4,0", "4,4,0", "4,0,0")      # triangle.yaml's vehicles.spawn (ENU)
 
 
-def formation(*args, timeout: float = 240.0) -> subprocess.CompletedProcess:
+def formation(*args, timeout: float = 240.0, plots: bool = False) -> subprocess.CompletedProcess:
     """`formation ARGS...` to completion (text output captured); TimeoutExpired past `timeout` s wall.
 
     On the timeout it is interrupted (SIGINT: `formation run` stops the sim-vehicle processes it
     started, in their own sessions) before it is killed: a SIGKILLed `formation run` leaves its
     vehicles simulating at full speed, loading the machine for every test after it."""
-    proc = formation_popen(*args, merge_stderr=False)
+    proc = formation_popen(*args, merge_stderr=False, plots=plots)
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -67,8 +67,11 @@ def stop(proc: subprocess.Popen, grace_s: float = 15.0) -> None:
             continue
 
 
-def formation_popen(*args, merge_stderr: bool = True) -> subprocess.Popen:
-    """`formation ARGS...` started in the background (text pipes; stderr into stdout unless told)."""
+def formation_popen(*args, merge_stderr: bool = True, plots: bool = False) -> subprocess.Popen:
+    """`formation ARGS...` started in the background (text pipes; stderr into stdout unless told).
+    A run or fly writes no PNG plots unless asked (matplotlib costs ~6 s of CPU per flight)."""
+    if args and args[0] in ("run", "fly") and not plots:
+        args = (*args, "--no-plots")
     return subprocess.Popen([sys.executable, "-m", "mission.cli", *map(str, args)], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT if merge_stderr else subprocess.PIPE,
                             text=True)

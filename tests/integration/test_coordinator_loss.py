@@ -63,7 +63,7 @@ def test_killed_coordinator_vehicles_fail_safe_and_land(tmp_path, persona):
                       expect=mav.MAV_RESULT_ACCEPTED)
 
         endpoints = [a for i in range(3) for a in ("--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}")]
-        proc = subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", TRIANGLE, "--no-assemble",
+        proc = subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", "--no-plots", TRIANGLE, "--no-assemble",
                                  "--speedup", str(SPEEDUP), *endpoints, "--out", str(out)],
                                 cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         try:

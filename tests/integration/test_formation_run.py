@@ -33,7 +33,8 @@ COM_OF_LOSS_T = 1.0       # the PX4 persona's offboard-loss timeout (vehicle tim
 @pytest.fixture(scope="module")
 def flights(tmp_path_factory):
     out = tmp_path_factory.mktemp("flights")
-    udp = formation("run", TRIANGLE, "--speedup", SPEEDUP, "--base-port", free_base_port(3), "--out", out / "udp")
+    udp = formation("run", TRIANGLE, "--speedup", SPEEDUP, "--base-port", free_base_port(3), "--out", out / "udp",
+                    plots=True)
     assert udp.returncode == 0, udp.stderr[-3000:]
     fast = formation("run", TRIANGLE, "--fast", "--out", out / "fast")
     assert fast.returncode == 0, fast.stderr[-3000:]
