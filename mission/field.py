@@ -38,7 +38,8 @@ from __future__ import annotations
 import numpy as np
 
 from mission.config import FieldParams
-from mission.obstacles import Obstacles
+from mission.obstacles import Obstacles, PlanarQuery
+from mission.reference import row_norm
 
 RHO_MIN = 0.05            # m, floor of the repulsion distance (finite force at the surface)
 STALL_GOAL_DIST_M = 2.0   # a drone this close to its goal is arriving, not stalled
@@ -53,10 +54,16 @@ class Field:
         self.best_dist = np.full(n, np.inf)         # closest each drone has come to its goal
         self.v_avg = np.zeros((n, 3))               # velocity low-passed over stall_time_s
         self.vortex = np.zeros(obstacles.n, int)    # per obstacle: 0 off, +1 / -1 direction
+        p = params
+        # m = k = 2 (both shipped parameter sets): the attraction is linear in q - goal
+        self._linear_gain = (np.array([-(0.5 * p.eps * p.m)] * 2 + [-(0.5 * p.eps * p.kp * p.k)])
+                             if p.m == 2.0 and p.k == 2.0 else None)
 
     def attractive(self, q: np.ndarray, goals: np.ndarray) -> np.ndarray:
         p = self.p
         e = q - goals
+        if self._linear_gain is not None:
+            return e * self._linear_gain
         rxy = np.sqrt(e[:, 0] ** 2 + e[:, 1] ** 2)
         rz = np.abs(e[:, 2])
         # d/dq of 0.5 eps rho^m = 0.5 eps m rho^(m-2) e  (guarded at rho = 0 for m < 2)
@@ -66,38 +73,44 @@ class Field:
 
     def repulsive(self, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Horizontal repulsion (N, 3), plus the planar distances (N, O) and normals (N, O, 2)."""
-        p = self.p
-        out = np.zeros_like(q)
         if self.obs.n == 0:
-            return out, np.full((q.shape[0], 0), np.inf), np.zeros((q.shape[0], 0, 2))
+            return np.zeros_like(q), np.full((q.shape[0], 0), np.inf), np.zeros((q.shape[0], 0, 2))
         pq = self.obs.planar(q, t)
+        out = np.zeros_like(q)
+        out[:, :2] = self._repulsion(pq)
+        return out, pq.rho, pq.normal
+
+    def _repulsion(self, pq: PlanarQuery) -> np.ndarray:
+        """(N, 2) horizontal repulsion from a planar query."""
+        p = self.p
         rho = pq.rho
         rc = np.maximum(rho, RHO_MIN)
-        mag = np.where(rho < p.d_l, p.eta * (p.ko / rc - p.ko / p.d_l) * p.ko / rc ** 2, 0.0)
-        mag = mag + np.where(rho <= 0.0, p.inside_gain * -np.minimum(rho, 0.0), 0.0)
+        mag = np.where(rho < p.d_l, p.eta * (p.ko / rc - p.ko / p.d_l) * p.ko / (rc * rc), 0.0)
+        inside = rho <= 0.0
+        if inside.any():
+            mag = mag + np.where(inside, p.inside_gain * -np.minimum(rho, 0.0), 0.0)
         # above the top the repulsion fades out linearly (continuous at the top) and is gone at
         # top + margin/2, below where the vertical field ends: a formation lifted over an obstacle
-        # is not held back by it
-        above = q[:, 2:3] - self.obs.top(t)[None, :]
+        # is not held back by it (the factor is <= 1 as is)
         fade = 0.5 * max(p.vertical_margin_m, 1e-9)
-        mag = mag * np.clip(1.0 - np.maximum(above, 0.0) / fade, 0.0, 1.0)
-        out[:, :2] = (mag[..., None] * pq.normal).sum(axis=1)
-        return out, rho, pq.normal
+        mag = mag * np.maximum(1.0 - np.maximum(pq.above, 0.0) / fade, 0.0)
+        return (mag[..., None] * pq.normal).sum(axis=1)
 
     def vertical(self, q: np.ndarray, goals: np.ndarray, t: float) -> np.ndarray:
-        p = self.p
         out = np.zeros_like(q)
-        if p.vertical_gain == 0.0 or self.obs.n == 0:
+        if self.p.vertical_gain == 0.0 or self.obs.n == 0:
             return out
-        rho_fp, n_fp = self.obs.footprint_planar(q, t)
-        w_h = np.clip(1.0 - rho_fp / p.d_l, 0.0, 1.0) ** 2
-        top = self.obs.top(t)
-        w_v = np.clip((top[None, :] + p.vertical_margin_m - q[:, 2:3]) / p.vertical_margin_m, 0.0, 1.0)
-        g = goals[:, :2] - q[:, :2]
-        u = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
-        w_a = np.clip(-(u[:, None, :] * n_fp).sum(axis=2), 0.0, 1.0)
-        out[:, 2] = p.vertical_gain * (w_h * w_v * w_a).max(axis=1)
+        out[:, 2] = self._climb(q, self.obs.planar(q, t), _unit_to_goal(q, goals), t)
         return out
+
+    def _climb(self, q: np.ndarray, pq: PlanarQuery, u: np.ndarray, t: float) -> np.ndarray:
+        """(N,) vertical field from a planar query and the unit directions to the goals."""
+        p = self.p
+        w_h = np.minimum(np.maximum(1.0 - pq.footprint_rho / p.d_l, 0.0), 1.0) ** 2
+        top = self.obs._centers(t)[:, 2] + self.obs.radii[:, 2]
+        w_v = np.minimum(np.maximum((top + p.vertical_margin_m - q[:, 2:3]) / p.vertical_margin_m, 0.0), 1.0)
+        w_a = np.minimum(np.maximum(-(u[:, None, :] * pq.footprint_normal).sum(axis=2), 0.0), 1.0)
+        return p.vertical_gain * (w_h * w_v * w_a).max(axis=1)
 
     def force(self, q: np.ndarray, v: np.ndarray, goals: np.ndarray, t: float, dt: float,
               idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -111,35 +124,43 @@ class Field:
         """
         p = self.p
         f_att = self.attractive(q, goals)
-        f_rep, rho, normal = self.repulsive(q, t)
-        f_goal = f_att
-        f = f_rep + self.vertical(q, goals, t)
-        if self.obs.n == 0 or p.vortex_gain == 0.0:
-            return f_goal, f
+        f = np.zeros_like(q)
+        if self.obs.n == 0:
+            return f_att, f
+        pq = self.obs.planar(q, t)        # one query for the repulsion, the climb and the vortex
+        rho, normal = pq.rho, pq.normal
+        r_xy = f[:, :2] = self._repulsion(pq)
+        u = _unit_to_goal(q, goals)
+        if p.vertical_gain != 0.0:
+            f[:, 2] = self._climb(q, pq, u, t)
+        if p.vortex_gain == 0.0:
+            return f_att, f
         near = rho < p.d_l                                            # (N, O)
         # stall detection
-        a_xy, r_xy = f_att[:, :2], f_rep[:, :2]
-        opposing = (a_xy * r_xy).sum(axis=1) < STALL_COS * np.linalg.norm(a_xy, axis=1) * np.linalg.norm(r_xy, axis=1)
-        far = np.linalg.norm(q - goals, axis=1) > STALL_GOAL_DIST_M
+        a_xy = f_att[:, :2]
+        opposing = (a_xy * r_xy).sum(axis=1) < STALL_COS * row_norm(a_xy) * row_norm(r_xy)
         # progress: time since the drone last gained stall_speed * stall_time on its goal, so a
         # formation oscillating in front of an obstacle (fast, but going nowhere) is stalled too
-        dist = np.linalg.norm(q - goals, axis=1)
-        gained = dist < self.best_dist[idx] - p.stall_speed_mps * p.stall_time_s
-        self.best_dist[idx] = np.where(gained, dist, self.best_dist[idx])
-        self.stall_time[idx] = np.where(gained, 0.0, self.stall_time[idx] + dt)
+        dist = row_norm(q - goals)
+        far = dist > STALL_GOAL_DIST_M
+        best = self.best_dist[idx]
+        gained = dist < best - p.stall_speed_mps * p.stall_time_s
+        self.best_dist[idx] = np.where(gained, dist, best)
+        stall_time = self.stall_time[idx] = np.where(gained, 0.0, self.stall_time[idx] + dt)
         # ... and slow on average (sliding around an obstacle also makes little progress, but is
         # not a stall)
-        self.v_avg[idx] += (v - self.v_avg[idx]) * min(dt / max(p.stall_time_s, dt), 1.0)
-        slow = np.linalg.norm(self.v_avg[idx], axis=1) < 2.0 * p.stall_speed_mps
-        triggered = (self.stall_time[idx] >= p.stall_time_s) & slow & far & opposing & near.any(axis=1)
+        v_avg = self.v_avg[idx]
+        v_avg = self.v_avg[idx] = v_avg + (v - v_avg) * min(dt / max(p.stall_time_s, dt), 1.0)
+        slow = row_norm(v_avg) < 2.0 * p.stall_speed_mps
+        triggered = (stall_time >= p.stall_time_s) & slow & far & opposing & near.any(axis=1)
         if triggered.any():
             nearest = np.argmin(rho[triggered], axis=1)
             new = np.unique(nearest[self.vortex[nearest] == 0])
             if new.size:
                 self.vortex[new] = self._direction(q, goals, t, new)
+        if not self.vortex.any():         # (nothing to release or to apply)
+            return f_att, f
         # ahead: the obstacle lies towards the drone's goal (-normal . goal direction > 0)
-        g = goals[:, :2] - q[:, :2]
-        u = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
         ahead = np.clip(-(normal * u[:, None, :]).sum(axis=2), 0.0, 1.0) * near      # (N, O)
         self.vortex[~(ahead > 0.1).any(axis=0)] = 0                  # passed (or left): release
         active = self.vortex != 0
@@ -147,7 +168,7 @@ class Field:
             tangent = np.stack([-normal[..., 1], normal[..., 0]], axis=2) * self.vortex[None, :, None]
             w = np.where(active[None, :], np.clip(1.0 - rho / p.d_l, 0.0, 1.0) * ahead, 0.0)
             f[:, :2] += p.vortex_gain * (w[..., None] * tangent).sum(axis=1)
-        return f_goal, f
+        return f_att, f
 
     def _direction(self, q: np.ndarray, goals: np.ndarray, t: float, obs_idx: np.ndarray) -> np.ndarray:
         """Vortex sign per obstacle: +1 = counter-clockwise normal rotation = pass on the right."""
@@ -164,3 +185,9 @@ class Field:
         self.stall_time[mask] = 0.0
         self.best_dist[mask] = np.inf
         self.v_avg[mask] = 0.0
+
+
+def _unit_to_goal(q: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    """(N, 2) horizontal unit directions from q to the goals (0 at a goal)."""
+    g = goals[:, :2] - q[:, :2]
+    return g / np.maximum(np.sqrt((g * g).sum(axis=1, keepdims=True)), 1e-9)

@@ -34,6 +34,9 @@ class PlanarQuery:
     rho: np.ndarray          # (P, O) planar distance to the cross-section outline, m (inf: none)
     normal: np.ndarray       # (P, O, 2) outward unit normal in the horizontal plane (ENU x, y)
     exists: np.ndarray       # (P, O) bool: the obstacle has a cross-section at this altitude
+    footprint_rho: np.ndarray     # (P, O) planar distance to the footprint outline, any altitude
+    footprint_normal: np.ndarray  # (P, O, 2) its outward unit normal
+    above: np.ndarray        # (P, O) height over the obstacle's top, m
 
 
 class Obstacles:
@@ -47,6 +50,11 @@ class Obstacles:
         self.n = kind.shape[0]
         self._pose_t = None               # cache: centres at the last queried time
         self._pose = None
+        # per-obstacle constants of the queries (the field asks every sub-step)
+        self._moving = bool(np.any(velocity != 0.0)) or any(wp is not None for wp in waypoints)
+        self._hemi = kind == KINDS["hemisphere"]
+        self._cyl = kind == KINDS["cylinder"]
+        self._rim = np.where(self._cyl, radii[:, 0], 0.0)
 
     @classmethod
     def from_specs(cls, specs: tuple[ObstacleSpec, ...]) -> "Obstacles":
@@ -83,13 +91,19 @@ class Obstacles:
     # ---- poses -------------------------------------------------------------------------------
     def centers(self, t: float) -> np.ndarray:
         """(O, 3) centre (cylinder: base centre) at time t (a fresh array)."""
+        return self._centers(t).copy()
+
+    def _centers(self, t: float) -> np.ndarray:
+        """centers(t), shared: not to be written to."""
+        if not self._moving:
+            return self.center0
         if self._pose_t != t:
             c = self.center0 + self.velocity0 * t
             for i, wp in enumerate(self.waypoints):
                 if wp is not None:
                     c[i] = [np.interp(t, wp[:, 0], wp[:, k]) for k in (1, 2, 3)]
             self._pose_t, self._pose = t, c       # every query of one field evaluation shares t
-        return self._pose.copy()
+        return self._pose
 
     def top(self, t: float) -> np.ndarray:
         """(O,) altitude of each obstacle's top, m."""
@@ -103,22 +117,26 @@ class Obstacles:
     # ---- queries -----------------------------------------------------------------------------
     def cross_section(self, z: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Semi-axes (P, O, 2) of each obstacle's cross-section at altitudes z (P,), and exists (P, O)."""
-        c = self.centers(t)
-        z = np.asarray(z, dtype=float)[:, None]
-        dz = z - c[None, :, 2]
-        h = self.radii[None, :, 2]
-        kind = self.kind[None, :]
-        # ellipsoid: full; hemisphere: base disc below the base; cylinder: constant
-        frac_e = 1.0 - (dz / h) ** 2
-        frac_h = np.where(dz < 0, 1.0, frac_e)
-        frac = np.where(kind == 0, frac_e, np.where(kind == 1, frac_h, 1.0))
-        exists = np.where(kind == 2, (dz >= 0) & (dz <= h), frac > 0) & np.where(kind == 1, dz <= h, True)
-        scale = np.sqrt(np.clip(frac, 0.0, 1.0))
-        axes = self.radii[None, :, :2] * scale[..., None]
+        dz = np.asarray(z, dtype=float)[:, None] - self._centers(t)[None, :, 2]
+        return self._cross_section(dz)
+
+    def _cross_section(self, dz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """cross_section from the heights dz (P, O) over each obstacle's centre."""
+        h = self.radii[:, 2]
+        frac = 1.0 - (dz / h) ** 2
+        # full ellipse for an ellipsoid; constant for a cylinder and below a hemisphere's base
+        flat = self._cyl | (self._hemi & (dz < 0)) if self._hemi.any() else self._cyl
+        if flat.any():
+            frac = np.where(flat, 1.0, frac)
+        exists = frac > 0     # (for a hemisphere this implies dz < h)
+        if self._cyl.any():
+            exists = np.where(self._cyl, (dz >= 0) & (dz <= h), exists)
+        axes = self.radii[:, :2] * np.sqrt(np.maximum(frac, 0.0))[..., None]    # frac <= 1
         return axes, exists
 
     def planar(self, points: np.ndarray, t: float) -> PlanarQuery:
-        """Planar distance and outward normal to each cross-section at the points' altitudes.
+        """Planar distance and outward normal to each cross-section at the points' altitudes,
+        and to each footprint.
 
         Above an obstacle's top, rho is the distance to the top's outline (the apex point of an
         ellipsoid or dome, the rim of a cylinder): hypot(planar distance to it, z - top). It
@@ -127,33 +145,42 @@ class Obstacles:
         would have to fly). Below the bottom (underground) rho is +inf.
         """
         p = np.asarray(points, dtype=float)
-        c = self.centers(t)
-        axes, exists = self.cross_section(p[:, 2], t)
-        d = p[:, None, :2] - c[None, :, :2]                           # (P, O, 2)
-        rho, normal = self._ellipse_distance(d, np.where(exists[..., None], axes, 1.0))
-        above = p[:, 2:3] - (c[None, :, 2] + self.radii[None, :, 2])   # (P, O) height over the top
-        rim = np.where(self.kind[None, :] == KINDS["cylinder"], self.radii[None, :, 0], 0.0)
-        planar_top = np.sqrt((d ** 2).sum(axis=2))
-        over = np.hypot(np.maximum(planar_top - rim, 0.0), above)
-        axis_normal = d / np.maximum(planar_top, 1e-12)[..., None]
-        normal = np.where((above > 0)[..., None], axis_normal, normal)
-        rho = np.where(exists, rho, np.where(above > 0, over, np.inf))
-        return PlanarQuery(rho=rho, normal=normal, exists=exists)
+        c = self._centers(t)
+        pz = p[:, 2:3]
+        axes, exists = self._cross_section(pz - c[:, 2])
+        d = p[:, None, :2] - c[:, :2]                                 # (P, O, 2)
+        # both outlines in one evaluation: [cross-section, footprint]
+        a = np.empty((2,) + d.shape)
+        a[0] = np.where(exists[..., None], axes, 1.0)
+        a[1] = self.radii[:, :2]
+        (rho, rho_fp), (normal, normal_fp) = self._ellipse_distance(d, a)
+        above = pz - (c[:, 2] + self.radii[:, 2])                     # (P, O) height over the top
+        over_top = above > 0
+        if over_top.any():
+            planar_top = np.sqrt((d * d).sum(axis=2))
+            over = np.hypot(np.maximum(planar_top - self._rim, 0.0), above)
+            axis_normal = d / np.maximum(planar_top, 1e-12)[..., None]
+            normal = np.where(over_top[..., None], axis_normal, normal)
+            rho = np.where(exists, rho, np.where(over_top, over, np.inf))
+        else:
+            rho = np.where(exists, rho, np.inf)
+        return PlanarQuery(rho=rho, normal=normal, exists=exists, footprint_rho=rho_fp,
+                           footprint_normal=normal_fp, above=above)
 
     def footprint_planar(self, points: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Planar distance (P, O) and outward normal (P, O, 2) to each footprint outline, any altitude."""
-        p = np.asarray(points, dtype=float)
-        c, a = self.footprint(t)
-        d = p[:, None, :2] - c[None, :, :]
-        return self._ellipse_distance(d, np.broadcast_to(a[None], d.shape))
+        pq = self.planar(points, t)
+        return pq.footprint_rho, pq.footprint_normal
 
     @staticmethod
     def _ellipse_distance(d: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """First-order planar distance to an ellipse outline of semi-axes a, offset d (..., 2)."""
         r = np.sqrt(((d / a) ** 2).sum(axis=-1))
-        g = d / (a ** 2)
-        gn = np.sqrt((g ** 2).sum(axis=-1))
+        g = d / (a * a)
+        gn = np.sqrt((g * g).sum(axis=-1))
         safe = gn > 1e-12
+        if safe.all():      # (off the centre: the usual case, without the guards)
+            return (r - 1.0) * r / gn, g / gn[..., None]
         rho = np.where(safe, (r - 1.0) * r / np.where(safe, gn, 1.0), -np.min(a, axis=-1))
         normal = np.where(safe[..., None], g / np.where(safe, gn, 1.0)[..., None], np.array([1.0, 0.0]))
         return rho, normal

@@ -30,7 +30,7 @@ SPEED_APPROACH_GAIN = 3.0  # 1/s: the speed approaches max_speed with a 1/3 s ti
 _EYE3 = np.eye(3)
 
 
-def _norm(x: np.ndarray) -> np.ndarray:
+def row_norm(x: np.ndarray) -> np.ndarray:
     """Row norms, the same sum as np.linalg.norm(x, axis=1) without its dispatch overhead."""
     return np.sqrt(np.add.reduce(x * x, axis=1))
 
@@ -41,7 +41,7 @@ def speed_governor(f: np.ndarray, vel: np.ndarray, limits: LimitParams) -> np.nd
     Applied to the external force before the constraint solve, so the speed approaches its cap
     smoothly (no acceleration step for the vehicles to overshoot) and the constraint forces
     still see a consistent motion; sideways components (turning) are untouched."""
-    speed = _norm(vel)
+    speed = row_norm(vel)
     u = vel / np.maximum(speed, 1e-9)[:, None]
     along = np.add.reduce(f * u, axis=1)
     room = SPEED_APPROACH_GAIN * np.maximum(limits.max_speed_mps - speed, 0.0)
@@ -67,7 +67,7 @@ def feasible_scale(a: np.ndarray, vel: np.ndarray, limits: LimitParams, offset: 
     with np.errstate(divide="ignore", invalid="ignore"):
         s_z = np.where(up | down, (np.where(up, limits.accel_z_max_mps2, limits.accel_z_min_mps2) - off_z) / az, 1.0)
         # a downward pull shrinks the cone: keep enough g + a_z for the horizontal offset
-        s_cone = np.where(down, (G + off_z - _norm(big_b) / tan_t) / -az, 1.0)
+        s_cone = np.where(down, (G + off_z - row_norm(big_b) / tan_t) / -az, 1.0)
         s_z = out[:, 1] = np.minimum(np.fmax(np.minimum(s_z, s_cone), 0.0), 1.0)
         radius = tan_t * np.maximum(G + off_z + s_z * az, 0.0)
         qa = np.add.reduce(big_a * big_a, axis=1)
@@ -88,7 +88,7 @@ def limit_acceleration(acc: np.ndarray, vel: np.ndarray, limits: LimitParams) ->
     cap = np.tan(limits.tilt_max_rad) * np.maximum(G + az, 0.0)
     drag = VEHICLE_DRAG_PER_S * vel[:, :2]
     thrust_xy = acc[:, :2] + drag
-    scale = np.minimum(1.0, cap / np.maximum(_norm(thrust_xy), 1e-12))
+    scale = np.minimum(1.0, cap / np.maximum(row_norm(thrust_xy), 1e-12))
     out[:, :2] = thrust_xy * scale[:, None] - drag
     return out
 
@@ -97,7 +97,7 @@ def rate_limit(acc: np.ndarray, acc_prev: np.ndarray, max_step: float, uniform: 
     """Move from acc_prev towards acc by at most max_step (norm) per vehicle; uniform=True uses
     the one fraction of the worst vehicle for all, which keeps a formation's motion consistent."""
     step = acc - acc_prev
-    frac = np.minimum(1.0, max_step / np.maximum(_norm(step), 1e-12))
+    frac = np.minimum(1.0, max_step / np.maximum(row_norm(step), 1e-12))
     if uniform and frac.size:
         return acc_prev + step * frac.min()
     return acc_prev + step * frac[:, None]
@@ -105,7 +105,7 @@ def rate_limit(acc: np.ndarray, acc_prev: np.ndarray, max_step: float, uniform: 
 
 def limit_speed(vel: np.ndarray, limits: LimitParams) -> np.ndarray:
     """(N, 3) velocities with the 3D speed capped at max_speed (direction kept)."""
-    return vel * np.minimum(1.0, limits.max_speed_mps / np.maximum(_norm(vel), 1e-12))[:, None]
+    return vel * np.minimum(1.0, limits.max_speed_mps / np.maximum(row_norm(vel), 1e-12))[:, None]
 
 
 def remove_rotation(q: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -159,14 +159,14 @@ def close_pairs(q: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, n
     if n <= DENSE_PAIRS_MAX_N:
         i, j = _all_pairs(n)
         diff = q[i] - q[j]
-        dist = _norm(diff)
+        dist = row_norm(diff)
         close = dist < radius
         if not close.any():
             return np.zeros((0, 2), int), np.zeros((0, 3)), np.zeros(0)
         return np.stack([i[close], j[close]], axis=1), diff[close], dist[close]
     pairs = cKDTree(q).query_pairs(radius, output_type="ndarray")
     diff = q[pairs[:, 0]] - q[pairs[:, 1]] if pairs.size else np.zeros((0, 3))
-    return pairs.reshape(-1, 2), diff, _norm(diff)
+    return pairs.reshape(-1, 2), diff, row_norm(diff)
 
 
 def _apart(diff: np.ndarray, dist: np.ndarray) -> np.ndarray:
