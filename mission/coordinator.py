@@ -39,7 +39,7 @@ from mission.field import Field
 from mission.formation import build_edges, desired_distances, rigidity_report, reconfigure
 from mission.obstacles import Obstacles
 from mission.reference import (enforce_separation, feasible_scale, limit_acceleration, limit_speed,
-                               rate_limit, remove_rotation, separation_force, speed_governor)
+                               rate_limit, remove_rotation, row_norm, separation_force, speed_governor)
 from mission.runner import FleetSetpoint, FleetState
 
 LEASH_DEADBAND_M = 1.0
@@ -187,7 +187,7 @@ class Coordinator:
             # is tens of m/s^2 far out); avoidance stays whole so that, spread over a rigid
             # formation, one member's repulsion still outweighs the others' capped pull.
             f_goal = speed_governor(limit_acceleration(f_goal, v, lim), v, lim)
-            a_corr, (a_goal, a_avoid) = self.dynamics.split_step(q, v, np.stack([f_goal, f_avoid]), dt)
+            a_corr, (a_goal, a_avoid) = self.dynamics.split_step(q, v, np.array([f_goal, f_avoid]), dt)
             if coupled:
                 # One member's repulsion would pitch or yaw the whole formation about its centroid:
                 # the avoidance response keeps no rigid rotation (goal seeking keeps it, as that
@@ -198,8 +198,11 @@ class Coordinator:
             # rate-limit fraction) for the whole formation: that keeps the motion constraint-
             # consistent (J dv = 0), and the constraint correction is never weakened or delayed.
             s = feasible_scale(a_ext, v, lim, offset=a_corr)
-            s = s.min(axis=0, keepdims=True) if coupled else s
-            a_ext = a_ext * s[:, [0, 0, 1]]
+            if coupled:
+                s_xy, s_z = s.min(axis=0).tolist()
+                a_ext = a_ext * np.array([s_xy, s_xy, s_z])
+            else:
+                a_ext = a_ext * s[:, [0, 0, 1]]
             a_ext = rate_limit(a_ext, a_ext_prev, lim.jerk_max_mps3 * dt, uniform=coupled)
             a_ext_prev = a_ext
             acc = limit_acceleration(a_corr + a_ext, v, lim)
@@ -222,8 +225,8 @@ class Coordinator:
         (a real autopilot's own shaping, stale setpoints) is brought back by its own position
         loop; dragging the reference along with it feeds the overshoot back into the setpoints
         (seen on ArduCopter SITL: references dragged up to 75 m above a 30 m goal)."""
-        e = np.where(follow[:, None], q - meas, 0.0)
-        speed = np.linalg.norm(v, axis=1, keepdims=True)
+        e = q - meas if follow.all() else np.where(follow[:, None], q - meas, 0.0)
+        speed = row_norm(v)[:, None]
         u = np.where(speed > LEASH_MIN_SPEED_MPS, v / np.maximum(speed, 1e-9), 0.0)
         return e - np.minimum((e * u).sum(axis=1, keepdims=True), 0.0) * u
 
@@ -232,7 +235,7 @@ class Coordinator:
         """Clamp the reference to LEASH_MAX_M ahead of its vehicle, dropping the velocity that
         would take it farther (only reached when a vehicle cannot fly what it is sent)."""
         e = cls._lead(q, v, meas, follow)
-        dist = np.linalg.norm(e, axis=1)
+        dist = row_norm(e)
         out = dist > LEASH_MAX_M
         if not out.any():
             return q, v
@@ -245,7 +248,7 @@ class Coordinator:
     @classmethod
     def _leash(cls, q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray) -> np.ndarray:
         e = cls._lead(q, v, meas, follow)
-        dist = np.linalg.norm(e, axis=1)
+        dist = row_norm(e)
         pull = LEASH_GAIN * np.maximum(dist - LEASH_DEADBAND_M, 0.0) / np.maximum(dist, 1e-9)
         return -pull[:, None] * e
 

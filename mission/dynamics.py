@@ -22,9 +22,9 @@ formation rotates or deforms), refactored when refinement stops converging quick
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.linalg.lapack import dpotrf, dpotrs
 
 DENSE_MAX_DOF = 150       # 3N up to this: dense Cholesky beats sparse LU overhead (measured)
 REFINE_ITERS = 6         # refinement sweeps (one cached-LU solve each) before refactoring
@@ -74,8 +74,11 @@ class ConstraintDynamics:
     # ---- constraint quantities ---------------------------------------------------------------
     def residual(self, q: np.ndarray) -> np.ndarray:
         """(E,) rho_e = |q_i - q_j|^2 - d_e^2."""
-        diff = q[self.edges[:, 0]] - q[self.edges[:, 1]]
-        return (diff ** 2).sum(axis=1) - self.desired ** 2
+        return self._residual(q[self.edges[:, 0]] - q[self.edges[:, 1]])
+
+    def _residual(self, diff: np.ndarray) -> np.ndarray:
+        """residual from the edge vectors q_i - q_j (E, 3)."""
+        return (diff * diff).sum(axis=1) - self.desired ** 2
 
     def jacobian(self, q: np.ndarray) -> sp.csr_matrix:
         """Sparse (E, 3N) d rho / d q: 2 (q_i - q_j) at i, -2 (q_i - q_j) at j."""
@@ -106,7 +109,9 @@ class ConstraintDynamics:
     def _dense_system(self, u: np.ndarray, dt: float) -> np.ndarray:
         outer = (u[:, :, None] * u[:, None, :]).reshape(-1)
         b = dt * self.kd + dt * dt * self.ks
-        vals = np.concatenate([np.full(3 * self.n, 1.0 + dt * self.drag), b * outer, b * outer, -b * outer, -b * outer])
+        bo = b * outer
+        nbo = -bo
+        vals = np.concatenate([np.full(3 * self.n, 1.0 + dt * self.drag), bo, bo, nbo, nbo])
         flat = np.zeros((3 * self.n) ** 2)
         flat[self._keys] = np.bincount(self._inverse, weights=vals, minlength=self._keys.size)
         return flat.reshape(3 * self.n, 3 * self.n)
@@ -139,11 +144,16 @@ class ConstraintDynamics:
             return -self.drag * v / (1.0 + dt * self.drag), a_ext
         forces = f_ext.reshape(-1, 3 * self.n).T                      # (3N, K)
         if self._dense:
-            u = 2.0 * (q[self.edges[:, 0]] - q[self.edges[:, 1]])
-            jt_rho = (self._incidence @ (u * self.residual(q)[:, None])).ravel()
+            diff = q[self.edges[:, 0]] - q[self.edges[:, 1]]
+            u = 2.0 * diff
+            jt_rho = (self._incidence @ (u * self._residual(diff)[:, None])).ravel()
             rhs = np.column_stack([v.ravel() - dt * self.ks * jt_rho, dt * forces])
-            sol = scipy.linalg.cho_solve(scipy.linalg.cho_factor(self._dense_system(u, dt), check_finite=False),
-                                         rhs, check_finite=False)
+            # LAPACK directly (what scipy's cho_factor / cho_solve call, without their checks);
+            # the matrix is symmetric, so its transpose is the Fortran-ordered one without a copy
+            chol, info = dpotrf(self._dense_system(u, dt).T, lower=0, overwrite_a=1, clean=0)
+            if info:
+                raise np.linalg.LinAlgError(f"constraint system not positive definite (potrf info {info})")
+            sol, _ = dpotrs(chol, rhs, lower=0)
         else:
             j = self.jacobian(q)
             rhs = np.column_stack([v.ravel() - dt * self.ks * (j.T @ self.residual(q)), dt * forces])
