@@ -338,6 +338,26 @@ def latest_mission_time(out, sysid: int = 1) -> float:
     return latest
 
 
+def mission_time_of_last_word(out, sysid: int) -> float:
+    """Mission time when vehicle `sysid` was last heard, on the coordinator's clock: the slowest
+    other vehicle's latest mission time when its last LOCAL_POSITION_NED arrived (the mission clock
+    follows the slowest vehicle; a vehicle alone in its process may run seconds ahead of it)."""
+    out = Path(out)
+    meta = json.loads((out / "flight.json").read_text())
+    t0 = dict(zip(meta["sysids"], meta["t0_boot_s"]))
+    latest: dict[int, float] = {}
+    at_last = -math.inf
+    for rec in read_tlog(out / "flight.tlog", types={"LOCAL_POSITION_NED"}):
+        src = rec.msg.get_srcSystem()
+        if src not in t0:
+            continue
+        latest[src] = rec.msg.time_boot_ms * 1e-3 - t0[src]
+        others = [t for s, t in latest.items() if s != sysid]
+        if src == sysid and others:
+            at_last = min(others)
+    return at_last
+
+
 def mission_setpoint_gaps(out) -> dict[int, float]:
     """Per system id: the largest gap between two setpoints sent to that vehicle during the mission
     of the flight in DIR `out`, in the vehicle's own clock (each outgoing SET_POSITION_TARGET_LOCAL_NED

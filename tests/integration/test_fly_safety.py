@@ -49,11 +49,14 @@ class Watch:
         self.armed_ever = [False] * len(clients)
         self.peak_alt = [0.0] * len(clients)
 
-    def pump(self, wall_s: float = 0.01) -> None:
+    def pump(self, wall_s: float = 0.005) -> None:
+        # everything queued, then a short sleep: time slices per client fell behind the vehicles'
+        # streams at speedup 5 (the watcher saw the climb only after the whole mission)
         for i, c in enumerate(self.clients):
-            c.pump(wall_s)
+            c.drain()
             self.armed_ever[i] |= c.armed()
             self.peak_alt[i] = max(self.peak_alt[i], -c.latest["LOCAL_POSITION_NED"].z)
+        time.sleep(wall_s)
 
     def until(self, pred, what: str, wall_s: float) -> None:
         end = time.monotonic() + wall_s

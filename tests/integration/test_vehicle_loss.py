@@ -19,7 +19,8 @@ from mission.config import load_scenario
 from mission.formation import rigidity_rank
 from mission.live import STALE_S
 from mission.runner import LOST_AFTER_S
-from simproc import CONFIGS, formation_popen, latest_mission_time, mission_setpoint_gaps, spawn_args, start_sim
+from simproc import (CONFIGS, formation_popen, latest_mission_time, mission_setpoint_gaps, mission_time_of_last_word,
+                     spawn_args, start_sim)
 
 pytestmark = pytest.mark.slow
 
@@ -55,9 +56,9 @@ def test_killed_vehicle_is_dropped_and_the_rest_finish(tmp_path):
     assert report["landing_error"] is None
     lost = [e for e in report["events"] if e["event"] == "dropped"]
     assert [e["vehicle"] for e in lost] == [LOST_VEHICLE]
-    # measured from the killed vehicle's last telemetry (its own clock, mission time): what the
-    # tlog says it last sent, not when the test got round to sending the kill
-    t_silent = latest_mission_time(tmp_path, LOST_VEHICLE + 1)
+    # measured from when the tlog last heard the killed vehicle (on the mission clock), not from
+    # when the test got round to sending the kill
+    t_silent = mission_time_of_last_word(tmp_path, LOST_VEHICLE + 1)
     assert t_silent >= KILL_AT_S - 0.5
     detection_s = lost[0]["t"] - t_silent
     # silent STALE_S of its own clock: unhealthy; LOST_AFTER_S later: dropped (1.25 s), judged at a
