@@ -14,21 +14,19 @@ The matrix is symmetric positive definite for any gains and dt, so the step is u
 stable; it damps the stiff modes (numerical dissipation), which keeps the Lyapunov candidate
 V = 0.5 |qdot|^2 + 0.5 Ks |rho|^2 non-increasing without external forces.
 
-Solve: dense Cholesky for small fleets (same matrix, assembled without scipy.sparse overhead);
-otherwise a sparse LU of the matrix is cached and reused
-as the solver for later steps with iterative refinement (the matrix only changes as the
-formation rotates or deforms), refactored when refinement stops converging quickly.
+Solve: Cholesky, as the matrix is symmetric positive definite: dense for small fleets (assembled
+without scipy.sparse overhead); otherwise banded (LAPACK pbtrf), the vehicles numbered in reverse
+Cuthill-McKee order of the edge graph so that the band stays narrow (a formation's edges join
+neighbours). Both are direct: the step is exact to rounding, every step.
 """
 from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
-from scipy.linalg.lapack import dpotrf, dpotrs
+from scipy.linalg.lapack import dpbtrf, dpbtrs, dpotrf, dpotrs
+from scipy.sparse.csgraph import reverse_cuthill_mckee
 
-DENSE_MAX_DOF = 150       # 3N up to this: dense Cholesky beats sparse LU overhead (measured)
-REFINE_ITERS = 6         # refinement sweeps (one cached-LU solve each) before refactoring
-REFINE_TOL = 1e-8
+DENSE_MAX_DOF = 150       # 3N up to this: dense Cholesky (the band would be most of the matrix)
 
 
 def _block_ids(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -55,21 +53,35 @@ class ConstraintDynamics:
         # J with a fixed pattern; only .data changes
         self._j_indices = np.concatenate([i3, j3], axis=1).ravel()
         self._j_indptr = np.arange(0, 6 * e + 1, 6)
-        # A = a I + b J^T J: COO entries (diagonal, then per edge the 4 blocks of u u^T),
-        # summed into a fixed CSR pattern via np.bincount
+        # A = a I + b J^T J: COO entries (diagonal, then per edge the 4 blocks of u u^T), summed
+        # into the dense matrix or the band via np.bincount
         blocks = [_block_ids(i3, i3), _block_ids(j3, j3), _block_ids(i3, j3), _block_ids(j3, i3)]
         rows = np.concatenate([np.arange(dof)] + [r for r, _ in blocks])
         cols = np.concatenate([np.arange(dof)] + [c for _, c in blocks])
-        keys, self._inverse = np.unique(rows * dof + cols, return_inverse=True)
-        self._keys = keys
-        self._a_indices = keys % dof
-        self._a_indptr = np.searchsorted(keys // dof, np.arange(dof + 1))
         self._dense = dof <= DENSE_MAX_DOF
-        self._lu = None
-        # dense path: incidence matrix (N, E) so that J^T x = D @ (u * x) without scipy overhead
-        self._incidence = np.zeros((n, e))
+        if self._dense:
+            self._keys, self._inverse = np.unique(rows * dof + cols, return_inverse=True)
+            # incidence matrix (N, E) so that J^T x = D @ (u * x) without scipy overhead
+            self._incidence = np.zeros((n, e))
+        else:
+            graph = sp.csr_matrix((np.ones(e), (edges[:, 0], edges[:, 1])), shape=(n, n))
+            order = reverse_cuthill_mckee((graph + graph.T).tocsr(), symmetric_mode=True)
+            rank = np.empty(n, dtype=int)
+            rank[order] = np.arange(n)
+            self._perm = (3 * order[:, None] + np.arange(3)).ravel()    # banded dof k is dof _perm[k]
+            renum = (3 * rank[:, None] + np.arange(3)).ravel()
+            r, c = renum[rows], renum[cols]
+            # LAPACK's upper band storage ab[bw + i - j, j] = A[i, j] (i <= j), built as its
+            # C-ordered transpose (dof, bw + 1), which is the Fortran array pbtrf takes, uncopied
+            self._upper = r <= c
+            bw = int((c - r)[self._upper].max())
+            self._band_index = c[self._upper] * (bw + 1) + (bw + r - c)[self._upper]
+            self._band_shape = (dof, bw + 1)
+            self._incidence = sp.lil_matrix((n, e))
         self._incidence[edges[:, 0], np.arange(e)] = 1.0
         self._incidence[edges[:, 1], np.arange(e)] = -1.0
+        if not self._dense:
+            self._incidence = self._incidence.tocsr()
 
     # ---- constraint quantities ---------------------------------------------------------------
     def residual(self, q: np.ndarray) -> np.ndarray:
@@ -98,36 +110,29 @@ class ConstraintDynamics:
         return -(j.T @ lam).reshape(-1, 3)
 
     # ---- integration -------------------------------------------------------------------------
-    def _system(self, q: np.ndarray, dt: float) -> sp.csr_matrix:
-        u = 2.0 * (q[self.edges[:, 0]] - q[self.edges[:, 1]])
+    def _values(self, u: np.ndarray, dt: float) -> np.ndarray:
+        """A's COO entries (see __init__) from the edge gradients u = 2 (q_i - q_j) (E, 3)."""
         outer = (u[:, :, None] * u[:, None, :]).reshape(-1)           # (E*9,)
-        b = dt * self.kd + dt * dt * self.ks
-        vals = np.concatenate([np.full(3 * self.n, 1.0 + dt * self.drag), b * outer, b * outer, -b * outer, -b * outer])
-        data = np.bincount(self._inverse, weights=vals, minlength=self._keys.size)
-        return sp.csr_matrix((data, self._a_indices, self._a_indptr), shape=(3 * self.n, 3 * self.n))
-
-    def _dense_system(self, u: np.ndarray, dt: float) -> np.ndarray:
-        outer = (u[:, :, None] * u[:, None, :]).reshape(-1)
         b = dt * self.kd + dt * dt * self.ks
         bo = b * outer
         nbo = -bo
-        vals = np.concatenate([np.full(3 * self.n, 1.0 + dt * self.drag), bo, bo, nbo, nbo])
+        return np.concatenate([np.full(3 * self.n, 1.0 + dt * self.drag), bo, bo, nbo, nbo])
+
+    def _dense_system(self, u: np.ndarray, dt: float) -> np.ndarray:
         flat = np.zeros((3 * self.n) ** 2)
-        flat[self._keys] = np.bincount(self._inverse, weights=vals, minlength=self._keys.size)
+        flat[self._keys] = np.bincount(self._inverse, weights=self._values(u, dt), minlength=self._keys.size)
         return flat.reshape(3 * self.n, 3 * self.n)
 
-    def _solve(self, a: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray:
-        if self._lu is not None:
-            x = self._lu.solve(rhs)
-            scale = np.linalg.norm(rhs) + 1e-300  # (2-D rhs: Frobenius norms)
-            for _ in range(REFINE_ITERS):
-                r = rhs - a @ x
-                if np.linalg.norm(r) <= REFINE_TOL * scale:
-                    return x
-                x = x + self._lu.solve(r)
-        # symmetric matrix: minimum degree on A^T + A keeps the fill (and the solve) smallest
-        self._lu = spla.splu(a.tocsc(), permc_spec="MMD_AT_PLUS_A")
-        return self._lu.solve(rhs)
+    def _band_solve(self, u: np.ndarray, dt: float, rhs: np.ndarray) -> np.ndarray:
+        band = np.bincount(self._band_index, weights=self._values(u, dt)[self._upper],
+                           minlength=self._band_shape[0] * self._band_shape[1]).reshape(self._band_shape)
+        chol, info = dpbtrf(band.T, lower=0, overwrite_ab=1)
+        if info:
+            raise np.linalg.LinAlgError(f"constraint system not positive definite (pbtrf info {info})")
+        x, _ = dpbtrs(chol, rhs[self._perm], lower=0, overwrite_b=1)
+        sol = np.empty_like(x)
+        sol[self._perm] = x
+        return sol
 
     def split_step(self, q: np.ndarray, v: np.ndarray, f_ext: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The step's acceleration (v+ - v) / dt in two parts, both (N, 3), by linearity:
@@ -143,11 +148,11 @@ class ConstraintDynamics:
             a_ext = f_ext / (1.0 + dt * self.drag)
             return -self.drag * v / (1.0 + dt * self.drag), a_ext
         forces = f_ext.reshape(-1, 3 * self.n).T                      # (3N, K)
+        diff = q[self.edges[:, 0]] - q[self.edges[:, 1]]
+        u = 2.0 * diff
+        jt_rho = (self._incidence @ (u * self._residual(diff)[:, None])).ravel()
+        rhs = np.column_stack([v.ravel() - dt * self.ks * jt_rho, dt * forces])
         if self._dense:
-            diff = q[self.edges[:, 0]] - q[self.edges[:, 1]]
-            u = 2.0 * diff
-            jt_rho = (self._incidence @ (u * self._residual(diff)[:, None])).ravel()
-            rhs = np.column_stack([v.ravel() - dt * self.ks * jt_rho, dt * forces])
             # LAPACK directly (what scipy's cho_factor / cho_solve call, without their checks);
             # the matrix is symmetric, so its transpose is the Fortran-ordered one without a copy
             chol, info = dpotrf(self._dense_system(u, dt).T, lower=0, overwrite_a=1, clean=0)
@@ -155,9 +160,7 @@ class ConstraintDynamics:
                 raise np.linalg.LinAlgError(f"constraint system not positive definite (potrf info {info})")
             sol, _ = dpotrs(chol, rhs, lower=0)
         else:
-            j = self.jacobian(q)
-            rhs = np.column_stack([v.ravel() - dt * self.ks * (j.T @ self.residual(q)), dt * forces])
-            sol = self._solve(self._system(q, dt), rhs)
+            sol = self._band_solve(u, dt, rhs)
         a_ext = (sol[:, 1:].T / dt).reshape(f_ext.shape)
         return (sol[:, 0].reshape(-1, 3) - v) / dt, a_ext
 

@@ -10,8 +10,12 @@ ramped constraint lengths), the sparse solver (100 vehicles) and moving obstacle
 flight stalls, so the field (stall detection, vortices) is pinned on its own as well: one drone
 held on the line in front of a tall cylinder, five flying across three obstacle shapes.
 
-A change that moves the trajectories on purpose re-records the fixture and says why in its
-commit: python tests/mission/test_coordinator_equivalence.py --record
+A change that moves the trajectories on purpose re-records the fixture and says why here and in
+its commit: python tests/mission/test_coordinator_equivalence.py --record
+- swarm100 was re-recorded when the large-fleet constraint solve became a direct banded Cholesky:
+  the cached LU with iterative refinement before it stopped at a relative residual of 1e-8, an
+  error its recording carried (2.5e-6 m by the last period). That same code refined to 1e-14
+  agrees with the direct solve to 4e-11 m; the other runs were unchanged, bit for bit.
 """
 from __future__ import annotations
 
