@@ -70,6 +70,7 @@ AP_STREAM_GROUPS = {
 }
 AP_STREAM_GROUPS[mav.MAV_DATA_STREAM_ALL] = tuple(s for g in AP_STREAM_GROUPS.values() for s in g)
 
+TEMPORARILY_REJECTED = mav.MAV_RESULT_TEMPORARILY_REJECTED
 ACCEPTED, DENIED, UNSUPPORTED, FAILED = (mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED,
                                          mav.MAV_RESULT_UNSUPPORTED, mav.MAV_RESULT_FAILED)
 Sender = Callable[[int, object], None]   # (vehicle index, pymavlink message) -> sent on its link
@@ -232,7 +233,9 @@ class Autopilot:
     def set_mode(self, i: int, mode: Mode):
         """A mode change requested over MAVLink (raises CommandRejected)."""
         if mode == Mode.OFFBOARD and not self._offboard_stream_ok(i):
-            raise CommandRejected("Offboard denied: no setpoint stream (>= 2 Hz needed)")
+            # PX4's commander answers every refused DO_SET_MODE with TEMPORARILY_REJECTED (the
+            # offboard signal may come): a ground station retries rather than gives up
+            raise CommandRejected("Offboard denied: no setpoint stream (>= 2 Hz needed)", TEMPORARILY_REJECTED)
         if mode == Mode(self.mode[i]):
             return
         self._enter_mode(i, mode)

@@ -194,13 +194,14 @@ def test_unknown_command_is_unsupported():
 
 def test_offboard_denied_without_stream_then_accepted():
     rig = Rig("px4")
-    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_DENIED
+    # PX4 (Commander.cpp, DO_SET_MODE): a refused mode change is TEMPORARILY_REJECTED
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED
     assert any("Offboard denied" in t for t in rig.texts())
     rig.setpoint(pos=(0, 0, -3))
-    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_DENIED            # one setpoint is no stream
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED   # one setpoint is no stream
     rig.run(1.5)
     rig.setpoint(pos=(0, 0, -3))
-    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_DENIED            # two, 1.5 s apart: too slow
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED   # two, 1.5 s apart: too slow
     rig.run(0.2, stream=lambda r: r.setpoint(pos=(0, 0, -3)))
     assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
     assert rig.ap.mode_name(0) == "OFFBOARD"
