@@ -12,6 +12,7 @@ vehicles stop): never on a command line, which anyone can read in ``ps``.
 """
 from __future__ import annotations
 
+import ctypes
 import os
 import shutil
 import signal
@@ -40,6 +41,12 @@ def vehicle_endpoints(base_port: int, count: int) -> list[Endpoint]:
 
 def _fmt(v) -> str:
     return ",".join(f"{float(x):.6g}" for x in v)
+
+
+def _die_with_parent() -> None:
+    """In the simulator's child before exec (Linux): SIGTERM when `formation run` dies, also by
+    SIGKILL, which runs no clean-up: its vehicles would otherwise simulate on at full speed."""
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)   # 1: PR_SET_PDEATHSIG
 
 
 class SimVehicles:
@@ -100,8 +107,9 @@ class SimVehicles:
             for cmd in self.commands():
                 # Own process group: a Ctrl-C in the terminal reaches the coordinator, which lands the
                 # vehicles first and only then stops the simulators.
-                self.procs.append(subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                                   start_new_session=True))
+                self.procs.append(subprocess.Popen(
+                    cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+                    preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None))
         except BaseException:
             self.stop()
             raise

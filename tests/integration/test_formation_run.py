@@ -176,3 +176,36 @@ def test_fly_ardupilot_vehicles_in_guided(tmp_path):
     d = np.linalg.norm(traj["pos"][0, :, None, :2] - slots[None], axis=-1)      # vehicle x slot
     assert sorted(d.argmin(axis=1)) == [0, 1, 2] and d.min(axis=1).max() < 0.5, traj["pos"][0]
     assert np.all(traj["pos"][-1, :, 2] > traj["pos"][0, :, 2] + 3.0)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_killed_formation_run_takes_its_simulators_with_it(tmp_path):
+    """SIGKILL runs no clean-up in `formation run`: its sim-vehicle processes (own sessions, so a
+    Ctrl-C lands first) still end with it, instead of simulating on at full speed."""
+    import contextlib
+    import os
+    import signal
+    import time
+    from simproc import formation_popen
+    run = formation_popen("run", TRIANGLE, "--speedup", SPEEDUP, "--base-port", free_base_port(3), "--out", tmp_path)
+    sims: list[int] = []
+    try:
+        for line in run.stdout:                   # the simulators are up once it connects to them
+            if "connecting to 3 vehicle(s)" in line:
+                break
+        children = Path(f"/proc/{run.pid}/task/{run.pid}/children").read_text().split()
+        sims = [int(p) for p in children if "sim_vehicle" in Path(f"/proc/{p}/cmdline").read_text()]
+        assert sims, children
+        os.kill(run.pid, signal.SIGKILL)
+        run.wait(timeout=10)
+        end = time.monotonic() + 10
+        while any(Path(f"/proc/{p}").exists() and "Z" not in Path(f"/proc/{p}/stat").read_text().split()[2]
+                  for p in sims):
+            assert time.monotonic() < end, f"sim-vehicle {sims} still running 10 s after formation was killed"
+            time.sleep(0.1)
+    finally:
+        if run.poll() is None:
+            run.kill()
+        for p in sims:                            # never leave them loading the machine
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p, signal.SIGKILL)
