@@ -1,10 +1,12 @@
 """Median coordinator step (field + constraints + integration + setpoints) for 10 / 100 / 1000
 drones in a grid formation with 10 obstacles. Run by hand: python bench/bench_coordinator.py.
 
-Aims (issue 3): <= 0.1 ms, 0.5 ms, 5 ms. The reference formation is fed back as the measured
-state (no physics), so only the coordinator is timed. Both wall time (perf_counter) and this
-thread's CPU time (thread_time) are reported: on a shared machine the CPU time is the figure
-that does not depend on the other processes.
+Targets (issue 10): <= 0.2 ms, 0.5 ms, 5 ms a step, measured on a machine ~4x faster than the
+2-core CI host; each line prints the step against its target as a ratio (> 1: slower). The
+reference formation is fed back as the measured state (no physics), so only the coordinator is
+timed. Both wall time (perf_counter) and the process's CPU time (process_time, so LAPACK's
+threads count too) are reported: on a shared machine the CPU time is the figure that does not
+depend on the other processes.
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from mission.formation import slot_offsets
 from mission.runner import FleetState
 
 SPACING_M = 4.0
+TARGETS_MS = {10: 0.2, 100: 0.5, 1000: 5.0}    # issue 10, on a ~4x faster machine than CI's
 
 
 def grid_scenario(n: int) -> Scenario:
@@ -50,10 +53,10 @@ def bench(n: int, steps: int) -> tuple[float, float]:
     for k in range(steps):
         t = k * period
         state = FleetState(t=t, pos=coord.ref_pos.copy(), vel=coord.ref_vel.copy(), tilt=tilt, healthy=healthy)
-        t0, c0 = time.perf_counter(), time.thread_time()
+        t0, c0 = time.perf_counter(), time.process_time()
         coord.step(t, state)
         wall.append(time.perf_counter() - t0)
-        cpu.append(time.thread_time() - c0)
+        cpu.append(time.process_time() - c0)
     return float(np.median(wall) * 1e3), float(np.median(cpu) * 1e3)
 
 
@@ -62,12 +65,11 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--sizes", type=int, nargs="*", default=[10, 100, 1000])
     args = ap.parse_args()
-    aims = {10: 0.1, 100: 0.5, 1000: 5.0}
     for n in args.sizes:
         wall, cpu = bench(n, args.steps if n < 1000 else max(args.steps // 4, 20))
-        aim = aims.get(n)
+        target = TARGETS_MS.get(n)
         print(f"{n:5d} drones, 10 obstacles: median coordinator step {wall:8.3f} ms wall, {cpu:8.3f} ms CPU"
-              + (f"  (aim {aim} ms)" if aim else ""))
+              + (f"; target {target} ms, CPU / target {cpu / target:6.1f}" if target else ""))
 
 
 if __name__ == "__main__":

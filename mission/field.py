@@ -137,12 +137,9 @@ class Field:
             return f_att, f
         near = rho < p.d_l                                            # (N, O)
         # stall detection
-        a_xy = f_att[:, :2]
-        opposing = (a_xy * r_xy).sum(axis=1) < STALL_COS * row_norm(a_xy) * row_norm(r_xy)
         # progress: time since the drone last gained stall_speed * stall_time on its goal, so a
         # formation oscillating in front of an obstacle (fast, but going nowhere) is stalled too
         dist = row_norm(q - goals)
-        far = dist > STALL_GOAL_DIST_M
         best = self.best_dist[idx]
         gained = dist < best - p.stall_speed_mps * p.stall_time_s
         self.best_dist[idx] = np.where(gained, dist, best)
@@ -151,13 +148,17 @@ class Field:
         # not a stall)
         v_avg = self.v_avg[idx]
         v_avg = self.v_avg[idx] = v_avg + (v - v_avg) * min(dt / max(p.stall_time_s, dt), 1.0)
-        slow = row_norm(v_avg) < 2.0 * p.stall_speed_mps
-        triggered = (stall_time >= p.stall_time_s) & slow & far & opposing & near.any(axis=1)
-        if triggered.any():
-            nearest = np.argmin(rho[triggered], axis=1)
-            new = np.unique(nearest[self.vortex[nearest] == 0])
-            if new.size:
-                self.vortex[new] = self._direction(q, goals, t, new)
+        stalled = stall_time >= p.stall_time_s
+        if stalled.any():                 # (the other conditions only matter then)
+            a_xy = f_att[:, :2]
+            opposing = (a_xy * r_xy).sum(axis=1) < STALL_COS * row_norm(a_xy) * row_norm(r_xy)
+            slow = row_norm(v_avg) < 2.0 * p.stall_speed_mps
+            triggered = stalled & slow & (dist > STALL_GOAL_DIST_M) & opposing & near.any(axis=1)
+            if triggered.any():
+                nearest = np.argmin(rho[triggered], axis=1)
+                new = np.unique(nearest[self.vortex[nearest] == 0])
+                if new.size:
+                    self.vortex[new] = self._direction(q, goals, t, new)
         if not self.vortex.any():         # (nothing to release or to apply)
             return f_att, f
         # ahead: the obstacle lies towards the drone's goal (-normal . goal direction > 0)

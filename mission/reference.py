@@ -113,9 +113,11 @@ def remove_rotation(q: np.ndarray, a: np.ndarray) -> np.ndarray:
 
     alpha solves I alpha = sum r x (a - mean a), I the point-mass inertia tensor (positive
     definite unless all points are collinear; then nothing is removed)."""
-    r = q - q.mean(axis=0)
+    n = q.shape[0]
+    # (add.reduce / n is what ndarray.mean computes, without its Python wrapper)
+    r = q - np.add.reduce(q, axis=0) / n
     inertia = _EYE3 * (r * r).sum() - r.T @ r
-    torque = _cross(r, a - a.mean(axis=0)).sum(axis=0)
+    torque = _cross(r, a - np.add.reduce(a, axis=0) / n).sum(axis=0)
     # collinear (or single) points: the inertia tensor is singular (det ~ 0 against trace^3);
     # the 3x3 determinant by cofactors in Python floats (numpy's det costs ~20 us of dispatch)
     (i00, i01, i02), (_, i11, i12), (_, _, i22) = inertia.tolist()
