@@ -91,7 +91,7 @@ class Field:
             mag = mag + np.where(inside, p.inside_gain * -np.minimum(rho, 0.0), 0.0)
         # above the top the repulsion fades out linearly (continuous at the top) and is gone at
         # top + margin/2, below where the vertical field ends: a formation lifted over an obstacle
-        # is not held back by it (the factor is <= 1 as is)
+        # is not held back by it (1 - x/fade <= 1 for x >= 0: only the lower clip is needed)
         fade = 0.5 * max(p.vertical_margin_m, 1e-9)
         mag = mag * np.maximum(1.0 - np.maximum(pq.above, 0.0) / fade, 0.0)
         return (mag[..., None] * pq.normal).sum(axis=1)
@@ -107,8 +107,7 @@ class Field:
         """(N,) vertical field from a planar query and the unit directions to the goals."""
         p = self.p
         w_h = np.minimum(np.maximum(1.0 - pq.footprint_rho / p.d_l, 0.0), 1.0) ** 2
-        top = self.obs._centers(t)[:, 2] + self.obs.radii[:, 2]
-        w_v = np.minimum(np.maximum((top + p.vertical_margin_m - q[:, 2:3]) / p.vertical_margin_m, 0.0), 1.0)
+        w_v = np.minimum(np.maximum((self.obs.top(t) + p.vertical_margin_m - q[:, 2:3]) / p.vertical_margin_m, 0.0), 1.0)
         w_a = np.minimum(np.maximum(-(u[:, None, :] * pq.footprint_normal).sum(axis=2), 0.0), 1.0)
         return p.vertical_gain * (w_h * w_v * w_a).max(axis=1)
 
@@ -191,4 +190,4 @@ class Field:
 def _unit_to_goal(q: np.ndarray, goals: np.ndarray) -> np.ndarray:
     """(N, 2) horizontal unit directions from q to the goals (0 at a goal)."""
     g = goals[:, :2] - q[:, :2]
-    return g / np.maximum(np.sqrt((g * g).sum(axis=1, keepdims=True)), 1e-9)
+    return g / np.maximum(row_norm(g), 1e-9)[:, None]

@@ -107,8 +107,7 @@ class Obstacles:
 
     def top(self, t: float) -> np.ndarray:
         """(O,) altitude of each obstacle's top, m."""
-        c = self.centers(t)
-        return c[:, 2] + self.radii[:, 2]
+        return self._centers(t)[:, 2] + self.radii[:, 2]
 
     def footprint(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Largest horizontal cross-section: centre xy (O, 2) and semi-axes (O, 2)."""
