@@ -86,5 +86,5 @@ def test_killed_vehicle_is_dropped_and_the_rest_finish(tmp_path):
     sub = np.vectorize(remap.get)(edges)
     pts = goals[survivors] + np.random.default_rng(0).normal(scale=1e-3, size=(4, 3))
     assert rigidity_rank(pts, sub) == 3 * 4 - 6
-    print(f"kill at t={t_kill:.2f} s, lost at t={lost[0]['t']:.2f} s (detection {detection_s:.2f} s), "
+    print(f"last heard at t={t_silent:.2f} s, lost at t={lost[0]['t']:.2f} s (detection {detection_s:.2f} s), "
           f"largest survivor setpoint gap {stall_s:.3f} s, min separation {report['min_separation_m']:.2f} m")
