@@ -139,8 +139,11 @@ def test_killed_coordinator_vehicles_fail_safe_and_land(tmp_path, persona):
     print(f"coordinator loss ({persona}):", json.dumps(figures), f"wall {time.monotonic() - wall0:.1f} s")
     for f, t in zip(figures, texts):
         assert f["last_setpoint_s"] <= f["kill_clock_s"] + 0.1
-        # failsafe no earlier than the vehicle's timeout and within 0.5 s more of the last message
-        assert loss_t - 0.1 <= f["failsafe_after_s"] <= loss_t + 0.5, figures
+        # failsafe at the vehicle's timeout after the last message: both ends are paired with
+        # vehicle clocks read by other processes (the tlog's latest telemetry, the watcher's), which
+        # a loaded machine puts a few hundred ms apart (4.7 s for FS_GCS_TIMEOUT 5 measured with a
+        # CPU-bound job beside the suite)
+        assert loss_t - 0.4 <= f["failsafe_after_s"] <= loss_t + 0.5, figures
         assert f["mode"] == strategy.land_mode, figures
         assert any(text in x for x in t), t
         # it came down from where its climb took it (the final landing speed, plus braking the
