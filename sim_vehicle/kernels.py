@@ -43,8 +43,10 @@ def physics_step(cmd, pos, vel, quat, omega, motor, health, air_vel, acc, on_gro
                  lag, alloc, inertia, drag, mass, f_max, dt):
     """Advance every vehicle by dt in place (see QuadFleet.step); cmd (n, 4) normalised commands."""
     n = pos.shape[0]
+    thrust = np.empty(4)
+    wrench = np.empty(4)   # T, tau_x, tau_y, tau_z
+    a = np.empty(3)
     for i in range(n):
-        thrust = np.empty(4)
         for j in range(4):
             c = cmd[i, j]
             if math.isnan(c) or c < 0.0:   # NaN would poison the state for good: motor off
@@ -53,7 +55,6 @@ def physics_step(cmd, pos, vel, quat, omega, motor, health, air_vel, acc, on_gro
                 c = 1.0
             motor[i, j] += (c - motor[i, j]) * lag
             thrust[j] = motor[i, j] * health[i, j] * f_max
-        wrench = np.empty(4)   # T, tau_x, tau_y, tau_z
         for k in range(4):
             wrench[k] = (thrust[0] * alloc[k, 0] + thrust[1] * alloc[k, 1]
                          + thrust[2] * alloc[k, 2] + thrust[3] * alloc[k, 3])
@@ -61,7 +62,6 @@ def physics_step(cmd, pos, vel, quat, omega, motor, health, air_vel, acc, on_gro
         bz0 = 2 * (x * z + w * y)           # body z in NED: column 2 of the rotation matrix
         bz1 = 2 * (y * z - w * x)
         bz2 = 1 - 2 * (x * x + y * y)
-        a = np.empty(3)
         a[0] = (-bz0 * wrench[0] + -drag[0] * (vel[i, 0] - air_vel[i, 0])) / mass
         a[1] = (-bz1 * wrench[0] + -drag[1] * (vel[i, 1] - air_vel[i, 1])) / mass
         a[2] = (-bz2 * wrench[0] + -drag[2] * (vel[i, 2] - air_vel[i, 2])) / mass + GRAVITY_MPS2
