@@ -884,11 +884,14 @@ class VehicleLink(LinkWaits):
         """DO_SET_MODE by name, confirmed by the HEARTBEAT."""
         params = self._require_strategy().mode_params(mode)
         self.commanded_mode = mode
-        self.command(mavlink.MAV_CMD_DO_SET_MODE, params, confirmed=lambda: self._mode == mode)
+        # confirmed by the HEARTBEAT, so resent as often as a parameter (a lost ACK is harmless)
+        self.command(mavlink.MAV_CMD_DO_SET_MODE, params, retries=self.cfg.param_retries,
+                     confirmed=lambda: self._mode == mode)
         self.wait_until(lambda t: t.mode == mode, timeout_s, f"mode {mode}")
 
     def arm(self, timeout_s: float = 5.0) -> None:
-        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1], confirmed=lambda: self._armed)
+        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1], retries=self.cfg.param_retries,
+                     confirmed=lambda: self._armed)
         self.wait_until(lambda t: t.armed, timeout_s, "armed")
 
     def disarm(self, force: bool = False, timeout_s: float = 5.0) -> None:
