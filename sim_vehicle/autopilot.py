@@ -470,48 +470,59 @@ class Autopilot:
             if self._for_me(i, msg.target_system):
                 self._on_request_data_stream(i, msg)
 
-    def _reject_setpoint(self, i: int, why: str):
+    def _reject_setpoint(self, i: int, why: str, stop: bool = False):
         self.setpoints_rejected[i] += 1
         self.text(i, "Setpoint rejected: " + why, key="setpoint")
+        if stop and self.persona.bad_setpoint_stops and self.ext_active[i] and self.mode[i] == Mode.GUIDED:
+            # ArduCopter answers a setpoint it cannot use with ModeGuided::init: it stops where it is
+            self.ext_active[i] = False
+            self._hold_here(i)
 
     def _on_setpoint(self, i: int, m):
         try:
-            use = self.persona.decode_type_mask(m.type_mask)
+            use = self.persona.decode_type_mask(m.type_mask, m.coordinate_frame)
             rule = self.persona.frame_rule(m.coordinate_frame)
         except SetpointError as e:
-            self._reject_setpoint(i, str(e))
+            self._reject_setpoint(i, str(e), stop=self.mode[i] == self.persona.external_mode)
             return
         if not self.persona.setpoints_any_mode and self.mode[i] != self.persona.external_mode:
             self._reject_setpoint(i, f"not in {self.persona.mode_name(self.persona.external_mode)}")
             return
-        p = np.array([m.x, m.y, m.z]) if use.pos else np.full(3, np.nan)
-        v = np.array([m.vx, m.vy, m.vz]) if use.vel else np.full(3, np.nan)
-        a = np.array([m.afx, m.afy, m.afz]) if use.acc else np.full(3, np.nan)
+        self._take_setpoint(i, use, rule, np.array([m.x, m.y, m.z]), m)
+
+    def _take_setpoint(self, i: int, use, rule, xyz: np.ndarray, m):
+        """A decoded setpoint (position xyz in the frame `rule` describes) becomes the external target."""
+        p = np.where(use.pos, xyz, np.nan)
+        v = np.where(use.vel, [m.vx, m.vy, m.vz], np.nan)
+        a = np.where(use.acc, [m.afx, m.afy, m.afz], np.nan)
         yaw = m.yaw if use.yaw else math.nan
         yaw_rate = m.yaw_rate if use.yaw_rate else math.nan
-        for name, value, lim, given in (("position", p, MAX_POS_M, use.pos), ("velocity", v, MAX_VEL_MPS, use.vel),
-                                        ("acceleration", a, MAX_ACC_MPS2, use.acc)):
-            if given and not (np.all(np.isfinite(value)) and np.linalg.norm(value) <= lim):
-                self._reject_setpoint(i, f"{name} {value.round(1).tolist()} not finite or > {lim:g}")
+        for name, value, used, lim in (("position", p, use.pos, MAX_POS_M), ("velocity", v, use.vel, MAX_VEL_MPS),
+                                       ("acceleration", a, use.acc, MAX_ACC_MPS2)):
+            given = value[list(used)]
+            if not (np.all(np.isfinite(given)) and np.linalg.norm(given) <= lim):
+                self._reject_setpoint(i, f"{name} {value.round(1).tolist()} not finite or > {lim:g}", stop=True)
                 return
         if (use.yaw and not (math.isfinite(yaw) and abs(yaw) <= 4 * math.pi)) or \
                 (use.yaw_rate and not (math.isfinite(yaw_rate) and abs(yaw_rate) <= MAX_YAW_RATE)):
-            self._reject_setpoint(i, f"yaw {yaw} / yaw_rate {yaw_rate} invalid")
+            self._reject_setpoint(i, f"yaw {yaw} / yaw_rate {yaw_rate} invalid", stop=True)
             return
         heading = self._heading(i)
         if rule.rotate:
             v, a = _yaw_rotate(v, heading), _yaw_rotate(a, heading)
-            if use.pos and rule.pos_offset:
+            if rule.pos_offset:
                 p = _yaw_rotate(p, heading)
-        if use.pos and rule.pos_offset:
+        if rule.pos_offset:
             p = p + self.fleet.pos[i]
+        if use.yaw and rule.yaw_relative:
+            yaw += heading
         self.ext_pos[i], self.ext_vel[i], self.ext_acc[i] = p, v, a
         if not (use.yaw or use.yaw_rate):
             # no heading given: keep the one it had (PX4/ArduPilot keep the current yaw)
             yaw = self.ext_yaw[i] if math.isfinite(self.ext_yaw[i]) else heading
         self.ext_yaw[i], self.ext_yaw_rate[i] = yaw, yaw_rate
         self.ext_prev_t[i], self.ext_t[i] = self.ext_t[i], self.t
-        self.ext_no_pos[i] = not use.pos
+        self.ext_no_pos[i] = not any(use.pos)
         self.setpoints_changed = True
         if self.mode[i] == Mode.GUIDED and self.armed[i] and not self.taking_off[i] \
                 and (self.flying[i] or not self.persona.setpoints_need_takeoff):

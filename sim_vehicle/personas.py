@@ -44,53 +44,45 @@ class Action(IntEnum):
 
 
 class SetpointError(ValueError):
-    """A SET_POSITION_TARGET_LOCAL_NED the persona does not support (message says why)."""
+    """A SET_POSITION_TARGET_* the persona does not take (message says why)."""
+
+
+Axes = tuple[bool, bool, bool]
 
 
 @dataclass(frozen=True)
 class SetpointUse:
-    """Which fields of a SET_POSITION_TARGET_LOCAL_NED are used."""
-    pos: bool
-    vel: bool
-    acc: bool
+    """Which fields of a SET_POSITION_TARGET_* are used, per axis (x, y, z)."""
+    pos: Axes
+    vel: Axes
+    acc: Axes
     yaw: bool
     yaw_rate: bool
 
 
 @dataclass(frozen=True)
 class FrameRule:
-    """How a MAV_FRAME is read: position relative to the vehicle, vectors rotated by heading."""
+    """How a MAV_FRAME is read: position relative to the vehicle, vectors (and yaw) by heading."""
     pos_offset: bool
     rotate: bool
+    yaw_relative: bool = False
 
 
-_POS_BITS = 0b111
-_VEL_BITS = 0b111 << 3
-_ACC_BITS = 0b111 << 6
 _FORCE = mav.POSITION_TARGET_TYPEMASK_FORCE_SET
 _YAW_IGNORE = mav.POSITION_TARGET_TYPEMASK_YAW_IGNORE
 _YAW_RATE_IGNORE = mav.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+_NONE: Axes = (False, False, False)
+_ALL: Axes = (True, True, True)
 
 
-def decode_type_mask(mask: int) -> SetpointUse:
-    """Whole-group rule shared by both personas: x/y/z of a group are used together or not at all;
-    accepted groups: position, velocity, acceleration, pos+vel, vel+acc, pos+vel+acc."""
+def _axes(mask: int, shift: int) -> Axes:
+    """Per-axis use of the group whose x ignore bit is 1 << shift."""
+    return tuple(not mask & (1 << (shift + k)) for k in range(3))
+
+
+def _check_range(mask: int) -> None:
     if not 0 <= mask <= 0xFFFF:
         raise SetpointError(f"type_mask {mask} out of range")
-    if mask & _FORCE:
-        raise SetpointError(f"type_mask {mask}: force setpoints not supported")
-    groups = []
-    for bits, name in ((_POS_BITS, "position"), (_VEL_BITS, "velocity"), (_ACC_BITS, "acceleration")):
-        ignored = mask & bits
-        if ignored not in (0, bits):
-            raise SetpointError(f"type_mask {mask}: partial {name} (per-axis) not supported")
-        groups.append(ignored == 0)
-    pos, vel, acc = groups
-    if not (pos or vel or acc):
-        raise SetpointError(f"type_mask {mask}: no position, velocity or acceleration given")
-    if pos and acc and not vel:
-        raise SetpointError(f"type_mask {mask}: position+acceleration without velocity not supported")
-    return SetpointUse(pos, vel, acc, not mask & _YAW_IGNORE, not mask & _YAW_RATE_IGNORE)
 
 
 def _p(name, kind, default, lo, hi, unit, doc):
@@ -116,6 +108,7 @@ class Persona(ABC):
     takeoff_in_external_mode: bool  # ArduPilot: NAV_TAKEOFF only in GUIDED, on the ground, stays GUIDED
     data_streams: bool             # honours REQUEST_DATA_STREAM (ArduPilot)
     setpoints_any_mode: bool       # PX4 takes setpoints in any mode (the stream must precede OFFBOARD)
+    bad_setpoint_stops: bool       # ArduPilot: a setpoint it cannot use stops the vehicle (GUIDED re-init)
     sysid_param: str
 
     def si(self, store: ParamStore, key: str) -> np.ndarray:
@@ -125,8 +118,10 @@ class Persona(ABC):
         name, factor = entry
         return store.col(name) * factor
 
-    def decode_type_mask(self, mask: int) -> SetpointUse:
-        return decode_type_mask(mask)
+    @abstractmethod
+    def decode_type_mask(self, mask: int, frame: int) -> SetpointUse:
+        """The fields a SET_POSITION_TARGET_* type_mask (in that frame) uses; raises SetpointError
+        where the real autopilot drops the message."""
 
     def frame_rule(self, frame: int) -> FrameRule:
         try:
@@ -260,7 +255,23 @@ class PX4(Persona):
     takeoff_in_external_mode = False
     data_streams = False
     setpoints_any_mode = True
+    bad_setpoint_stops = False
     sysid_param = "MAV_SYS_ID"
+
+    def decode_type_mask(self, mask, frame):
+        # mavlink_receiver.cpp handle_message_set_position_target_local_ned: in LOCAL_NED every
+        # ignore bit makes its own axis NaN (an axis left with nothing is held at zero velocity, as
+        # mc_pos_control's failsafe does); BODY_NED has no position and takes velocity and
+        # acceleration whole or not at all; FORCE_SET is refused only with an acceleration in use
+        _check_range(mask)
+        pos, vel, acc = _axes(mask, 0), _axes(mask, 3), _axes(mask, 6)
+        if frame == mav.MAV_FRAME_BODY_NED:
+            pos, vel, acc = _NONE, _ALL if all(vel) else _NONE, _ALL if all(acc) else _NONE
+        if any(acc) and mask & _FORCE:
+            raise SetpointError(f"type_mask {mask}: force not supported")
+        if not any(pos + vel + acc):
+            raise SetpointError(f"type_mask {mask}: no position, velocity or acceleration given")
+        return SetpointUse(pos, vel, acc, not mask & _YAW_IGNORE, not mask & _YAW_RATE_IGNORE)
 
     def encode_mode(self, mode):
         return px4_custom_mode(*_PX4_ENC[mode])
@@ -365,13 +376,30 @@ class ArduPilot(Persona):
     default_mode = Mode.MANUAL
     hold_mode = Mode.BRAKE
     armable_modes = frozenset({Mode.MANUAL, Mode.ALTCTL, Mode.POSCTL, Mode.LOITER, Mode.GUIDED})
+    # body frames: yaw relative to the heading too (GCS_Mavlink.cpp yaw_relative)
     frames = {mav.MAV_FRAME_LOCAL_NED: FrameRule(False, False), mav.MAV_FRAME_LOCAL_OFFSET_NED: FrameRule(True, False),
-              mav.MAV_FRAME_BODY_NED: FrameRule(True, True), mav.MAV_FRAME_BODY_OFFSET_NED: FrameRule(True, True)}
+              mav.MAV_FRAME_BODY_NED: FrameRule(True, True, True), mav.MAV_FRAME_BODY_OFFSET_NED: FrameRule(True, True, True)}
     setpoints_need_takeoff = True
     takeoff_in_external_mode = True
     data_streams = True
     setpoints_any_mode = False
+    bad_setpoint_stops = True
     sysid_param = "SYSID_THISMAV"
+
+    def decode_type_mask(self, mask, frame):
+        # GCS_Mavlink.cpp handle_message_set_position_target_local_ned / _global_int: a group is
+        # ignored when any of its three bits is set; FORCE_SET is refused only with acceleration
+        # used; it flies position, velocity, acceleration, pos+vel(+acc) and vel+acc, and re-inits
+        # GUIDED (stops) on anything else
+        _check_range(mask)
+        pos, vel, acc = (all(_axes(mask, shift)) for shift in (0, 3, 6))
+        if mask & _FORCE and acc:
+            raise SetpointError(f"type_mask {mask}: force not supported")
+        if not (vel or pos != acc):
+            what = "position+acceleration without velocity" if pos else "no position, velocity or acceleration"
+            raise SetpointError(f"type_mask {mask}: {what}")
+        axes = lambda used: _ALL if used else _NONE   # noqa: E731
+        return SetpointUse(axes(pos), axes(vel), axes(acc), not mask & _YAW_IGNORE, not mask & _YAW_RATE_IGNORE)
 
     def encode_mode(self, mode):
         return _AP_ENC[Mode.GUIDED if mode == Mode.TAKEOFF else mode]

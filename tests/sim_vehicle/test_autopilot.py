@@ -10,7 +10,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 
 from sim_vehicle.params import ParamDef, ParamStore, decode_value, encode_value
-from sim_vehicle.personas import (ArduPilot, Mode, PX4, SetpointError, decode_type_mask, make_persona,
+from sim_vehicle.personas import (ArduPilot, Mode, PX4, SetpointError, make_persona,
                                   px4_custom_mode, px4_split_custom_mode)
 from sim_vehicle.server import SimConfig, SimServer
 
@@ -100,22 +100,52 @@ def test_ardupilot_mode_numbers():
         make_persona("inav")
 
 
+ALL, NONE = (True, True, True), (False, False, False)
+
+
 @pytest.mark.parametrize("mask, use", [
-    (3576, (True, False, False)), (3527, (False, True, False)), (3520, (True, True, False)),
-    (3072, (True, True, True)), (3135, (False, False, True)), (3079, (False, True, True)),
+    (3576, (ALL, NONE, NONE)), (3527, (NONE, ALL, NONE)), (3520, (ALL, ALL, NONE)),
+    (3072, (ALL, ALL, ALL)), (3135, (NONE, NONE, ALL)), (3079, (NONE, ALL, ALL)),
+    (0x0FF8, (ALL, NONE, NONE)), (0x0FC7, (NONE, ALL, NONE)),   # DroneKit / MAVROS: FORCE_SET, no acceleration
 ])
-def test_type_mask_groups(mask, use):
-    u = decode_type_mask(mask)
-    assert (u.pos, u.vel, u.acc) == use and not u.yaw and not u.yaw_rate
+def test_type_mask_groups_both_personas(mask, use):
+    for persona in (PX4(), ArduPilot()):
+        u = persona.decode_type_mask(mask, LOCAL_NED)
+        assert (u.pos, u.vel, u.acc) == use and not u.yaw and not u.yaw_rate, persona.name
 
 
-def test_type_mask_yaw_bits_and_rejections():
-    assert decode_type_mask(3576 - 1024).yaw and not decode_type_mask(3576 - 1024).yaw_rate
-    assert decode_type_mask(3576 - 2048).yaw_rate
-    for bad, why in ((3128, "position\\+acceleration"), (3576 | 512, "force"), (3576 | 1, "partial position"),
-                     (3583, "no position")):
+def test_type_mask_yaw_bits():
+    for persona in (PX4(), ArduPilot()):
+        assert persona.decode_type_mask(3576 - 1024, LOCAL_NED).yaw
+        assert not persona.decode_type_mask(3576 - 1024, LOCAL_NED).yaw_rate
+        assert persona.decode_type_mask(3576 - 2048, LOCAL_NED).yaw_rate
+
+
+def test_px4_type_mask_per_axis():
+    px4 = PX4()
+    # position x/y with a climb rate: each ignore bit makes its own axis NaN (mavlink_receiver.cpp)
+    u = px4.decode_type_mask(4 | 8 | 16 | 448 | 3072, LOCAL_NED)
+    assert (u.pos, u.vel, u.acc) == ((True, True, False), (False, False, True), NONE)
+    u = px4.decode_type_mask(3128, LOCAL_NED)      # position + acceleration: PX4 takes any subset
+    assert (u.pos, u.vel, u.acc) == (ALL, NONE, ALL)
+    # BODY_NED: no position; velocity whole or not at all
+    assert px4.decode_type_mask(3527, mav.MAV_FRAME_BODY_NED).vel == ALL
+    for bad, frame, why in ((3135 | 512, LOCAL_NED, "force"), (3583, LOCAL_NED, "no position"),
+                            (3576, mav.MAV_FRAME_BODY_NED, "no position"),
+                            (7 | 32 | 448 | 3072, mav.MAV_FRAME_BODY_NED, "no position")):
         with pytest.raises(SetpointError, match=why):
-            decode_type_mask(bad)
+            px4.decode_type_mask(bad, frame)
+
+
+def test_ardupilot_type_mask_groups_any_bit_ignores():
+    ap = ArduPilot()
+    # GCS_Mavlink.cpp: one ignore bit of a group ignores the whole group
+    u = ap.decode_type_mask(1 | 448 | 3072, LOCAL_NED)
+    assert (u.pos, u.vel, u.acc) == (NONE, ALL, NONE)
+    for bad, why in ((3128, "position\\+acceleration"), (3135 | 512, "force"), (3576 | 1, "no position"),
+                     (4 | 8 | 16 | 448 | 3072, "no position"), (3583, "no position")):
+        with pytest.raises(SetpointError, match=why):
+            ap.decode_type_mask(bad, LOCAL_NED)
 
 
 # ------------------------------------------------------------------ params --
@@ -250,12 +280,50 @@ def test_bad_setpoints_rejected_and_counted():
     assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
     rig.out.clear()
     bad = [dict(pos=(NAN, 0, -3)), dict(pos=(math.inf, 0, -3)), dict(pos=(2e4, 0, -3)),
-           dict(mask=3527, vel=(500, 0, 0)), dict(mask=3128), dict(frame=mav.MAV_FRAME_GLOBAL_INT)]
+           dict(mask=3527, vel=(500, 0, 0)), dict(mask=3135 | 512), dict(frame=mav.MAV_FRAME_GLOBAL_INT)]
     rig.run(2.0, stream=lambda r: [r.setpoint(pos=(0, 0, -3))] + [r.setpoint(**b) for b in bad])
     assert rig.ap.setpoints_rejected[0] == 20 * len(bad)
     assert np.allclose(rig.pos, (0, 0, -3), atol=0.1)
     # STATUSTEXT rate-limited: about one per second, not one per bad setpoint
     assert 1 <= len([t for t in rig.texts() if t.startswith("Setpoint rejected")]) <= 3
+
+
+def _ardupilot_in_guided_air(alt=3.0):
+    rig = Rig("ardupilot")
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 4) == mav.MAV_RESULT_ACCEPTED
+    assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert rig.cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, 0, 0, alt) == mav.MAV_RESULT_ACCEPTED
+    rig.run_until(lambda: not rig.ap.taking_off[0], 15.0)
+    return rig
+
+
+def test_ardupilot_guided_flies_force_set_masks_and_stops_on_unusable_one():
+    rig = _ardupilot_in_guided_air()
+    rig.setpoint(mask=0x0FF8, pos=(2, 0, -3))          # DroneKit's position mask, sent once
+    rig.run(5.0)
+    assert np.allclose(rig.pos, (2, 0, -3), atol=0.1)
+    rig.setpoint(mask=0x0FC7, vel=(0, 1, 0))           # its velocity mask
+    rig.run(2.0)
+    assert rig.sim.fleet.vel[0][1] == pytest.approx(1.0, abs=0.1)
+    assert rig.ap.setpoints_rejected[0] == 0
+    # position + acceleration: ArduCopter re-initialises GUIDED, i.e. stops where it is
+    rig.setpoint(mask=3128, pos=(0, 0, -10), acc=(1, 0, 0))
+    rig.run(3.0)
+    assert rig.ap.setpoints_rejected[0] == 1
+    assert np.linalg.norm(rig.sim.fleet.vel[0]) < 0.1 and rig.pos[2] == pytest.approx(-3.0, abs=0.2)
+
+
+def test_px4_offboard_per_axis_mask():
+    rig = Rig("px4")
+    rig.takeoff(3.0)
+    hold = lambda r: r.setpoint(mask=0x0FF8, pos=(0, 0, -3))   # noqa: E731
+    rig.run(0.3, stream=hold)
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+    # x/y position with a climb rate: z position, vx, vy ignored bit by bit
+    rig.run(3.0, stream=lambda r: r.setpoint(mask=4 | 8 | 16 | 448 | 3072, pos=(2, 1, 0), vel=(0, 0, -0.5)))
+    assert rig.pos[:2] == pytest.approx((2, 1), abs=0.15)
+    assert rig.sim.fleet.vel[0][2] == pytest.approx(-0.5, abs=0.1) and rig.pos[2] < -3.8
+    assert rig.ap.setpoints_rejected[0] == 0
 
 
 def test_body_ned_velocity_is_rotated_by_heading():
