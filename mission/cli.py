@@ -152,17 +152,18 @@ def _fault_args(sp) -> None:
 EXIT_CODES = """exit codes: 0 done (reached; --land-only: every vehicle down and disarmed), 1 the vehicles
 could not be flown or commanded (once any was armed: every armed one landed first), 2 bad config,
 or a vehicle, start slot, goal or obstacle beyond geofence.max_distance / max_altitude of the
-origin (nothing armed), 3 not reached, 4 not every vehicle landed and
-disarmed in time (after a mission that reached, --land-only, or a refused --resume), 5 --resume
+origin (nothing armed), 3 not reached (every vehicle landed and disarmed), 4 not every vehicle
+landed and disarmed in time (whether or not the mission reached; --land-only, a refused --resume), 5 --resume
 refused: a vehicle was on the ground or in a mode not to take over from (LAND, RTL, manual), so no
 formation was flown; the airborne ones were landed and every vehicle is disarmed"""
 
 
 def _exit_code(report: dict) -> int:
-    """0 reached; 3 not reached; 4 reached but the vehicles did not all land and disarm (EXIT_CODES)."""
-    if not report.get("reached"):
-        return 3
-    return 4 if report.get("landing_error") else 0
+    """0 reached; 3 not reached; 4 the vehicles did not all land and disarm, reached or not: a vehicle
+    left in the air matters more than the mission's result (EXIT_CODES)."""
+    if report.get("landing_error"):
+        return 4
+    return 0 if report.get("reached") else 3
 
 
 def cmd_fly(args) -> int:
