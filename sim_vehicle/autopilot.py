@@ -31,7 +31,6 @@ MAX_VEL_MPS = 100.0
 MAX_ACC_MPS2 = 100.0
 MAX_YAW_RATE = 20.0
 MAX_TAKEOFF_M = 1000.0
-STREAM_FRESH_S = 0.5         # offboard entry: setpoints within max(this, COM_OF_LOSS_T) of each other and of now
 LAND_ALT_M = 0.3             # land detector thresholds
 LAND_VZ_MPS = 0.3
 LAND_HOLD_S = 0.5
@@ -135,7 +134,6 @@ class Autopilot:
         self.ext_yaw = np.full(n, np.nan)
         self.ext_yaw_rate = np.full(n, np.nan)
         self.ext_t = np.full(n, -np.inf)
-        self.ext_prev_t = np.full(n, -np.inf)
         self.ext_no_pos = np.zeros(n, bool)       # velocity/acceleration only (GUIDED timeout applies)
         self.ext_active = np.zeros(n, bool)       # GUIDED follows the external target
 
@@ -224,18 +222,17 @@ class Autopilot:
         self.goal[i, 2] = -alt
         self.speed[i] = self._si("takeoff_speed")[i]
 
-    def _offboard_stream_ok(self, i: int) -> bool:
-        # PX4 takes the offboard signal as present while setpoints come within COM_OF_LOSS_T; the
-        # window is never below 0.5 s so a wall-clock 20 Hz client still passes under speedup + load
-        window = max(STREAM_FRESH_S, float(self._si("offboard_loss_t")[i]))
-        return (self.t - self.ext_t[i] <= window) and (self.ext_t[i] - self.ext_prev_t[i] <= window)
+    def _offboard_signal_ok(self, i: int) -> bool:
+        # PX4 offboardCheck.cpp: the offboard signal is there while the latest setpoint is younger
+        # than COM_OF_LOSS_T; one setpoint is enough (MAVSDK sends one, then starts offboard)
+        return self.t - self.ext_t[i] < self._si("offboard_loss_t")[i]
 
     def set_mode(self, i: int, mode: Mode):
         """A mode change requested over MAVLink (raises CommandRejected)."""
-        if mode == Mode.OFFBOARD and not self._offboard_stream_ok(i):
+        if mode == Mode.OFFBOARD and not self._offboard_signal_ok(i):
             # PX4's commander answers every refused DO_SET_MODE with TEMPORARILY_REJECTED (the
             # offboard signal may come): a ground station retries rather than gives up
-            raise CommandRejected("Offboard denied: no setpoint stream (>= 2 Hz needed)", TEMPORARILY_REJECTED)
+            raise CommandRejected("Offboard denied: no setpoint within COM_OF_LOSS_T", TEMPORARILY_REJECTED)
         if mode == Mode(self.mode[i]):
             return
         self._enter_mode(i, mode)
@@ -521,7 +518,7 @@ class Autopilot:
             # no heading given: keep the one it had (PX4/ArduPilot keep the current yaw)
             yaw = self.ext_yaw[i] if math.isfinite(self.ext_yaw[i]) else heading
         self.ext_yaw[i], self.ext_yaw_rate[i] = yaw, yaw_rate
-        self.ext_prev_t[i], self.ext_t[i] = self.ext_t[i], self.t
+        self.ext_t[i] = self.t
         self.ext_no_pos[i] = not any(use.pos)
         self.setpoints_changed = True
         if self.mode[i] == Mode.GUIDED and self.armed[i] and not self.taking_off[i] \

@@ -3,6 +3,7 @@ run them (issue 9): DroneKit's / MAVROS's type_masks, MAVSDK's offboard start, M
 `guided LAT LON ALT`, DO_REPOSITION, signing. Waits are on vehicle telemetry; wall timeouts are
 only a safety net.
 """
+import asyncio
 import math
 import time
 
@@ -78,13 +79,16 @@ def test_dronekit_masks_fly_px4_offboard(sim_vehicle):
     gcs = _connect(sim)
     try:
         _px4_takeoff(gcs, 3.0)
+        # one setpoint, then OFFBOARD: PX4 takes a setpoint younger than COM_OF_LOSS_T as the
+        # offboard signal (offboardCheck.cpp), no stream needed before the switch
+        # (the stream goes on behind the command, which the vehicle reads first, so a slow ACK on a
+        # loaded machine cannot run into the offboard-loss failsafe)
         hold = lambda: gcs.set_target(DRONEKIT_POS_MASK, pos=(0.0, 0.0, -3.0))   # noqa: E731
-        t0 = gcs.t
-        _stream_until(gcs, hold, lambda: gcs.t > t0 + 0.3, "0.3 s of setpoints")
+        hold()
         n_acks = len(gcs.acks)
         gcs.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0)
-        _stream_until(gcs, hold, lambda: any(a.command == M.MAV_CMD_DO_SET_MODE for a in gcs.acks[n_acks:]), "ACK")
-        ack = next(a for a in gcs.acks[n_acks:] if a.command == M.MAV_CMD_DO_SET_MODE)
+        ack = _stream_until(gcs, hold, lambda: next((a for a in gcs.acks[n_acks:]
+                                                     if a.command == M.MAV_CMD_DO_SET_MODE), None), "DO_SET_MODE ACK")
         assert ack.result == M.MAV_RESULT_ACCEPTED, gcs.texts[-3:]
         _stream_until(gcs, lambda: gcs.set_target(DRONEKIT_POS_MASK, pos=(2.0, 0.0, -3.0)),
                       lambda: math.dist(gcs.pos(), (2.0, 0.0, -3.0)) < 0.2, "0x0FF8 position target")
@@ -93,3 +97,61 @@ def test_dronekit_masks_fly_px4_offboard(sim_vehicle):
         assert _rejected(gcs) == 0, gcs.texts[-3:]
     finally:
         gcs.close()
+
+
+# ------------------------------------------------ flow 2: MAVSDK set_position_ned once, then start --
+async def _mavsdk_offboard_after_one_setpoint(base_port: int):
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.offboard import OffboardAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+    from mavsdk.plugins.offboard import PositionNedYaw
+    from mavsdk.plugins.telemetry import FlightMode
+
+    async def until(probe, what, timeout=40.0):
+        deadline = asyncio.get_running_loop().time() + timeout
+        while asyncio.get_running_loop().time() < deadline:
+            try:
+                if await probe():
+                    return
+            except Exception:   # telemetry not there yet
+                pass
+            await asyncio.sleep(0.05)
+        raise AssertionError(f"timed out waiting for {what}")
+
+    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(config) as sdk:
+        await sdk.add_any_connection(f"udpin://127.0.0.1:{base_port}")
+        system = await sdk.first_autopilot(timeout_s=15.0)
+        assert system is not None, "MAVSDK found no autopilot"
+        tel, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+
+        async def near(n, e, d, tol=0.2):
+            p = (await tel.position_velocity_ned()).position
+            return math.dist((p.north_m, p.east_m, p.down_m), (n, e, d)) < tol
+
+        async def armable():
+            return (await tel.health()).is_armable
+
+        await until(armable, "health.is_armable")
+        await action.set_takeoff_altitude(3.0)
+        await action.arm()
+        await action.takeoff()
+        await until(lambda: near(0.0, 0.0, -3.0), "takeoff to 3 m")
+        # the flow of MAVSDK's own offboard example: one setpoint, then start straight away
+        await offboard.set_position_ned(PositionNedYaw(0.0, 0.0, -3.0, 0.0))
+        await offboard.start()
+
+        async def in_offboard():
+            return await tel.flight_mode() == FlightMode.OFFBOARD
+        await until(in_offboard, "OFFBOARD in the heartbeat")
+        await offboard.set_position_ned(PositionNedYaw(2.0, 1.0, -3.0, 0.0))
+        await until(lambda: near(2.0, 1.0, -3.0), "offboard position 2 m N, 1 m E")
+
+
+def test_mavsdk_offboard_start_after_one_setpoint_px4(sim_vehicle):
+    """PX4 (offboardCheck.cpp) accepts OFFBOARD when the latest setpoint is younger than
+    COM_OF_LOSS_T: MAVSDK's set_position_ned once, then offboard.start(), is accepted."""
+    pytest.importorskip("mavsdk.asyncio")
+    sim = sim_vehicle(persona="px4", speedup=5.0)
+    asyncio.run(asyncio.wait_for(_mavsdk_offboard_after_one_setpoint(sim.base_port), timeout=150))

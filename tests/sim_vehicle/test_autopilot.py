@@ -222,17 +222,17 @@ def test_unknown_command_is_unsupported():
     assert rig.cmd(mav.MAV_CMD_DO_SET_SERVO, 1, 1500) == mav.MAV_RESULT_UNSUPPORTED
 
 
-def test_offboard_denied_without_stream_then_accepted():
+def test_offboard_needs_one_setpoint_within_com_of_loss_t():
     rig = Rig("px4")
     # PX4 (Commander.cpp, DO_SET_MODE): a refused mode change is TEMPORARILY_REJECTED
     assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED
     assert any("Offboard denied" in t for t in rig.texts())
     rig.setpoint(pos=(0, 0, -3))
-    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED   # one setpoint is no stream
-    rig.run(1.5)
+    rig.run(1.2)
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED   # older than 1 s
+    # offboardCheck.cpp: a single setpoint younger than COM_OF_LOSS_T is the offboard signal
     rig.setpoint(pos=(0, 0, -3))
-    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_TEMPORARILY_REJECTED   # two, 1.5 s apart: too slow
-    rig.run(0.2, stream=lambda r: r.setpoint(pos=(0, 0, -3)))
+    rig.run(0.5)
     assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
     assert rig.ap.mode_name(0) == "OFFBOARD"
 
