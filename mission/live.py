@@ -60,21 +60,36 @@ class BeyondBounds(Exception):
     """A vehicle or a mission item is beyond the fence's bounds about the origin; nothing was armed."""
 
 
-def setpoint_timing(tlog: Path, sysids: list[int], speedup: float) -> dict:
-    """Per vehicle: setpoints sent and the largest gap between two, in wall and vehicle seconds."""
-    stamps: dict[int, list[float]] = {s: [] for s in sysids}
-    for rec in read_tlog(tlog, types={"SET_POSITION_TARGET_LOCAL_NED"}):
-        if direction_of(rec.msg) == "out" and rec.msg.target_system in stamps:
-            stamps[rec.msg.target_system].append(rec.t)
+def setpoint_timing(tlog: Path, sysids: list[int], t0_boot_s: list[float], t_end_s: float | None) -> dict:
+    """Per vehicle, over the mission (its own clock from t0_boot_s to t_end_s): setpoints sent, their
+    wall rate and the largest gap between two, in wall and in vehicle seconds. Each outgoing
+    setpoint is put on the vehicle's clock by the latest time_boot_ms the tlog heard from it before:
+    what the vehicle saw, whatever speedup the machine achieved (wall gap x requested speedup is not,
+    on a loaded host)."""
+    t0 = dict(zip(sysids, t0_boot_s))
+    clock: dict[int, float] = {}
+    wall: dict[int, list[float]] = {s: [] for s in sysids}
+    vehicle: dict[int, list[float]] = {s: [] for s in sysids}
+    for rec in read_tlog(tlog, types={"LOCAL_POSITION_NED", "ATTITUDE", "SET_POSITION_TARGET_LOCAL_NED"}):
+        m = rec.msg
+        if direction_of(m) == "out":
+            s = m.target_system
+            if m.get_type() != "SET_POSITION_TARGET_LOCAL_NED" or s not in clock:
+                continue
+            t = clock[s] - t0[s]
+            if 0.0 <= t and (t_end_s is None or t <= t_end_s):
+                wall[s].append(rec.t)
+                vehicle[s].append(t)
+        elif m.get_srcSystem() in t0:
+            clock[m.get_srcSystem()] = max(clock.get(m.get_srcSystem(), 0.0), m.time_boot_ms * 1e-3)
     out = {}
-    for sysid, ts in stamps.items():
-        ts = np.asarray(ts)
-        gaps = np.diff(ts) if len(ts) > 1 else np.zeros(1)
-        span = ts[-1] - ts[0] if len(ts) > 1 else 0.0
-        out[str(sysid)] = {"setpoints_sent": int(len(ts)),
-                           "rate_hz_wall": float(len(ts) / span) if span > 0 else None,
-                           "max_gap_s_wall": float(gaps.max()),
-                           "max_gap_s_vehicle": float(gaps.max() * speedup)}
+    for s in sysids:
+        w, v = np.asarray(wall[s]), np.asarray(vehicle[s])
+        span = w[-1] - w[0] if w.size > 1 else 0.0
+        out[str(s)] = {"setpoints_sent": int(w.size),
+                       "rate_hz_wall": float(w.size / span) if span > 0 else None,
+                       "max_gap_s_wall": float(np.diff(w).max()) if w.size > 1 else 0.0,
+                       "max_gap_s_vehicle": float(np.diff(v).max()) if v.size > 1 else 0.0}
     return out
 
 
@@ -356,7 +371,7 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
         "speedup": speedup,
         "interrupted": interrupted,
         "link_stats": link_stats,
-        "setpoints": setpoint_timing(tlog_path, fleet.sysids, speedup),
+        "setpoints": setpoint_timing(tlog_path, fleet.sysids, meta.t0_boot_s, t_end),
         "realtime": {"mission_s_vehicle": mission_s, "mission_s_wall": wall,
                      "achieved_speedup": mission_s / wall if wall > 0 else None,
                      "requested_speedup": speedup,

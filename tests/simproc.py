@@ -30,7 +30,8 @@ from pathlib import Path
 
 from pymavlink import mavutil
 
-from bridge.tlog import direction_of, read_tlog
+from bridge.tlog import read_tlog
+from mission.live import setpoint_timing
 
 READY_TIMEOUT_S = 15.0
 REPO = Path(__file__).resolve().parents[1]
@@ -360,30 +361,9 @@ def mission_time_of_last_word(out, sysid: int) -> float:
 
 def mission_setpoint_gaps(out) -> dict[int, float]:
     """Per system id: the largest gap between two setpoints sent to that vehicle during the mission
-    of the flight in DIR `out`, in the vehicle's own clock (each outgoing SET_POSITION_TARGET_LOCAL_NED
-    stamped with the latest time_boot_ms received from it before it in the tlog; flight.json's
-    mission start and end). Unlike the report's wall gap x requested speedup, this is what the
-    vehicle saw, whatever speedup the loaded machine achieved."""
+    of the flight in DIR `out`, in the vehicle's own clock (mission.live.setpoint_timing, from the
+    tlog and flight.json)."""
     out = Path(out)
     meta = json.loads((out / "flight.json").read_text())
-    t0 = dict(zip(meta["sysids"], meta["t0_boot_s"]))
-    t_end = meta.get("t_end_s")
-    clock: dict[int, float] = {}
-    last: dict[int, float] = {}
-    gaps = {s: 0.0 for s in meta["sysids"]}
-    for rec in read_tlog(out / "flight.tlog", types={"LOCAL_POSITION_NED", "ATTITUDE",
-                                                      "SET_POSITION_TARGET_LOCAL_NED"}):
-        m = rec.msg
-        if direction_of(m) == "out":
-            s = m.target_system
-            if m.get_type() != "SET_POSITION_TARGET_LOCAL_NED" or s not in clock:
-                continue
-            t = clock[s] - t0[s]
-            if t < 0.0 or (t_end is not None and t > t_end):
-                continue
-            if s in last:
-                gaps[s] = max(gaps[s], t - last[s])
-            last[s] = t
-        elif m.get_srcSystem() in t0:
-            clock[m.get_srcSystem()] = max(clock.get(m.get_srcSystem(), 0.0), m.time_boot_ms * 1e-3)
-    return gaps
+    timing = setpoint_timing(out / "flight.tlog", meta["sysids"], meta["t0_boot_s"], meta.get("t_end_s"))
+    return {int(s): v["max_gap_s_vehicle"] for s, v in timing.items()}

@@ -22,7 +22,7 @@ import pytest
 from pymavlink import mavutil
 
 from mission.config import load_scenario
-from simproc import TRIANGLE, formation, free_base_port, mission_setpoint_gaps, start_sim
+from simproc import TRIANGLE, formation, free_base_port, start_sim
 
 pytestmark = pytest.mark.slow
 
@@ -66,16 +66,15 @@ def test_udp_run_flies_the_triangle(flights):
     # every vehicle armed, flew in OFFBOARD and disarmed; never failed safe; link statistics per vehicle
     kinds = {(e["sysid"], e["event"]) for e in r["events"]}
     assert not [e for e in r["events"] if e["event"] in ("failsafe", "dropped", "unhealthy")], r["events"]
-    gaps = mission_setpoint_gaps(out)
     for sysid in (1, 2, 3):
         assert (sysid, "armed") in kinds and (sysid, "disarmed") in kinds
         assert r["link_stats"][str(sysid)]["received"] > 100
         assert r["link_stats"][str(sysid)]["command_failures"] == 0
         assert r["setpoints"][str(sysid)]["setpoints_sent"] > 200
         # setpoints (with the link's keepalives) reached every vehicle far inside COM_OF_LOSS_T of
-        # its own clock: 0.06-0.08 s measured, also at an achieved speedup of 0.4 (the report's
-        # wall gap x requested speedup said 0.57 s there)
-        assert gaps[sysid] < 0.5 * COM_OF_LOSS_T, gaps
+        # its own clock: 0.06-0.08 s measured, also at an achieved speedup of 0.4 (a wall gap x
+        # requested speedup said 0.57 s there)
+        assert r["setpoints"][str(sysid)]["max_gap_s_vehicle"] < 0.5 * COM_OF_LOSS_T, r["setpoints"]
 
 
 def test_fast_and_udp_agree(flights):
