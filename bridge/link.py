@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import os
 import select
+import socket
 import threading
 import time
 from collections import deque
@@ -42,6 +43,8 @@ mavlink = mavutil.mavlink
 
 # Shortest wall time a command or parameter round trip is given before it is resent.
 MIN_ROUND_TRIP_S = 0.1
+# Longest (wall s) the measured round trip and its back-off may make one attempt wait (RoundTrip).
+MAX_ROUND_TRIP_S = 3.0
 # TEMPORARILY_REJECTED commands are asked again after this (wall s), doubling up to the max.
 BUSY_BACKOFF_S = 0.5
 BUSY_BACKOFF_MAX_S = 4.0
@@ -149,6 +152,11 @@ def _tilt(roll: float, pitch: float) -> float:
     return math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch))))
 
 
+def _durations(waits: Sequence[float]) -> str:
+    lo, hi = min(waits), max(waits)
+    return f"{lo:.3g} s" if hi - lo < 1e-3 else f"{lo:.3g}-{hi:.3g} s"
+
+
 def command_name(command: int) -> str:
     entry = mavlink.enums["MAV_CMD"].get(command)
     return entry.name if entry is not None else f"MAV_CMD {command}"
@@ -188,6 +196,14 @@ class LinkConfig:
     keepalive_hz: float = 20.0                # resend the last setpoint this often when idle (wall) ...
     keepalive_vehicle_hz: float = 5.0         # ... and at least this often in vehicle time (sim speedup)
     gcs_heartbeat_hz: float = 1.0
+    # UDP receive buffer asked of the kernel (it grants up to net.core.rmem_max, x2 for its own
+    # bookkeeping; 0 = the kernel default). PX4 sends every MAVLink frame as one datagram, charged
+    # ~770 bytes of buffer however small: the default 208 kB held 0.3 s of a PX4 SITL at speed
+    # factor 3 before its streams are trimmed (~1000 frames/s), and a coordinator starved of CPU that
+    # long lost half its frames, COMMAND_ACKs and PARAM_VALUEs with them (the kernel's UDP
+    # RcvbufErrors). Not more: a buffer holds what a coordinator that cannot keep up reads late, and
+    # 8 MB filled up to 9 s of stale telemetry and ACKs under a PX4 SITL running real-time.
+    udp_rcvbuf_bytes: int = 1 << 20
 
     def __post_init__(self):
         if self.signing_key is not None and len(self.signing_key) != 32:
@@ -197,7 +213,7 @@ class LinkConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"LinkConfig.{name} must be a positive number, got {v!r}")
-        for name in ("command_retries", "param_retries"):
+        for name in ("command_retries", "param_retries", "udp_rcvbuf_bytes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"LinkConfig.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -261,6 +277,48 @@ class ClockRate:
         if not self._fastest:
             return math.nan
         return self._fastest[0][2] + self.rate * now
+
+
+class RoundTrip:
+    """How long this vehicle takes to answer, measured as TCP measures it (RFC 6298): a smoothed
+    round trip and its deviation from answers to requests sent once (Karn: an answer after a resend
+    may belong to either copy), and a back-off that doubles the wait after each unanswered attempt
+    and holds until the next clean sample.
+
+    Why: an answer's wall time is not the vehicle's clock. PX4's MAVLink receiver handles what it
+    gets in order and hands every SET_MESSAGE_INTERVAL to its main loop, waiting for it
+    (Mavlink::configure_stream_threadsafe), and a coordinator short of CPU reads its socket late:
+    on a loaded 2-core host (3 PX4 SITL at speed factor 3) answers were seen 0.2-7 s after their
+    request, where 1 s of vehicle time at the measured clock rate allowed 0.35 s. Every resend
+    that early is one more request queued on both sides, and the PARAM_REQUEST_READs behind them
+    timed out through all 8 attempts."""
+
+    def __init__(self):
+        self.srtt = math.nan
+        self.rttvar = math.nan
+        self.backoff = 1.0
+        self.samples = 0
+
+    def sample(self, rtt: float) -> None:
+        if not (math.isfinite(rtt) and rtt >= 0):
+            return
+        if self.samples == 0:
+            self.srtt, self.rttvar = rtt, rtt / 2
+        else:
+            self.rttvar = 0.75 * self.rttvar + 0.25 * abs(self.srtt - rtt)
+            self.srtt = 0.875 * self.srtt + 0.125 * rtt
+        self.samples += 1
+        self.backoff = 1.0
+
+    def timed_out(self) -> None:
+        self.backoff = min(2.0 * self.backoff, 64.0)
+
+    def timeout(self, floor_s: float) -> float:
+        """The wall time one attempt waits: at least floor_s (the vehicle-time rule), at least the
+        measured round trip plus four deviations, times the back-off, at most MAX_ROUND_TRIP_S
+        (never below floor_s)."""
+        rto = max(floor_s, self.srtt + 4.0 * self.rttvar) if self.samples else floor_s
+        return max(floor_s, min(rto * self.backoff, MAX_ROUND_TRIP_S))
 
 
 class SeqLossCounter:
@@ -476,6 +534,7 @@ class VehicleLink(LinkWaits):
         self._cv = threading.Condition()
         self._cmd_lock = threading.Lock()    # one command in flight per vehicle
         self._pending: dict[int, _Pending] = {}
+        self.round_trip = RoundTrip()        # how fast this vehicle answers (commands and parameters)
         self._params: dict[str, tuple[float, int]] = {}
         self._param_waits: set[str] = set()
         self._listeners: list[threading.Condition] = []
@@ -718,14 +777,17 @@ class VehicleLink(LinkWaits):
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
         if len(p) != 7:
             raise ValueError(f"{name}: at most 7 params, got {len(params)}")
-        timeout_s = self._round_trip_timeout() if timeout_s is None else timeout_s
+        fixed_timeout_s = timeout_s
         retries = self.cfg.command_retries if retries is None else retries
         with self._cmd_lock:
             started = time.monotonic()
             busy_until = started + self.cfg.busy_retry_s
             backoff = BUSY_BACKOFF_S
             attempt = 0
+            waited = []
             while attempt <= retries:
+                timeout_s = self._round_trip_timeout() if fixed_timeout_s is None else fixed_timeout_s
+                waited.append(timeout_s)
                 result = self._command_once(command, component, attempt, p, timeout_s, confirmed)
                 if result == mavlink.MAV_RESULT_ACCEPTED:
                     return
@@ -746,7 +808,7 @@ class VehicleLink(LinkWaits):
                                    self._reason_since(started).removeprefix("; "))
             self.stats.command_failures += 1
             raise CommandError(self.sysid, name, "TIMEOUT",
-                               f"no COMMAND_ACK after {retries + 1} attempts of {timeout_s:g} s")
+                               f"no COMMAND_ACK after {retries + 1} attempts of {_durations(waited)}")
 
     def _command_once(self, command: int, component: int, attempt: int, p: list[float], timeout_s: float,
                       confirmed: Callable[[], bool] | None) -> int | None:
@@ -756,10 +818,22 @@ class VehicleLink(LinkWaits):
             self._pending[command] = pending
         if attempt:
             self.stats.command_retries += 1
+        sent = time.monotonic()
         self.send_msg(self.mav.command_long_encode(self.sysid, component, command, attempt, *p))
-        deadline = time.monotonic() + timeout_s
+        deadline = sent + timeout_s
         with self._cv:
             try:
+                while pending.result is None and not pending.progress:
+                    if confirmed is not None and confirmed():
+                        return mavlink.MAV_RESULT_ACCEPTED
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        self.round_trip.timed_out()
+                        return None
+                    self._cv.wait(left)
+                if attempt == 0:   # the one copy sent answered it (Karn's rule)
+                    self.round_trip.sample(time.monotonic() - sent)
+                deadline = time.monotonic() + timeout_s
                 while pending.result is None:
                     if confirmed is not None and confirmed():
                         return mavlink.MAV_RESULT_ACCEPTED
@@ -798,8 +872,10 @@ class VehicleLink(LinkWaits):
         """command_timeout_s of the vehicle's time, in wall seconds: a simulator at speedup K
         answers K x sooner, and a lost frame must not cost it K x the retry time (on a lossy
         link, 4 s of vehicle time per retry at speedup 4 kept vehicles armed on the ground past
-        PX4's COM_DISARM_PRFLT while the others were still being engaged)."""
-        return max(MIN_ROUND_TRIP_S, self.cfg.command_timeout_s / self._rate.rate)
+        PX4's COM_DISARM_PRFLT while the others were still being engaged). Longer when the
+        vehicle is measured to answer slower than that, or has just left attempts unanswered
+        (RoundTrip): a resend it had no time to answer only queues more work in front of it."""
+        return self.round_trip.timeout(max(MIN_ROUND_TRIP_S, self.cfg.command_timeout_s / self._rate.rate))
 
     def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
         interval_us = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
@@ -814,16 +890,19 @@ class VehicleLink(LinkWaits):
         """Read a parameter (decoded with the dialect's encoding)."""
         strategy = self._require_strategy()
         pid = self._param_id(name)
-        timeout_s = self._round_trip_timeout() if timeout_s is None else timeout_s
-        for _ in range(self.cfg.param_retries + 1):
+        waited = []
+        for attempt in range(self.cfg.param_retries + 1):
+            wait_s = self._round_trip_timeout() if timeout_s is None else timeout_s
+            waited.append(wait_s)
             with self._cv:
                 self._params.pop(name, None)
                 self._param_waits.add(name)
             self.send_msg(self.mav.param_request_read_encode(self.sysid, 1, pid, -1))
-            got = self._wait_param(name, timeout_s)
+            got = self._wait_param(name, wait_s, attempt)
             if got is not None:
                 return strategy.decode_param(*got)
-        raise CommandError(self.sysid, f"PARAM_REQUEST_READ {name}", "TIMEOUT", "no PARAM_VALUE")
+        raise CommandError(self.sysid, f"PARAM_REQUEST_READ {name}", "TIMEOUT",
+                           f"no PARAM_VALUE after {len(waited)} attempts of {_durations(waited)}")
 
     def set_param(self, name: str, value: float, param_type: int | None = None,
                   timeout_s: float | None = None) -> float:
@@ -840,15 +919,15 @@ class VehicleLink(LinkWaits):
                     known = self._params[name]
             param_type = known[1]
         pid = self._param_id(name)
-        timeout_s = self._round_trip_timeout() if timeout_s is None else timeout_s
         raw = strategy.encode_param(value, param_type)
         kept = None
-        for _ in range(self.cfg.param_retries + 1):
+        for attempt in range(self.cfg.param_retries + 1):
+            wait_s = self._round_trip_timeout() if timeout_s is None else timeout_s
             with self._cv:
                 self._params.pop(name, None)
                 self._param_waits.add(name)
             self.send_msg(self.mav.param_set_encode(self.sysid, 1, pid, raw, param_type))
-            got = self._wait_param(name, timeout_s)
+            got = self._wait_param(name, wait_s, attempt)
             if got is None:
                 continue
             now = strategy.decode_param(*got)
@@ -868,15 +947,21 @@ class VehicleLink(LinkWaits):
             raise ValueError(f"{self.name}: parameter name {name!r} must be 1-16 ASCII characters")
         return pid
 
-    def _wait_param(self, name: str, timeout_s: float) -> tuple[float, int] | None:
-        deadline = time.monotonic() + timeout_s
+    def _wait_param(self, name: str, timeout_s: float, attempt: int = 1) -> tuple[float, int] | None:
+        """The PARAM_VALUE for name within timeout_s (None: silence); attempt 0 (the request sent
+        once) measures the round trip."""
+        sent = time.monotonic()
+        deadline = sent + timeout_s
         with self._cv:
             while name in self._param_waits:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     self._param_waits.discard(name)
+                    self.round_trip.timed_out()
                     return None
                 self._cv.wait(left)
+            if attempt == 0:
+                self.round_trip.sample(time.monotonic() - sent)
             return self._params.get(name)
 
     # ------------------------------------------------------------------ actions
@@ -1057,6 +1142,11 @@ class MavConnection:
             self._conn.setup_signing(cfg.signing_key, sign_outgoing=True)
         self._udp = isinstance(self._conn, mavutil.mavudp)
         self._udp_server = self._udp and self._conn.udp_server
+        if self._udp and cfg.udp_rcvbuf_bytes:
+            try:   # not fatal: the kernel's default buffer works, it only overflows sooner
+                self._conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, cfg.udp_rcvbuf_bytes)
+            except OSError:
+                pass
         self._send_lock = threading.Lock()
         self._links: dict[int, VehicleLink] = {}
         self._addr: dict[int, tuple] = {}          # sysid -> UDP address last heard from
