@@ -130,6 +130,13 @@ class AutopilotStrategy(ABC):
                 mavlink.MAVLINK_MSG_ID_HOME_POSITION)
         plan = ([(m, rate_hz) for m in fast] + [(m, min(rate_hz, 5.0)) for m in medium]
                 + [(m, min(rate_hz, 2.0)) for m in slow])
+        # The unused streams go first: until they stop, the receiver decodes (and the vehicle
+        # sends) up to 3 x what the coordinator needs, on a loaded host more than it keeps up with.
+        for msg_id in self.unused_fast_streams:
+            try:   # the coordinator reads none of them; an autopilot that does not send it may refuse
+                link.set_message_interval(msg_id, 0.0)
+            except CommandError:
+                pass
         refused = []
         for msg_id, hz in plan:
             try:
@@ -137,11 +144,6 @@ class AutopilotStrategy(ABC):
             except CommandError as e:
                 refused.append(str(e))
                 link.note("stream_refused", str(e))
-        for msg_id in self.unused_fast_streams:
-            try:   # the coordinator reads none of them; an autopilot that does not send it may refuse
-                link.set_message_interval(msg_id, 0.0)
-            except CommandError:
-                pass
         return refused
 
     # Modes the autopilot arms in: elsewhere (LAND after a flight) its pre-arm verdict says only

@@ -70,10 +70,15 @@ class PX4Strategy(AutopilotStrategy):
         # PX4 (v1.14, v1.15 SITL) sets the PREARM_CHECK bit in health only, never in present
         return healthy
 
-    # PX4's onboard link streams these at 30-50 Hz (323 frames/s per vehicle in all, measured on
-    # PX4 SITL): the coordinator needs LOCAL_POSITION_NED and ATTITUDE of them.
+    # PX4's onboard link streams these at 7-50 Hz (323 frames/s per vehicle in all, measured on
+    # PX4 SITL; x the speed factor in wall time): the coordinator needs LOCAL_POSITION_NED and
+    # ATTITUDE of them. The ~7 Hz ones (v1.15's Onboard mode) were half of what a fleet of three
+    # at speed factor 3 sent after the fast ones were switched off (~1000 of 2100 frames/s).
     unused_fast_streams = (mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
-                           mavlink.MAVLINK_MSG_ID_ODOMETRY)
+                           mavlink.MAVLINK_MSG_ID_ODOMETRY, mavlink.MAVLINK_MSG_ID_TIMESYNC,
+                           mavlink.MAVLINK_MSG_ID_ALTITUDE, mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR,
+                           mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
+                           mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, mavlink.MAVLINK_MSG_ID_VFR_HUD)
 
     # PX4 wants the stream running for a while before it accepts OFFBOARD (vehicle seconds).
     offboard_prestream_s = 1.0
