@@ -8,6 +8,7 @@ instances above 9 onto one port), ArduCopter -I 40+ on UDP 15960+.
 """
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import subprocess
@@ -19,6 +20,29 @@ REPO = Path(__file__).resolve().parents[2]
 SITL_DIR = Path(os.environ.get("FORMATION_SITL_DIR", REPO.parent / "shared" / "sitl"))
 PX4_HOME = (47.397742, 8.545594, 488.0)     # start-px4's default home of its first instance
 PX4_EAST_DEG = 0.000073                       # start-px4: instance k this much further east (5.5 m)
+
+
+_PR_CAPBSET_DROP = 24     # prctl(2)
+_CAP_SYS_NICE = 23        # capability(7)
+
+
+def _without_realtime() -> None:
+    """Run in the child before it execs the start script (as root here): drop CAP_SYS_NICE from its
+    capability bounding set, so neither the script nor PX4 can take real-time scheduling.
+
+    PX4 SITL started by root runs its threads SCHED_FIFO (measured: sih, the estimator and rate
+    work queues at priority 99, commander 90, logger 74, MAVLink 50): three of them at speed factor 3
+    took ~1.4 of this host's 2 cores ahead of every ordinary process, and `formation fly` (with
+    another test suite on the rest) fell behind its own sockets: 7 MB of telemetry queued on each,
+    COMMAND_ACKs and PARAM_VALUEs read seconds after they came, parameter reads failed after 8
+    attempts. Without the capability (and with RLIMIT_RTPRIO 0) PX4 starts ordinary threads, as a
+    SITL started without root does: ACKs came back in 1-20 ms on the same loaded host. The cost:
+    PX4's sensor pipeline is no longer ahead of everything else; once (speed factor 2, host
+    saturated) one instance reported "No valid data from Baro 0" after arming and failed safe."""
+    if hasattr(os, "geteuid") and os.geteuid() != 0:
+        return      # no capability to drop: PX4 cannot take real-time priority anyway
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(_PR_CAPBSET_DROP, _CAP_SYS_NICE, 0, 0, 0)   # best effort: a failure only keeps RT
 
 
 def available() -> str | None:
@@ -76,7 +100,7 @@ def start(kind: str, count: int, speedup: float = 1.0, *, first: int | None = No
     started = run_dir / "started.txt"
     with open(started, "w") as f:
         subprocess.run([str(SITL_DIR / script), str(count)], env=env, stdout=f, stderr=subprocess.STDOUT,
-                       stdin=subprocess.DEVNULL, timeout=60, check=True)
+                       stdin=subprocess.DEVNULL, timeout=60, check=True, preexec_fn=_without_realtime)
     fleet = SitlFleet(kind, count, speedup, endpoints, run_dir, started.read_text().splitlines())
     if len(fleet.pids()) != count:
         fleet.stop()
