@@ -9,9 +9,7 @@ import time
 from pathlib import Path
 
 from bridge.link import LinkError
-from mission.config import ConfigError, Scenario, load_scenario
-
-METHODS = ("apf-cd", "leader-follower", "virtual-structure", "behavior")
+from mission.config import METHODS, ConfigError, Scenario, load_scenario
 
 
 class Progress:
@@ -268,6 +266,16 @@ def _positive(text: str) -> float:
     return value
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer (got {text!r})") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1 (got {text!r})")
+    return value
+
+
 def _lat_lon_alt(text: str) -> tuple[float, float, float]:
     try:
         lat, lon, alt = (float(v) for v in text.split(","))
@@ -354,7 +362,37 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_args(c)
     c.add_argument("--json", action="store_true", help="print JSON instead of a table")
     c.set_defaults(func=cmd_compare)
+
+    sw = sub.add_parser("sweep", help="many seeded --fast runs of a scenario under varied settings; per-method statistics")
+    sw.add_argument("sweep", help="sweep YAML (configs/sweeps/*.yaml): base scenario, fixed / grid / random fields, samples")
+    sw.add_argument("--out", help="output directory (default out/sweep-<name>); a rerun skips the rows already there")
+    sw.add_argument("--jobs", type=_positive_int, help="parallel runs (default: all cores)")
+    sw.add_argument("--summary", action="store_true", help="only summarise the results already in --out (no runs)")
+    sw.add_argument("--no-plots", dest="plots", action="store_false", help="no box plots")
+    sw.set_defaults(func=cmd_sweep)
     return p
+
+
+def cmd_sweep(args) -> int:
+    from mission import sweep
+    out_dir = Path(args.out) if args.out else Path("out") / f"sweep-{Path(args.sweep).stem}"
+    results = out_dir / "results.csv"
+    if not args.summary:
+        spec = sweep.load_sweep(args.sweep)
+        todo = len(sweep.variations(spec))
+        done = sweep.run_sweep(spec, out_dir, jobs=args.jobs, progress=Progress(todo, f"sweep {Path(args.sweep).stem}"))
+        print(f"  ran {done['ran']} ({done['failed']} failed), skipped {done['skipped']} already in {results}")
+    elif not results.exists():
+        raise ConfigError(f"{results}: no results to summarise (run the sweep first)")
+    table = sweep.summarize(results)
+    (out_dir / "summary.json").write_text(json.dumps(table, indent=2))
+    text = sweep.format_summary(table)
+    (out_dir / "summary.txt").write_text(text + "\n")
+    print(text)
+    if args.plots:
+        sweep.box_plots(results, out_dir)
+    print(f"  wrote {out_dir}/summary.json, summary.txt" + (", box_*.png" if args.plots else ""))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
