@@ -19,10 +19,10 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
-from bridge.frames import ned_offset_to_geodetic
+from bridge.frames import geodetic_to_ned_offset, ned_offset_to_geodetic
 from sim_vehicle.controller import FlightLimits, SetpointBatch
 from sim_vehicle.params import ParamStore, decode_value, encode_value
-from sim_vehicle.personas import Action, Mode, Persona, SetpointError
+from sim_vehicle.personas import Action, FrameRule, Mode, Persona, SetpointError, SetpointUse
 
 FORCE_MAGIC = 21196          # COMPONENT_ARM_DISARM param2: force (skip checks)
 IDLE_THROTTLE = 0.05         # motor command of an armed vehicle waiting on the ground
@@ -59,6 +59,7 @@ DEFAULT_RATES_HZ = {
 STREAM_NAMES = tuple(DEFAULT_RATES_HZ)
 STREAM_IDS = {name: getattr(mav, "MAVLINK_MSG_ID_" + name) for name in STREAM_NAMES}
 _ID_TO_STREAM = {v: k for k, v in STREAM_IDS.items()}
+_GLOBAL_RULE = FrameRule(False, False)   # a global target is converted to local NED, vectors are NED
 # ArduPilot's REQUEST_DATA_STREAM groups (GCS_Mavlink stream ids).
 AP_STREAM_GROUPS = {
     mav.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE"),
@@ -449,12 +450,12 @@ class Autopilot:
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):
             if self._for_me(i, msg.target_system) and msg.target_component in (0, 1):
                 self._on_command(i, msg, src)
-        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+        elif kind in ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT"):
             if self._for_me(i, msg.target_system):
                 if not self._from_controller(i, src):
                     self._reject_setpoint(i, f"setpoint from sysid {src} ignored (gcs {self.gcs_sysid})")
                 else:
-                    self._on_setpoint(i, msg)
+                    self._on_setpoint(i, msg, kind == "SET_POSITION_TARGET_GLOBAL_INT")
         elif kind == "SET_MODE":
             if self._for_me(i, msg.target_system):
                 self._on_set_mode_msg(i, msg, src)
@@ -475,25 +476,41 @@ class Autopilot:
             self.ext_active[i] = False
             self._hold_here(i)
 
-    def _on_setpoint(self, i: int, m):
+    def local_of_global(self, i: int, lat: float, lon: float, alt: float, alt_ref: str) -> np.ndarray:
+        """Vehicle i's local NED of a geodetic point; alt above "amsl", "home" or "terrain"."""
+        if not (abs(lat) <= 90.0 and abs(lon) <= 180.0 and math.isfinite(alt)):
+            raise SetpointError(f"lat {lat} lon {lon} alt {alt} invalid")
+        ned = geodetic_to_ned_offset(*self.home_lla, np.array([lat, lon, alt])) - self.spawn_ned[i]
+        if alt_ref != "amsl":
+            ned[2] = -alt   # home is the local origin and the simulated ground is flat there
+        return ned
+
+    def _on_setpoint(self, i: int, m, is_global: bool = False):
         try:
             use = self.persona.decode_type_mask(m.type_mask, m.coordinate_frame)
-            rule = self.persona.frame_rule(m.coordinate_frame)
+            if is_global:
+                rule = _GLOBAL_RULE
+                xyz = (self.local_of_global(i, m.lat_int * 1e-7, m.lon_int * 1e-7, m.alt,
+                                            self.persona.global_alt_ref(m.coordinate_frame, use))
+                       if any(use.pos) else np.full(3, np.nan))
+            else:
+                rule = self.persona.frame_rule(m.coordinate_frame)
+                xyz = np.array([m.x, m.y, m.z])
         except SetpointError as e:
             self._reject_setpoint(i, str(e), stop=self.mode[i] == self.persona.external_mode)
             return
         if not self.persona.setpoints_any_mode and self.mode[i] != self.persona.external_mode:
             self._reject_setpoint(i, f"not in {self.persona.mode_name(self.persona.external_mode)}")
             return
-        self._take_setpoint(i, use, rule, np.array([m.x, m.y, m.z]), m)
+        self._take_setpoint(i, use, rule, xyz, (m.vx, m.vy, m.vz), (m.afx, m.afy, m.afz), m.yaw, m.yaw_rate)
 
-    def _take_setpoint(self, i: int, use, rule, xyz: np.ndarray, m):
-        """A decoded setpoint (position xyz in the frame `rule` describes) becomes the external target."""
+    def _take_setpoint(self, i: int, use: SetpointUse, rule: FrameRule, xyz, vel, acc, yaw: float, yaw_rate: float):
+        """A decoded setpoint (vectors in the frame `rule` describes) becomes the external target."""
         p = np.where(use.pos, xyz, np.nan)
-        v = np.where(use.vel, [m.vx, m.vy, m.vz], np.nan)
-        a = np.where(use.acc, [m.afx, m.afy, m.afz], np.nan)
-        yaw = m.yaw if use.yaw else math.nan
-        yaw_rate = m.yaw_rate if use.yaw_rate else math.nan
+        v = np.where(use.vel, vel, np.nan)
+        a = np.where(use.acc, acc, np.nan)
+        yaw = yaw if use.yaw else math.nan
+        yaw_rate = yaw_rate if use.yaw_rate else math.nan
         for name, value, used, lim in (("position", p, use.pos, MAX_POS_M), ("velocity", v, use.vel, MAX_VEL_MPS),
                                        ("acceleration", a, use.acc, MAX_ACC_MPS2)):
             given = value[list(used)]
@@ -546,13 +563,15 @@ class Autopilot:
         if m.get_type() == "COMMAND_INT":
             # x/y carry degE7 (or local metres *1e4); only NAV_* use them here and we ignore lat/lon
             params = [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z]
+            frame = m.frame
         else:
             params = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+            frame = None
         follow_up = None
         try:
             if not self._from_controller(i, src):
                 raise CommandRejected(f"command from sysid {src} ignored (gcs {self.gcs_sysid})")
-            result, follow_up = self._command(i, cmd, params)
+            result, follow_up = self._command(i, cmd, params, frame)
         except CommandRejected as e:
             result = e.result
             self.commands_rejected[i] += 1
@@ -561,8 +580,9 @@ class Autopilot:
         if follow_up is not None:
             self.send(i, follow_up)
 
-    def _command(self, i: int, cmd: int, p: list[float]):
-        """Returns (MAV_RESULT, message to send after the ACK or None); raises CommandRejected."""
+    def _command(self, i: int, cmd: int, p: list[float], frame: int | None = None):
+        """Returns (MAV_RESULT, message to send after the ACK or None); raises CommandRejected.
+        frame: COMMAND_INT's frame (p[4], p[5] are then degE7), None for COMMAND_LONG."""
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] not in (0.0, 1.0):
                 raise CommandRejected(f"ARM_DISARM param1 must be 0 or 1, got {p[0]}")
@@ -604,7 +624,42 @@ class Autopilot:
             return ACCEPTED, self._build(i, "HOME_POSITION")
         if cmd == mav.MAV_CMD_INJECT_FAILURE:
             return self._cmd_inject_failure(i, p[0], p[1], p[2]), None
+        if cmd == mav.MAV_CMD_DO_REPOSITION:
+            return self._cmd_reposition(i, p, frame), None
         return UNSUPPORTED, None
+
+    def _cmd_reposition(self, i: int, p: list[float], frame: int | None) -> int:
+        persona = self.persona
+        refusal = persona.reposition_refusal(int(p[1]) if math.isfinite(p[1]) else 0, Mode(self.mode[i]))
+        if refusal is not None:
+            raise CommandRejected(refusal[1], refusal[0])
+        if frame is None:
+            lat, lon = p[4], p[5]
+        else:   # COMMAND_INT degE7, INT32_MAX meaning "not given"
+            lat, lon = (math.nan, math.nan) if p[4] == p[5] == 2**31 - 1 else (p[4] * 1e-7, p[5] * 1e-7)
+        alt = p[6]
+        if persona.reposition_mode == Mode.GUIDED:
+            # ArduCopter handle_command_int_do_reposition: a GUIDED destination (set_destination)
+            try:
+                target = self.local_of_global(i, lat, lon, alt, persona.reposition_alt_ref(frame))
+            except SetpointError as e:
+                raise CommandRejected(f"Reposition denied: {e}") from None
+            self.set_mode(i, Mode.GUIDED)
+            self._take_setpoint(i, SetpointUse((True,) * 3, (False,) * 3, (False,) * 3, False, False), _GLOBAL_RULE,
+                                target, (0.0,) * 3, (0.0,) * 3, 0.0, 0.0)
+            return ACCEPTED
+        # PX4: commander switches to AUTO.LOITER, navigator_main.cpp flies there when armed (param7
+        # AMSL; NaN lat/lon or alt keep the current target; param1 > 0 the speed, else MPC_XY_CRUISE)
+        self.set_mode(i, persona.reposition_mode)
+        if self.armed[i] and not self.landed[i]:
+            if math.isfinite(lat) and math.isfinite(lon):
+                self.goal[i, :2] = self.local_of_global(i, lat, lon, 0.0, "amsl")[:2]
+            if math.isfinite(alt):
+                self.goal[i, 2] = self.vehicle_home_lla[i, 2] - alt
+            self.speed[i] = p[0] if math.isfinite(p[0]) and p[0] > 0 else self._si("cruise_speed")[i]
+            if math.isfinite(p[3]):
+                self.hold_yaw[i] = p[3]
+        return ACCEPTED
 
     def _cmd_inject_failure(self, i: int, unit: float, kind: float, instance: float) -> int:
         """PX4's failure injection (the `failure` shell command, MAVSDK's Failure plugin): only

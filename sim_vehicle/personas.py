@@ -109,6 +109,10 @@ class Persona(ABC):
     data_streams: bool             # honours REQUEST_DATA_STREAM (ArduPilot)
     setpoints_any_mode: bool       # PX4 takes setpoints in any mode (the stream must precede OFFBOARD)
     bad_setpoint_stops: bool       # ArduPilot: a setpoint it cannot use stops the vehicle (GUIDED re-init)
+    # SET_POSITION_TARGET_GLOBAL_INT frame -> what its altitude is above: "amsl", "home" or "terrain"
+    # (the simulated ground is flat at each vehicle's home)
+    global_frames: dict[int, str]
+    reposition_mode: Mode          # where MAV_CMD_DO_REPOSITION flies
     sysid_param: str
 
     def si(self, store: ParamStore, key: str) -> np.ndarray:
@@ -122,6 +126,22 @@ class Persona(ABC):
     def decode_type_mask(self, mask: int, frame: int) -> SetpointUse:
         """The fields a SET_POSITION_TARGET_* type_mask (in that frame) uses; raises SetpointError
         where the real autopilot drops the message."""
+
+    def global_alt_ref(self, frame: int, use: SetpointUse) -> str:
+        """Altitude reference of a SET_POSITION_TARGET_GLOBAL_INT position in this frame."""
+        try:
+            return self.global_frames[frame]
+        except KeyError:
+            raise SetpointError(f"coordinate_frame {frame} not supported for a global position "
+                                f"(use {', '.join(str(f) for f in sorted(self.global_frames))})") from None
+
+    @abstractmethod
+    def reposition_refusal(self, flags: int, mode: Mode) -> tuple[int, str] | None:
+        """(MAV_RESULT, reason) when DO_REPOSITION with these param2 flags is refused in `mode`."""
+
+    @abstractmethod
+    def reposition_alt_ref(self, frame: int | None) -> str:
+        """DO_REPOSITION altitude reference (frame None: COMMAND_LONG); raises SetpointError."""
 
     def frame_rule(self, frame: int) -> FrameRule:
         try:
@@ -205,7 +225,8 @@ class PX4(Persona):
     bytewise = True
     capabilities = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                     | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                    | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+                    | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                    | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
     flight_sw_version = (1 << 24) | (14 << 16) | (0 << 8) | 255   # v1.14.0 official
     params = (
         _p("MIS_TAKEOFF_ALT", "f", 2.5, 0.0, 1000.0, "m", "takeoff altitude above home"),
@@ -215,6 +236,7 @@ class PX4(Persona):
         _p("MPC_LAND_ALT1", "f", 10.0, 0.0, 122.0, "m", "below it landing slows towards MPC_LAND_SPEED"),
         _p("MPC_LAND_ALT2", "f", 5.0, 0.0, 122.0, "m", "below it landing descends at MPC_LAND_SPEED"),
         _p("MPC_XY_VEL_MAX", "f", 12.0, 0.5, 20.0, "m/s", "max horizontal speed"),
+        _p("MPC_XY_CRUISE", "f", 5.0, 3.0, 20.0, "m/s", "horizontal speed in auto modes (reposition)"),
         _p("MPC_Z_VEL_MAX_UP", "f", 3.0, 0.5, 8.0, "m/s", "max climb rate"),
         _p("MPC_Z_VEL_MAX_DN", "f", 1.5, 0.5, 4.0, "m/s", "max descent rate"),
         _p("MPC_TILTMAX_AIR", "f", 20.0, 5.0, 89.0, "deg", "max tilt in air (~0.35 rad)"),
@@ -238,7 +260,7 @@ class PX4(Persona):
         "takeoff_alt": ("MIS_TAKEOFF_ALT", 1.0), "takeoff_speed": ("MPC_TKO_SPEED", 1.0),
         "land_speed": ("MPC_LAND_SPEED", 1.0), "land_speed_high": ("MPC_Z_V_AUTO_DN", 1.0),
         "land_alt_high": ("MPC_LAND_ALT1", 1.0), "land_alt_low": ("MPC_LAND_ALT2", 1.0),
-        "xy_vel_max": ("MPC_XY_VEL_MAX", 1.0),
+        "xy_vel_max": ("MPC_XY_VEL_MAX", 1.0), "cruise_speed": ("MPC_XY_CRUISE", 1.0),
         "z_vel_max_up": ("MPC_Z_VEL_MAX_UP", 1.0), "z_vel_max_dn": ("MPC_Z_VEL_MAX_DN", 1.0),
         "tilt_max": ("MPC_TILTMAX_AIR", math.pi / 180.0), "offboard_loss_t": ("COM_OF_LOSS_T", 1.0),
         "guided_timeout": None, "disarm_land": ("COM_DISARM_LAND", 1.0),
@@ -256,6 +278,20 @@ class PX4(Persona):
     data_streams = False
     setpoints_any_mode = True
     bad_setpoint_stops = False
+    # mavlink_receiver.cpp handle_message_set_position_target_global_int: GLOBAL_INT is AMSL,
+    # GLOBAL_RELATIVE_ALT_INT above home; GLOBAL_TERRAIN_ALT_INT needs a valid terrain estimate,
+    # which SIH without a distance sensor never has, so it is dropped like any other frame
+    global_frames = {mav.MAV_FRAME_GLOBAL_INT: "amsl", mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: "home"}
+    reposition_mode = Mode.LOITER
+
+    def reposition_refusal(self, flags, mode):
+        # Commander.cpp VEHICLE_CMD_DO_REPOSITION: only "change mode" (bit 0) is supported
+        if flags != mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE:
+            return mav.MAV_RESULT_UNSUPPORTED, f"Reposition: flags {flags} unsupported (1 = change mode)"
+        return None
+
+    def reposition_alt_ref(self, frame):
+        return "amsl"   # navigator_main.cpp takes param7 as AMSL whatever the frame
     sysid_param = "MAV_SYS_ID"
 
     def decode_type_mask(self, mask, frame):
@@ -265,6 +301,8 @@ class PX4(Persona):
         # acceleration whole or not at all; FORCE_SET is refused only with an acceleration in use
         _check_range(mask)
         pos, vel, acc = _axes(mask, 0), _axes(mask, 3), _axes(mask, 6)
+        if frame in self.global_frames or frame == mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT:
+            pos = _ALL if all(pos) else _NONE     # a global position is taken whole (lat, lon, alt)
         if frame == mav.MAV_FRAME_BODY_NED:
             pos, vel, acc = _NONE, _ALL if all(vel) else _NONE, _ALL if all(acc) else _NONE
         if any(acc) and mask & _FORCE:
@@ -337,7 +375,8 @@ class ArduPilot(Persona):
     bytewise = False
     capabilities = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                     | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
-                    | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED)
+                    | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                    | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
     flight_sw_version = (4 << 24) | (5 << 16) | (0 << 8) | 255   # Copter 4.5.0 official
     params = (
         _p("PILOT_TKOFF_ALT", "f", 250.0, 0.0, 100000.0, "cm", "takeoff altitude when NAV_TAKEOFF gives none"),
@@ -384,6 +423,21 @@ class ArduPilot(Persona):
     data_streams = True
     setpoints_any_mode = False
     bad_setpoint_stops = True
+    # GCS_Mavlink.cpp mavlink_coordinate_frame_to_location_alt_frame: absolute, above home, above terrain
+    global_frames = {mav.MAV_FRAME_GLOBAL: "amsl", mav.MAV_FRAME_GLOBAL_INT: "amsl",
+                     mav.MAV_FRAME_GLOBAL_RELATIVE_ALT: "home", mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: "home",
+                     mav.MAV_FRAME_GLOBAL_TERRAIN_ALT: "terrain", mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: "terrain"}
+    reposition_mode = Mode.GUIDED
+
+    def reposition_refusal(self, flags, mode):
+        # GCS_MAVLink_Copter.cpp handle_command_int_do_reposition
+        if mode != Mode.GUIDED and not flags & mav.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE:
+            return mav.MAV_RESULT_DENIED, "Reposition denied: not in GUIDED and no change-mode flag"
+        return None
+
+    def reposition_alt_ref(self, frame):
+        # a COMMAND_LONG location is taken as MAV_FRAME_GLOBAL (GCS_Common.cpp try_command_long_as_command_int)
+        return "amsl" if frame is None else self.global_alt_ref(frame, SetpointUse(_ALL, _NONE, _NONE, False, False))
     sysid_param = "SYSID_THISMAV"
 
     def decode_type_mask(self, mask, frame):
@@ -400,6 +454,13 @@ class ArduPilot(Persona):
             raise SetpointError(f"type_mask {mask}: {what}")
         axes = lambda used: _ALL if used else _NONE   # noqa: E731
         return SetpointUse(axes(pos), axes(vel), axes(acc), not mask & _YAW_IGNORE, not mask & _YAW_RATE_IGNORE)
+
+    def global_alt_ref(self, frame, use):
+        ref = super().global_alt_ref(frame, use)
+        if ref == "terrain" and any(use.vel):
+            # its position+velocity controller has no terrain following: GUIDED re-init (stop)
+            raise SetpointError(f"coordinate_frame {frame}: position+velocity above terrain not supported")
+        return ref
 
     def encode_mode(self, mode):
         return _AP_ENC[Mode.GUIDED if mode == Mode.TAKEOFF else mode]

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
+from bridge.frames import ned_offset_to_geodetic
 from sim_vehicle.params import ParamDef, ParamStore, decode_value, encode_value
 from sim_vehicle.personas import (ArduPilot, Mode, PX4, SetpointError, make_persona,
                                   px4_custom_mode, px4_split_custom_mode)
@@ -324,6 +325,83 @@ def test_px4_offboard_per_axis_mask():
     assert rig.pos[:2] == pytest.approx((2, 1), abs=0.15)
     assert rig.sim.fleet.vel[0][2] == pytest.approx(-0.5, abs=0.1) and rig.pos[2] < -3.8
     assert rig.ap.setpoints_rejected[0] == 0
+
+
+def _lla(rig, local_ned):
+    """lat, lon (deg), alt AMSL of a point in vehicle 0's local NED."""
+    return ned_offset_to_geodetic(*rig.ap.home_lla, rig.ap.spawn_ned[0] + np.asarray(local_ned, float))
+
+
+def _global_target(rig, frame, local_ned, alt, mask=3576, vel=(0, 0, 0)):
+    lat, lon, _ = _lla(rig, local_ned)
+    rig.feed(mav.MAVLink_set_position_target_global_int_message(0, 1, 1, frame, mask, round(lat * 1e7),
+                                                                round(lon * 1e7), alt, *vel, 0, 0, 0, 0, 0))
+
+
+def test_global_int_targets_ardupilot_guided():
+    rig = _ardupilot_in_guided_air()
+    _global_target(rig, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, (3, 2, 0), 4.0)
+    rig.run(6.0)
+    assert np.allclose(rig.pos, (3, 2, -4), atol=0.1)
+    amsl = rig.ap.vehicle_home_lla[0, 2] + 5.0
+    _global_target(rig, mav.MAV_FRAME_GLOBAL_INT, (0, 3, 0), amsl)
+    rig.run(6.0)
+    assert np.allclose(rig.pos, (0, 3, -5), atol=0.1)
+    _global_target(rig, mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, (1, 1, 0), 3.0)   # flat ground at home
+    rig.run(6.0)
+    assert np.allclose(rig.pos, (1, 1, -3), atol=0.1)
+    assert rig.ap.setpoints_rejected[0] == 0
+    _global_target(rig, mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, (5, 5, 0), 3.0, mask=3520)   # pos+vel: no
+    assert rig.ap.setpoints_rejected[0] == 1
+
+
+def test_global_int_targets_px4_offboard():
+    rig = Rig("px4")
+    rig.takeoff(3.0)
+    amsl = rig.ap.vehicle_home_lla[0, 2] + 4.0
+    go = lambda r: _global_target(r, mav.MAV_FRAME_GLOBAL_INT, (2, -1, 0), amsl)   # noqa: E731
+    go(rig)
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
+    rig.run(6.0, stream=go)
+    assert np.allclose(rig.pos, (2, -1, -4), atol=0.1)
+    rig.run(3.0, stream=lambda r: _global_target(r, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, (0, 0, 0), 3.0))
+    assert np.allclose(rig.pos, (0, 0, -3), atol=0.15)
+    assert rig.ap.setpoints_rejected[0] == 0
+    _global_target(rig, mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, (0, 0, 0), 3.0)   # SIH has no terrain estimate
+    assert rig.ap.setpoints_rejected[0] == 1
+
+
+def _reposition(rig, local_ned, alt, flags=1, frame=mav.MAV_FRAME_GLOBAL):
+    lat, lon, _ = _lla(rig, local_ned)
+    rig.out.clear()
+    rig.feed(mav.MAVLink_command_int_message(1, 1, frame, mav.MAV_CMD_DO_REPOSITION, 0, 0, -1, flags, 0, NAN,
+                                             round(lat * 1e7), round(lon * 1e7), alt))
+    return next(m.result for _, m in rig.out if m.get_type() == "COMMAND_ACK")
+
+
+def test_do_reposition_px4_flies_in_auto_loiter():
+    rig = Rig("px4")
+    rig.takeoff(3.0)
+    amsl = rig.ap.vehicle_home_lla[0, 2] + 6.0
+    assert _reposition(rig, (4, 3, 0), amsl, flags=0) == mav.MAV_RESULT_UNSUPPORTED
+    assert _reposition(rig, (4, 3, 0), amsl) == mav.MAV_RESULT_ACCEPTED
+    assert rig.ap.mode_name(0) == "AUTO.LOITER"
+    rig.run(8.0)
+    assert np.allclose(rig.pos, (4, 3, -6), atol=0.15)
+
+
+def test_do_reposition_ardupilot_switches_to_guided():
+    rig = _ardupilot_in_guided_air()
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 17) == mav.MAV_RESULT_ACCEPTED    # BRAKE
+    rel = mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    assert _reposition(rig, (4, 3, 0), 5.0, flags=0, frame=rel) == mav.MAV_RESULT_DENIED
+    assert _reposition(rig, (4, 3, 0), 5.0, frame=rel) == mav.MAV_RESULT_ACCEPTED
+    assert rig.ap.mode_name(0) == "GUIDED"
+    rig.run(6.0)
+    assert np.allclose(rig.pos, (4, 3, -5), atol=0.1)
+    assert _reposition(rig, (0, 0, 0), 3.0, flags=0, frame=rel) == mav.MAV_RESULT_ACCEPTED   # in GUIDED: no flag needed
+    rig.run(6.0)
+    assert np.allclose(rig.pos, (0, 0, -3), atol=0.1)
 
 
 def test_body_ned_velocity_is_rotated_by_heading():
