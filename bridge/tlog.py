@@ -75,16 +75,75 @@ class TlogRecord:
 
 def read_tlog(path: str | os.PathLike, types: set[str] | None = None,
               keep_bad_data: bool = False) -> Iterator[TlogRecord]:
-    """Yield the records of a tlog in file order through pymavlink's own log reader.
+    """Yield the records of a tlog in file order.
 
-    A truncated last record ends the iteration; garbage between records shows up as pymavlink
-    BAD_DATA, which is skipped unless ``keep_bad_data``.
+    Records are split by their MAVLink headers and only the frames of the asked ``types`` are
+    decoded (pymavlink's decoder, CRC checked): a flight's tlog of 24 000 frames took 2.9 s of
+    CPU through pymavlink's byte-at-a-time log reader, for any ``types``. From the first record
+    that does not frame (garbage, a bad CRC) on, pymavlink's own reader takes over, as robust
+    as before: a truncated last record ends the iteration; garbage between records shows up as
+    pymavlink BAD_DATA, which is skipped unless ``keep_bad_data``.
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"tlog {path!r} does not exist")
+    with open(path, "rb") as f:
+        data = f.read()
+    dialect = _dialect()
+    ids = {cls.msgname: msgid for msgid, cls in dialect.mavlink_map.items()}
+    wanted = None if types is None else {ids[t] for t in types if t in ids}
+    decoder = dialect.MAVLink(None)
+    off, end = 0, len(data)
+    while off < end:
+        frame_len = _frame_length(data, off + 8)
+        if frame_len is None:
+            break
+        if off + 8 + frame_len > end:
+            return      # the last record, cut by a crash
+        msgid = (data[off + 15] | data[off + 16] << 8 | data[off + 17] << 16) if data[off + 8] == _MAGIC_V2 \
+            else data[off + 13]
+        if wanted is None or msgid in wanted:
+            try:
+                msg = decoder.decode(bytearray(data[off + 8:off + 8 + frame_len]))
+            except Exception:   # pymavlink raises MAVError, struct.error, ... on a bad frame
+                break
+            t = _STAMP.unpack_from(data, off)[0] * 1e-6
+            msg._timestamp = t
+            yield TlogRecord(t=t, msg=msg)
+        off += 8 + frame_len
+    if off < end:
+        yield from _read_with_pymavlink(path, off, types, keep_bad_data)
+
+
+_MAGIC_V1, _MAGIC_V2 = 0xFE, 0xFD
+_IFLAG_SIGNED = 0x01
+
+
+def _dialect():
+    """MAVLink 2 with every message pymavlink knows (ArduPilot's own ones too, as a tlog of a real
+    ArduCopter has them); imported on first read: writers and vehicles do not need it."""
+    from pymavlink.dialects.v20 import all as dialect
+    return dialect
+
+
+def _frame_length(data: bytes, at: int) -> int | None:
+    """Bytes of the MAVLink frame starting at `at` (None: no frame starts there; a frame cut
+    short by the end of the data still gets its full length)."""
+    if at + 10 > len(data):
+        return None if at >= len(data) else (len(data) - at + 1)   # a cut header: reported as cut
+    if data[at] == _MAGIC_V2:
+        return 12 + data[at + 1] + (13 if data[at + 2] & _IFLAG_SIGNED else 0)
+    if data[at] == _MAGIC_V1:
+        return 8 + data[at + 1]
+    return None
+
+
+def _read_with_pymavlink(path: str, offset: int, types: set[str] | None,
+                         keep_bad_data: bool) -> Iterator[TlogRecord]:
+    """pymavlink's log reader from byte `offset` (a record boundary) to the end."""
     conn = mavutil.mavlink_connection(path, robust_parsing=True)
     try:
+        conn.f.seek(offset)
         while True:
             try:
                 msg = conn.recv_msg()

@@ -95,3 +95,32 @@ def test_mavlogdump_reads_it(tmp_path):
 def test_missing_file_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.tlog"):
         list(read_tlog(tmp_path / "nope.tlog"))
+
+
+def test_reader_matches_pymavlink_for_v1_signed_and_ardupilot_frames(tmp_path):
+    """Our reader splits records by their MAVLink headers; pymavlink's reads byte by byte: the same
+    records, stamps and fields for MAVLink 1, signed MAVLink 2 and ArduPilot-dialect frames."""
+    from pymavlink.dialects.v20 import all as dialect
+    path = tmp_path / "mixed.tlog"
+    signed = dialect.MAVLink(None, srcSystem=3, srcComponent=1)
+    signed.signing.secret_key, signed.signing.sign_outgoing, signed.signing.link_id = os.urandom(32), True, 1
+    signed.signing.timestamp = 1234567
+    plain = dialect.MAVLink(None, srcSystem=2, srcComponent=1)
+    frames = [plain.heartbeat_encode(2, 3, 0, 0, 4).pack(plain, force_mavlink1=True),
+              plain.attitude_encode(1000, 0.1, -0.2, 0.3, 0, 0, 0).pack(plain),
+              signed.local_position_ned_encode(1010, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3).pack(signed),
+              plain.simstate_encode(0.1, 0.2, 0.3, 0, 0, 0, 0, 0, 0, 473977420, 85455940).pack(plain),
+              plain.ahrs2_encode(0.1, 0.2, 0.3, 10.0, 473977420, 85455940).pack(plain)]
+    with TlogWriter(path) as w:
+        for k, frame in enumerate(frames * 3):
+            w.write(frame, 1_700_000_000.0 + 0.01 * k)
+    ours = list(read_tlog(path))
+    conn = mavutil.mavlink_connection(str(path))
+    theirs = []
+    while (m := conn.recv_msg()) is not None:
+        theirs.append(m)
+    assert len(ours) == len(theirs) == 15
+    for a, b in zip(ours, theirs):
+        assert (a.msg.get_type(), a.msg.get_srcSystem(), a.t) == (b.get_type(), b.get_srcSystem(), b._timestamp)
+        assert str(a.msg.to_dict()) == str(b.to_dict())
+    assert [r.msg.get_type() for r in read_tlog(path, types={"AHRS2"})] == ["AHRS2"] * 3
