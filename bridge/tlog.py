@@ -71,11 +71,13 @@ class TlogWriter:
 class TlogRecord:
     t: float          # s since epoch (the record's stamp)
     msg: object       # pymavlink message
+    end: int = 0      # file offset just past this record: where a reader of a growing log goes on
 
 
 def read_tlog(path: str | os.PathLike, types: set[str] | None = None,
-              keep_bad_data: bool = False) -> Iterator[TlogRecord]:
-    """Yield the records of a tlog in file order.
+              keep_bad_data: bool = False, start: int = 0) -> Iterator[TlogRecord]:
+    """Yield the records of a tlog in file order, from byte `start` (0, or a record's `end` from
+    an earlier read of a log that is still being written).
 
     Records are split by their MAVLink headers and only the frames of the asked ``types`` are
     decoded (pymavlink's decoder, CRC checked): a flight's tlog of 24 000 frames took 2.9 s of
@@ -88,6 +90,7 @@ def read_tlog(path: str | os.PathLike, types: set[str] | None = None,
     if not os.path.isfile(path):
         raise FileNotFoundError(f"tlog {path!r} does not exist")
     with open(path, "rb") as f:
+        f.seek(start)
         data = f.read()
     dialect = _dialect()
     ids = {cls.msgname: msgid for msgid, cls in dialect.mavlink_map.items()}
@@ -109,10 +112,10 @@ def read_tlog(path: str | os.PathLike, types: set[str] | None = None,
                 break
             t = _STAMP.unpack_from(data, off)[0] * 1e-6
             msg._timestamp = t
-            yield TlogRecord(t=t, msg=msg)
+            yield TlogRecord(t=t, msg=msg, end=start + off + 8 + frame_len)
         off += 8 + frame_len
     if off < end:
-        yield from _read_with_pymavlink(path, off, types, keep_bad_data)
+        yield from _read_with_pymavlink(path, start + off, types, keep_bad_data)
 
 
 _MAGIC_V1, _MAGIC_V2 = 0xFE, 0xFD
@@ -157,7 +160,7 @@ def _read_with_pymavlink(path: str, offset: int, types: set[str] | None,
                 continue
             if types is not None and mtype not in types:
                 continue
-            yield TlogRecord(t=float(getattr(msg, "_timestamp", 0.0)), msg=msg)
+            yield TlogRecord(t=float(getattr(msg, "_timestamp", 0.0)), msg=msg, end=conn.f.tell())
     finally:
         conn.close()
 

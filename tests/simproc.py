@@ -323,20 +323,27 @@ def watch_vehicles(sim: SimProcess, count: int, need=("LOCAL_POSITION_NED", "HEA
             c.close()
 
 
+_followed: dict[tuple[Path, int], tuple[int, float]] = {}   # (tlog, sysid) -> (read up to, latest boot s)
+
+
 def latest_mission_time(out, sysid: int = 1) -> float:
     """Latest mission time of vehicle `sysid` in a running flight's DIR/flight.tlog (flushed per
-    record; mission time from DIR/flight.json's clocks), or -inf before the mission started."""
+    record; mission time from DIR/flight.json's clocks), or -inf before the mission started.
+    Polled while the flight runs: each call reads only what was written since the last one."""
     out = Path(out)
     meta_path = out / "flight.json"
     if not meta_path.exists():
         return -math.inf
     meta = json.loads(meta_path.read_text())
     t0 = meta["t0_boot_s"][meta["sysids"].index(sysid)]
-    latest = -math.inf
-    for rec in read_tlog(out / "flight.tlog", types={"LOCAL_POSITION_NED"}):
+    key = (out / "flight.tlog", sysid)
+    offset, latest_boot = _followed.get(key, (0, -math.inf))
+    for rec in read_tlog(key[0], types={"LOCAL_POSITION_NED"}, start=offset):
         if rec.msg.get_srcSystem() == sysid:
-            latest = rec.msg.time_boot_ms * 1e-3 - t0
-    return latest
+            latest_boot = rec.msg.time_boot_ms * 1e-3
+        offset = rec.end
+    _followed[key] = (offset, latest_boot)
+    return latest_boot - t0
 
 
 def mission_time_of_last_word(out, sysid: int) -> float:
