@@ -22,6 +22,10 @@ MAX_PEERS = 8
 _SIGNING_EPOCH = 1420070400
 
 
+def _signing_now() -> int:
+    return int((time.time() - _SIGNING_EPOCH) * 1e5)
+
+
 @dataclass
 class LinkCounters:
     """Per-vehicle link statistics (mutable; read them from the server object)."""
@@ -56,7 +60,7 @@ class Endpoint:
             s.secret_key = signing_key
             s.link_id = link_id
             s.sign_outgoing = True
-            s.timestamp = int((time.time() - _SIGNING_EPOCH) * 1e5)
+            s.timestamp = _signing_now()
             s.allow_unsigned_callback = lambda _mav, _msgid: False
             self.mav.check_signature = self._check_signature
 
@@ -91,6 +95,12 @@ class Endpoint:
                 self.counters.tx_errors += 1
 
     def send(self, msg) -> None:
+        s = self.mav.signing
+        if s.sign_outgoing:
+            # The timestamp follows the clock, as ArduPilot's (GPS time / RTC): pymavlink only adds
+            # one per frame, so after minutes a vehicle's frames fell more than a minute behind
+            # the clock, and a ground station joining then rejected them as a stale stream.
+            s.timestamp = max(s.timestamp, _signing_now())
         try:
             self.mav.send(msg)
         except Exception:   # a value that does not pack must not stop the vehicle
