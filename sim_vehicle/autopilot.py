@@ -444,7 +444,7 @@ class Autopilot:
         kind = msg.get_type()
         src = msg.get_srcSystem()
         if kind == "HEARTBEAT":
-            if msg.type == mav.MAV_TYPE_GCS:
+            if self.persona.is_gcs_heartbeat(self.params, i, msg):
                 self.last_gcs_hb[i] = self.t
                 self.gcs_lost[i] = False
         elif kind in ("COMMAND_LONG", "COMMAND_INT"):

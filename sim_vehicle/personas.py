@@ -190,6 +190,10 @@ class Persona(ABC):
         """(n,) GCS heartbeat timeout (s, inf = off) and Action."""
 
     @abstractmethod
+    def is_gcs_heartbeat(self, store: ParamStore, i: int, msg) -> bool:
+        """Whether HEARTBEAT `msg` to vehicle i counts as its ground station's (the GCS-loss clock)."""
+
+    @abstractmethod
     def disarm_delays(self, store: ParamStore, mode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(n,) auto-disarm delays (s, inf = never): landed after a flight, and armed without taking off."""
 
@@ -355,6 +359,10 @@ class PX4(Persona):
         n = store.values.shape[0]
         return np.full(n, np.inf), np.full(n, int(Action.NONE))
 
+    def is_gcs_heartbeat(self, store, i, msg):
+        # mavlink_receiver.cpp handle_message_heartbeat: any sender whose type is MAV_TYPE_GCS
+        return msg.type == mav.MAV_TYPE_GCS
+
     def disarm_delays(self, store, mode):
         land, pre = store.col("COM_DISARM_LAND"), store.col("COM_DISARM_PRFLT")
         return np.where(land >= 0, land, np.inf), np.where(pre >= 0, pre, np.inf)
@@ -398,6 +406,7 @@ class ArduPilot(Persona):
         _p("FS_GCS_TIMEOUT", "f", 5.0, 2.0, 120.0, "s", "GCS heartbeat loss timeout"),
         _p("BATT_CAPACITY", "i", 5000, 100, 100000, "mAh", "battery capacity"),
         _p("SYSID_THISMAV", "i", 1, 1, 255, "", "system id (read only here)"),
+        _p("SYSID_MYGCS", "i", 255, 1, 255, "", "the ground station's system id: its heartbeat holds off FS_GCS"),
     )
     si_map = {
         "takeoff_alt": ("PILOT_TKOFF_ALT", 0.01), "takeoff_speed": ("WPNAV_SPEED_UP", 0.01),
@@ -504,6 +513,11 @@ class ArduPilot(Persona):
         act = _lookup((Action.NONE, Action.RTL, Action.RTL, Action.RTL, Action.RTL, Action.LAND, Action.RTL,
                        Action.HOLD), en)
         return np.where(en > 0, store.col("FS_GCS_TIMEOUT"), np.inf), act
+
+    def is_gcs_heartbeat(self, store, i, msg):
+        # GCS_Common.cpp handle_heartbeat: only the heartbeat of system SYSID_MYGCS (whatever its
+        # type) keeps FS_GCS off; a second ground station or a companion does not
+        return msg.get_srcSystem() == int(store.get(i, "SYSID_MYGCS"))
 
     def disarm_delays(self, store, mode):
         # LAND disarms on touchdown; otherwise DISARM_DELAY, where 0 means never

@@ -630,6 +630,23 @@ def test_ardupilot_gcs_heartbeat_loss_lands():
     assert rig.ap.mode_name(0) == "LAND" and any("GCS lost" in t for t in rig.texts())
 
 
+def test_ardupilot_gcs_failsafe_counts_only_the_heartbeat_of_sysid_mygcs():
+    """ArduCopter (GCS_Common.cpp handle_heartbeat) resets its GCS-loss clock only on a heartbeat
+    from SYSID_MYGCS (default 255): a second ground station on sysid 254 does not hold FS_GCS off,
+    and with SYSID_MYGCS = 254 it does."""
+    hb = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+    for mygcs, lands in ((255, True), (254, False)):
+        rig = Rig("ardupilot")
+        rig.feed(mav.MAVLink_param_set_message(1, 1, b"FS_GCS_ENABLE", 5.0, mav.MAV_PARAM_TYPE_INT8))
+        rig.feed(mav.MAVLink_param_set_message(1, 1, b"SYSID_MYGCS", mygcs, mav.MAV_PARAM_TYPE_INT16))
+        assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 4) == mav.MAV_RESULT_ACCEPTED
+        assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+        assert rig.cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, 0, 0, 3.0) == mav.MAV_RESULT_ACCEPTED
+        rig.run(6.0, stream=lambda r: r.feed(hb, src=255))
+        rig.run(6.0, stream=lambda r: r.feed(hb, src=254))      # FS_GCS_TIMEOUT 5 s
+        assert (rig.ap.mode_name(0) == "LAND") == lands, (mygcs, rig.ap.mode_name(0))
+
+
 def test_px4_disarms_when_no_takeoff_after_arming():
     rig = Rig("px4")
     assert rig.cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
