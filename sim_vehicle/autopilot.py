@@ -456,6 +456,9 @@ class Autopilot:
                     self._reject_setpoint(i, f"setpoint from sysid {src} ignored (gcs {self.gcs_sysid})")
                 else:
                     self._on_setpoint(i, msg, kind == "SET_POSITION_TARGET_GLOBAL_INT")
+        elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM") and msg.current == 2 and self.persona.guided_mission_item:
+            if self._for_me(i, msg.target_system):
+                self._on_guided_item(i, msg, kind == "MISSION_ITEM_INT")
         elif kind == "SET_MODE":
             if self._for_me(i, msg.target_system):
                 self._on_set_mode_msg(i, msg, src)
@@ -660,6 +663,28 @@ class Autopilot:
             if math.isfinite(p[3]):
                 self.hold_yaw[i] = p[3]
         return ACCEPTED
+
+    def _on_guided_item(self, i: int, m, degE7: bool) -> None:
+        """ArduCopter's guided waypoint (MAVProxy `guided LAT LON ALT`, Mission Planner's "fly to
+        here"): a NAV_WAYPOINT MISSION_ITEM(_INT) with current = 2 becomes the GUIDED destination
+        while in GUIDED, answered with MISSION_ACK (GCS_Common.cpp handle_mission_item ->
+        ModeAuto::do_guided); in another mode, or unusable, MAV_MISSION_ERROR and nothing moves."""
+        result = mav.MAV_MISSION_ACCEPTED
+        try:
+            if self.mode[i] != Mode.GUIDED:
+                raise SetpointError(f"guided waypoint refused in {Mode(self.mode[i]).name}")
+            if m.command != mav.MAV_CMD_NAV_WAYPOINT:
+                raise SetpointError(f"guided item command {m.command} not supported")
+            scale = 1e-7 if degE7 else 1.0
+            target = self.local_of_global(i, m.x * scale, m.y * scale, m.z, self.persona.reposition_alt_ref(m.frame))
+        except SetpointError as e:
+            result = mav.MAV_MISSION_ERROR
+            self.text(i, str(e), key="guided_item")
+        else:
+            self._take_setpoint(i, SetpointUse((True,) * 3, (False,) * 3, (False,) * 3, False, False), _GLOBAL_RULE,
+                                target, (0.0,) * 3, (0.0,) * 3, 0.0, 0.0)
+        self.send(i, mav.MAVLink_mission_ack_message(m.get_srcSystem(), m.get_srcComponent(), result,
+                                                     getattr(m, "mission_type", 0)))
 
     def _cmd_inject_failure(self, i: int, unit: float, kind: float, instance: float) -> int:
         """PX4's failure injection (the `failure` shell command, MAVSDK's Failure plugin): only

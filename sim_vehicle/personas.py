@@ -113,6 +113,7 @@ class Persona(ABC):
     # (the simulated ground is flat at each vehicle's home)
     global_frames: dict[int, str]
     reposition_mode: Mode          # where MAV_CMD_DO_REPOSITION flies
+    guided_mission_item: bool      # a MISSION_ITEM(_INT) with current = 2 is a GUIDED destination (ArduPilot)
     sysid_param: str
 
     def si(self, store: ParamStore, key: str) -> np.ndarray:
@@ -287,6 +288,7 @@ class PX4(Persona):
     # which SIH without a distance sensor never has, so it is dropped like any other frame
     global_frames = {mav.MAV_FRAME_GLOBAL_INT: "amsl", mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: "home"}
     reposition_mode = Mode.LOITER
+    guided_mission_item = False
 
     def reposition_refusal(self, flags, mode):
         # Commander.cpp VEHICLE_CMD_DO_REPOSITION: only "change mode" (bit 0) is supported
@@ -437,6 +439,7 @@ class ArduPilot(Persona):
                      mav.MAV_FRAME_GLOBAL_RELATIVE_ALT: "home", mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: "home",
                      mav.MAV_FRAME_GLOBAL_TERRAIN_ALT: "terrain", mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: "terrain"}
     reposition_mode = Mode.GUIDED
+    guided_mission_item = True
 
     def reposition_refusal(self, flags, mode):
         # GCS_MAVLink_Copter.cpp handle_command_int_do_reposition

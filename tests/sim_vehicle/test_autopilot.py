@@ -379,6 +379,26 @@ def _reposition(rig, local_ned, alt, flags=1, frame=mav.MAV_FRAME_GLOBAL):
     return next(m.result for _, m in rig.out if m.get_type() == "COMMAND_ACK")
 
 
+def _guided_item(rig, local_ned, alt, frame=mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+    """MAVProxy's `guided LAT LON ALT`: a NAV_WAYPOINT MISSION_ITEM_INT with current = 2."""
+    lat, lon, _ = _lla(rig, local_ned)
+    rig.out.clear()
+    rig.feed(mav.MAVLink_mission_item_int_message(1, 1, 0, frame, mav.MAV_CMD_NAV_WAYPOINT, 2, 0, 0, 0, 0, 0,
+                                                  round(lat * 1e7), round(lon * 1e7), alt))
+    return next(m.type for _, m in rig.out if m.get_type() == "MISSION_ACK")
+
+
+def test_guided_mission_item_flies_ardupilot_in_guided_only():
+    rig = _ardupilot_in_guided_air()
+    assert _guided_item(rig, (5, -2, 0), 6.0) == mav.MAV_MISSION_ACCEPTED
+    rig.run(8.0)
+    assert np.allclose(rig.pos, (5, -2, -6), atol=0.15)
+    assert rig.cmd(mav.MAV_CMD_DO_SET_MODE, 1, 17) == mav.MAV_RESULT_ACCEPTED    # BRAKE
+    assert _guided_item(rig, (0, 0, 0), 3.0) == mav.MAV_MISSION_ERROR
+    rig.run(3.0)
+    assert rig.ap.mode_name(0) == "BRAKE" and np.allclose(rig.pos, (5, -2, -6), atol=0.15)
+
+
 def test_do_reposition_px4_flies_in_auto_loiter():
     rig = Rig("px4")
     rig.takeoff(3.0)
