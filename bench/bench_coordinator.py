@@ -4,8 +4,10 @@ drones in a grid formation with 10 obstacles. Run by hand: python bench/bench_co
 Targets (issue 10): <= 0.2 ms, 0.5 ms, 5 ms a step, measured on a machine ~4x faster than the
 2-core CI host; each line prints the step against its target as a ratio (> 1: slower). The
 reference formation is fed back as the measured state (no physics), so only the coordinator is
-timed. Both wall time (perf_counter) and the process's CPU time (process_time, so LAPACK's
-threads count too) are reported: on a shared machine the CPU time is the figure that does not
+timed. The step's kernels are compiled (mission.kernels): an untimed step of a separate
+coordinator first loads them from numba's cache (or compiles them, ~1 min on a fresh checkout).
+Both wall time (perf_counter) and the process's CPU time (process_time, so LAPACK's threads
+count too) are reported: on a shared machine the CPU time is the figure that does not
 depend on the other processes.
 """
 from __future__ import annotations
@@ -50,6 +52,8 @@ def bench(n: int, steps: int) -> tuple[float, float]:
     tilt = np.zeros(n)
     wall, cpu = [], []
     period = 1.0 / sc.rate_hz
+    warm = Coordinator(sc, sc.vehicles.spawn)      # compile / load the kernels, untimed
+    warm.step(0.0, FleetState(t=0.0, pos=warm.ref_pos.copy(), vel=warm.ref_vel.copy(), tilt=tilt, healthy=healthy))
     for k in range(steps):
         t = k * period
         state = FleetState(t=t, pos=coord.ref_pos.copy(), vel=coord.ref_vel.copy(), tilt=tilt, healthy=healthy)

@@ -33,13 +33,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from mission import kernels
 from mission.config import Scenario
 from mission.dynamics import ConstraintDynamics
 from mission.field import Field
 from mission.formation import build_edges, desired_distances, rigidity_report, reconfigure
 from mission.obstacles import Obstacles
-from mission.reference import (enforce_separation, feasible_scale, limit_acceleration, limit_speed,
-                               rate_limit, remove_rotation, row_norm, separation_force, speed_governor)
+from mission.reference import SEPARATION_RANGE, kernel_limits
 from mission.runner import FleetSetpoint, FleetState
 
 LEASH_DEADBAND_M = 1.0
@@ -83,6 +83,10 @@ class Coordinator:
         self.n_sub = max(1, int(round(1.0 / (scenario.rate_hz * scenario.dt_s))))
         self.dt = 1.0 / (scenario.rate_hz * self.n_sub)   # sub-steps tile the period exactly
         self._t: float | None = None     # vehicle time the reference was last integrated to
+        lim = scenario.limits
+        self._kernel_limits = kernel_limits(lim)
+        self._kernel_separation = (float(lim.min_separation_m), float(scenario.field.separation_gain), SEPARATION_RANGE)
+        self._kernel_leash = (LEASH_MIN_SPEED_MPS, LEASH_DEADBAND_M, LEASH_GAIN)
         self._rebuild(scenario.constraints.edges, scenario.constraints.explicit_edges)
 
     def _substeps(self, t: float) -> int:
@@ -178,37 +182,33 @@ class Coordinator:
             self._ramp_lengths(n_steps * dt)
         lim = sc.limits
         a_ext_prev = self._a_ext[idx]
+        field, obstacles = self.field, self.obstacles
+        idx64 = idx.astype(np.int64)
+        drag, min_sep, jerk = float(lim.drag_per_s), float(lim.min_separation_m), lim.jerk_max_mps3
+        # One sub-step (mission.kernels, compiled; the formulas are the functions named here):
+        #   f_goal = speed_governor(limit_acceleration(field goal part + separation_force
+        #            + leash - drag v)), f_avoid = the field's avoidance part
+        # Goal seeking is capped per vehicle to what it can fly (the quadratic attraction
+        # is tens of m/s^2 far out); avoidance stays whole so that, spread over a rigid
+        # formation, one member's repulsion still outweighs the others' capped pull.
+        #   the constraint solve (split_step), then coordinator_integrate:
+        # One member's repulsion would pitch or yaw the whole formation about its centroid:
+        # the avoidance response keeps no rigid rotation (remove_rotation, when coupled; goal
+        # seeking keeps it, as that turns the formation onto its world-fixed slots).
+        # Limits act on the response to the external forces only, as one scale pair (and one
+        # rate-limit fraction) for the whole formation: that keeps the motion constraint-
+        # consistent (J dv = 0), and the constraint correction is never weakened or delayed
+        # (feasible_scale, rate_limit); then limit_acceleration(a_corr + a_ext), limit_speed,
+        # q+ = q + v+ dt and enforce_separation.
         for k in range(n_steps):
             ts = t + k * dt
-            f_goal, f_avoid = self.field.force(q, v, goals, ts, dt, idx)
-            f_goal += separation_force(q, lim.min_separation_m, sc.field.separation_gain)
-            f_goal += self._leash(q, v, meas, follow) - lim.drag_per_s * v
-            # Goal seeking is capped per vehicle to what it can fly (the quadratic attraction
-            # is tens of m/s^2 far out); avoidance stays whole so that, spread over a rigid
-            # formation, one member's repulsion still outweighs the others' capped pull.
-            f_goal = speed_governor(limit_acceleration(f_goal, v, lim), v, lim)
+            f_goal, f_avoid = kernels.coordinator_forces(
+                q, v, goals, meas, follow, dt, idx64, field._att, obstacles.kernel_args(ts),
+                field.kernel_params, field.stall_time, field.best_dist, field.v_avg, field.vortex,
+                self._kernel_separation, self._kernel_leash, drag, self._kernel_limits)
             a_corr, (a_goal, a_avoid) = self.dynamics.split_step(q, v, np.array([f_goal, f_avoid]), dt)
-            if coupled:
-                # One member's repulsion would pitch or yaw the whole formation about its centroid:
-                # the avoidance response keeps no rigid rotation (goal seeking keeps it, as that
-                # turns the formation onto its world-fixed slots).
-                a_avoid = remove_rotation(q, a_avoid)
-            a_ext = a_goal + a_avoid
-            # Limits act on the response to the external forces only, as one scale pair (and one
-            # rate-limit fraction) for the whole formation: that keeps the motion constraint-
-            # consistent (J dv = 0), and the constraint correction is never weakened or delayed.
-            s = feasible_scale(a_ext, v, lim, offset=a_corr)
-            if coupled:
-                s_xy, s_z = s.min(axis=0).tolist()
-                a_ext = a_ext * np.array([s_xy, s_xy, s_z])
-            else:
-                a_ext = a_ext * s[:, [0, 0, 1]]
-            a_ext = rate_limit(a_ext, a_ext_prev, lim.jerk_max_mps3 * dt, uniform=coupled)
-            a_ext_prev = a_ext
-            acc = limit_acceleration(a_corr + a_ext, v, lim)
-            v_new = limit_speed(v + acc * dt, lim)
-            acc = (v_new - v) / dt
-            q, v = enforce_separation(q + v_new * dt, v_new, lim.min_separation_m)
+            q, v, acc, a_ext_prev = kernels.coordinator_integrate(
+                q, v, a_corr, a_goal, a_avoid, a_ext_prev, coupled, self._kernel_limits, jerk * dt, min_sep, dt)
         q, v = self._hard_leash(q, v, meas, follow)
         self._a_ext[idx] = a_ext_prev
         self.ref_pos[idx], self.ref_vel[idx], self.ref_acc[idx] = q, v, acc
@@ -225,32 +225,23 @@ class Coordinator:
         (a real autopilot's own shaping, stale setpoints) is brought back by its own position
         loop; dragging the reference along with it feeds the overshoot back into the setpoints
         (seen on ArduCopter SITL: references dragged up to 75 m above a 30 m goal)."""
-        e = q - meas if follow.all() else np.where(follow[:, None], q - meas, 0.0)
-        speed = row_norm(v)[:, None]
-        u = np.where(speed > LEASH_MIN_SPEED_MPS, v / np.maximum(speed, 1e-9), 0.0)
-        return e - np.minimum((e * u).sum(axis=1, keepdims=True), 0.0) * u
+        return kernels.lead(*_leash_args(q, v, meas, follow), LEASH_MIN_SPEED_MPS)
 
     @classmethod
     def _hard_leash(cls, q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray):
         """Clamp the reference to LEASH_MAX_M ahead of its vehicle, dropping the velocity that
         would take it farther (only reached when a vehicle cannot fly what it is sent)."""
-        e = cls._lead(q, v, meas, follow)
-        dist = row_norm(e)
-        out = dist > LEASH_MAX_M
-        if not out.any():
-            return q, v
-        u = e[out] / dist[out, None]
-        q, v = q.copy(), v.copy()
-        q[out] -= (dist[out] - LEASH_MAX_M)[:, None] * u
-        v[out] -= np.maximum((v[out] * u).sum(axis=1), 0.0)[:, None] * u
-        return q, v
+        return kernels.hard_leash(*_leash_args(q, v, meas, follow), LEASH_MIN_SPEED_MPS, LEASH_MAX_M)
 
     @classmethod
     def _leash(cls, q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray) -> np.ndarray:
-        e = cls._lead(q, v, meas, follow)
-        dist = row_norm(e)
-        pull = LEASH_GAIN * np.maximum(dist - LEASH_DEADBAND_M, 0.0) / np.maximum(dist, 1e-9)
-        return -pull[:, None] * e
+        """The pull back LEASH_GAIN * (|e| - deadband) along -e of the lead e (module docstring)."""
+        return kernels.leash(*_leash_args(q, v, meas, follow), LEASH_MIN_SPEED_MPS, LEASH_DEADBAND_M, LEASH_GAIN)
+
+
+def _leash_args(q, v, meas, follow):
+    return (np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(v, dtype=float),
+            np.ascontiguousarray(meas, dtype=float), np.ascontiguousarray(follow, dtype=np.bool_))
 
 
 def make_controller(scenario: Scenario, start_pos: np.ndarray):

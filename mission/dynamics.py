@@ -14,10 +14,12 @@ The matrix is symmetric positive definite for any gains and dt, so the step is u
 stable; it damps the stiff modes (numerical dissipation), which keeps the Lyapunov candidate
 V = 0.5 |qdot|^2 + 0.5 Ks |rho|^2 non-increasing without external forces.
 
-Solve: Cholesky, as the matrix is symmetric positive definite: dense for small fleets (assembled
-without scipy.sparse overhead); otherwise banded (LAPACK pbtrf), the vehicles numbered in reverse
-Cuthill-McKee order of the edge graph so that the band stays narrow (a formation's edges join
-neighbours). Both are direct: the step is exact to rounding, every step.
+Solve: Cholesky, as the matrix is symmetric positive definite: dense for small fleets; otherwise
+banded (LAPACK pbtrf), the vehicles numbered in reverse Cuthill-McKee order of the edge graph so
+that the band stays narrow (a formation's edges join neighbours). Both are direct: the step is
+exact to rounding, every step. The matrix and right-hand sides are assembled by a compiled kernel
+(mission.kernels.constraint_system, no scipy.sparse or numpy dispatch); the factorisation and
+solves are scipy's LAPACK wrappers, called directly.
 """
 from __future__ import annotations
 
@@ -25,6 +27,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.linalg.lapack import dpbtrf, dpbtrs, dpotrf, dpotrs
 from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+from mission import kernels
 
 DENSE_MAX_DOF = 150       # 3N up to this: dense Cholesky (the band would be most of the matrix)
 
@@ -53,16 +57,20 @@ class ConstraintDynamics:
         # J with a fixed pattern; only .data changes
         self._j_indices = np.concatenate([i3, j3], axis=1).ravel()
         self._j_indptr = np.arange(0, 6 * e + 1, 6)
-        # A = a I + b J^T J: COO entries (diagonal, then per edge the 4 blocks of u u^T), summed
-        # into the dense matrix or the band via np.bincount
+        # A = a I + b J^T J: COO entries (diagonal, then per edge the 4 blocks of u u^T), summed in
+        # this order into the dense matrix or the band (kernels.constraint_system, entry k at
+        # flat index _target[k], skipped where < 0)
         blocks = [_block_ids(i3, i3), _block_ids(j3, j3), _block_ids(i3, j3), _block_ids(j3, i3)]
         rows = np.concatenate([np.arange(dof)] + [r for r, _ in blocks])
         cols = np.concatenate([np.arange(dof)] + [c for _, c in blocks])
         self._dense = dof <= DENSE_MAX_DOF
         if self._dense:
-            self._keys, self._inverse = np.unique(rows * dof + cols, return_inverse=True)
-            # incidence matrix (N, E) so that J^T x = D @ (u * x) without scipy overhead
+            self._target = rows * dof + cols
+            self._size = dof * dof
+            # incidence matrix (N, E) so that J^T x = D @ (u * x)
             self._incidence = np.zeros((n, e))
+            self._incidence[edges[:, 0], np.arange(e)] = 1.0
+            self._incidence[edges[:, 1], np.arange(e)] = -1.0
         else:
             graph = sp.csr_matrix((np.ones(e), (edges[:, 0], edges[:, 1])), shape=(n, n))
             order = reverse_cuthill_mckee((graph + graph.T).tocsr(), symmetric_mode=True)
@@ -73,15 +81,14 @@ class ConstraintDynamics:
             r, c = renum[rows], renum[cols]
             # LAPACK's upper band storage ab[bw + i - j, j] = A[i, j] (i <= j), built as its
             # C-ordered transpose (dof, bw + 1), which is the Fortran array pbtrf takes, uncopied
-            self._upper = r <= c
-            bw = int((c - r)[self._upper].max())
-            self._band_index = c[self._upper] * (bw + 1) + (bw + r - c)[self._upper]
+            upper = r <= c
+            bw = int((c - r)[upper].max()) if e else 0
+            self._target = np.where(upper, c * (bw + 1) + (bw + r - c), -1)
             self._band_shape = (dof, bw + 1)
-            self._incidence = sp.lil_matrix((n, e))
-        self._incidence[edges[:, 0], np.arange(e)] = 1.0
-        self._incidence[edges[:, 1], np.arange(e)] = -1.0
-        if not self._dense:
-            self._incidence = self._incidence.tocsr()
+            self._size = dof * (bw + 1)
+            self._incidence = np.zeros((0, e))       # (J^T x summed per edge in the kernel)
+        self._target = self._target.astype(np.int64)
+        self._edges64 = edges.astype(np.int64)
 
     # ---- constraint quantities ---------------------------------------------------------------
     def residual(self, q: np.ndarray) -> np.ndarray:
@@ -110,23 +117,8 @@ class ConstraintDynamics:
         return -(j.T @ lam).reshape(-1, 3)
 
     # ---- integration -------------------------------------------------------------------------
-    def _values(self, u: np.ndarray, dt: float) -> np.ndarray:
-        """A's COO entries (see __init__) from the edge gradients u = 2 (q_i - q_j) (E, 3)."""
-        outer = (u[:, :, None] * u[:, None, :]).reshape(-1)           # (E*9,)
-        b = dt * self.kd + dt * dt * self.ks
-        bo = b * outer
-        nbo = -bo
-        return np.concatenate([np.full(3 * self.n, 1.0 + dt * self.drag), bo, bo, nbo, nbo])
-
-    def _dense_system(self, u: np.ndarray, dt: float) -> np.ndarray:
-        flat = np.zeros((3 * self.n) ** 2)
-        flat[self._keys] = np.bincount(self._inverse, weights=self._values(u, dt), minlength=self._keys.size)
-        return flat.reshape(3 * self.n, 3 * self.n)
-
-    def _band_solve(self, u: np.ndarray, dt: float, rhs: np.ndarray) -> np.ndarray:
-        band = np.bincount(self._band_index, weights=self._values(u, dt)[self._upper],
-                           minlength=self._band_shape[0] * self._band_shape[1]).reshape(self._band_shape)
-        chol, info = dpbtrf(band.T, lower=0, overwrite_ab=1)
+    def _band_solve(self, band: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        chol, info = dpbtrf(band.reshape(self._band_shape).T, lower=0, overwrite_ab=1)
         if info:
             raise np.linalg.LinAlgError(f"constraint system not positive definite (pbtrf info {info})")
         x, _ = dpbtrs(chol, rhs[self._perm], lower=0, overwrite_b=1)
@@ -147,20 +139,23 @@ class ConstraintDynamics:
         if self.edges.shape[0] == 0:
             a_ext = f_ext / (1.0 + dt * self.drag)
             return -self.drag * v / (1.0 + dt * self.drag), a_ext
-        forces = f_ext.reshape(-1, 3 * self.n).T                      # (3N, K)
-        diff = q[self.edges[:, 0]] - q[self.edges[:, 1]]
-        u = 2.0 * diff
-        jt_rho = (self._incidence @ (u * self._residual(diff)[:, None])).ravel()
-        rhs = np.column_stack([v.ravel() - dt * self.ks * jt_rho, dt * forces])
+        q = np.ascontiguousarray(q, dtype=float)
+        v = np.ascontiguousarray(v, dtype=float)
+        forces = np.ascontiguousarray(f_ext.reshape(-1, self.n, 3))
+        flat, rhs = kernels.constraint_system(q, v, forces, self._edges64, np.ascontiguousarray(self.desired, dtype=float),
+                                              self._incidence, self._target, self._size, self.ks, self.kd,
+                                              self.drag, float(dt))
+        rhs = rhs.T                                                   # (3N, 1 + K), Fortran-ordered
         if self._dense:
             # LAPACK directly (what scipy's cho_factor / cho_solve call, without their checks);
             # the matrix is symmetric, so its transpose is the Fortran-ordered one without a copy
-            chol, info = dpotrf(self._dense_system(u, dt).T, lower=0, overwrite_a=1, clean=0)
+            dof = 3 * self.n
+            chol, info = dpotrf(flat.reshape(dof, dof).T, lower=0, overwrite_a=1, clean=0)
             if info:
                 raise np.linalg.LinAlgError(f"constraint system not positive definite (potrf info {info})")
             sol, _ = dpotrs(chol, rhs, lower=0)
         else:
-            sol = self._band_solve(u, dt, rhs)
+            sol = self._band_solve(flat, rhs)
         a_ext = (sol[:, 1:].T / dt).reshape(f_ext.shape)
         return (sol[:, 0].reshape(-1, 3) - v) / dt, a_ext
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mission import kernels
 from mission.config import ObstacleSpec
 
 KINDS = {"ellipsoid": 0, "hemisphere": 1, "cylinder": 2}
@@ -115,27 +116,20 @@ class Obstacles:
 
     # ---- queries -----------------------------------------------------------------------------
     def cross_section(self, z: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Semi-axes (P, O, 2) of each obstacle's cross-section at altitudes z (P,), and exists (P, O)."""
-        dz = np.asarray(z, dtype=float)[:, None] - self._centers(t)[None, :, 2]
-        return self._cross_section(dz)
+        """Semi-axes (P, O, 2) of each obstacle's cross-section at altitudes z (P,), and exists (P, O).
+        Full ellipse for an ellipsoid; constant for a cylinder and below a hemisphere's base."""
+        c, radii, hemi, cyl, _ = self.kernel_args(t)
+        return kernels.cross_section(np.ascontiguousarray(z, dtype=float).reshape(-1), c, radii, hemi, cyl)
 
-    def _cross_section(self, dz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """cross_section from the heights dz (P, O) over each obstacle's centre."""
-        h = self.radii[:, 2]
-        frac = 1.0 - (dz / h) ** 2
-        # full ellipse for an ellipsoid; constant for a cylinder and below a hemisphere's base
-        flat = self._cyl | (self._hemi & (dz < 0)) if self._hemi.any() else self._cyl
-        if flat.any():
-            frac = np.where(flat, 1.0, frac)
-        exists = frac > 0     # (for a hemisphere this implies dz < h)
-        if self._cyl.any():
-            exists = np.where(self._cyl, (dz >= 0) & (dz <= h), exists)
-        axes = self.radii[:, :2] * np.sqrt(np.maximum(frac, 0.0))[..., None]    # frac <= 1
-        return axes, exists
+    def kernel_args(self, t: float) -> tuple:
+        """(centres (O, 3) at t, radii, hemisphere and cylinder flags, cylinder rims): the obstacles
+        as mission.kernels takes them."""
+        return self._centers(t), self.radii, self._hemi, self._cyl, self._rim
 
     def planar(self, points: np.ndarray, t: float) -> PlanarQuery:
         """Planar distance and outward normal to each cross-section at the points' altitudes,
-        and to each footprint.
+        and to each footprint (first-order distance to the ellipse outline, module docstring;
+        at an ellipse's centre -min(a) along +x).
 
         Above an obstacle's top, rho is the distance to the top's outline (the apex point of an
         ellipsoid or dome, the rim of a cylinder): hypot(planar distance to it, z - top). It
@@ -143,26 +137,8 @@ class Obstacles:
         of vanishing in one step as the cross-section shrinks to nothing (a step the vehicles
         would have to fly). Below the bottom (underground) rho is +inf.
         """
-        p = np.asarray(points, dtype=float)
-        c = self._centers(t)
-        pz = p[:, 2:3]
-        axes, exists = self._cross_section(pz - c[:, 2])
-        d = p[:, None, :2] - c[:, :2]                                 # (P, O, 2)
-        # both outlines in one evaluation: [cross-section, footprint]
-        a = np.empty((2,) + d.shape)
-        a[0] = np.where(exists[..., None], axes, 1.0)
-        a[1] = self.radii[:, :2]
-        (rho, rho_fp), (normal, normal_fp) = self._ellipse_distance(d, a)
-        above = pz - (c[:, 2] + self.radii[:, 2])                     # (P, O) height over the top
-        over_top = above > 0
-        if over_top.any():
-            planar_top = np.sqrt((d * d).sum(axis=2))
-            over = np.hypot(np.maximum(planar_top - self._rim, 0.0), above)
-            axis_normal = d / np.maximum(planar_top, 1e-12)[..., None]
-            normal = np.where(over_top[..., None], axis_normal, normal)
-            rho = np.where(exists, rho, np.where(over_top, over, np.inf))
-        else:
-            rho = np.where(exists, rho, np.inf)
+        p = np.ascontiguousarray(points, dtype=float)
+        rho, normal, exists, rho_fp, normal_fp, above = kernels.planar(p, *self.kernel_args(t))
         return PlanarQuery(rho=rho, normal=normal, exists=exists, footprint_rho=rho_fp,
                            footprint_normal=normal_fp, above=above)
 
@@ -170,19 +146,6 @@ class Obstacles:
         """Planar distance (P, O) and outward normal (P, O, 2) to each footprint outline, any altitude."""
         pq = self.planar(points, t)
         return pq.footprint_rho, pq.footprint_normal
-
-    @staticmethod
-    def _ellipse_distance(d: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """First-order planar distance to an ellipse outline of semi-axes a, offset d (..., 2)."""
-        r = np.sqrt(((d / a) ** 2).sum(axis=-1))
-        g = d / (a * a)
-        gn = np.sqrt((g * g).sum(axis=-1))
-        safe = gn > 1e-12
-        if safe.all():      # (off the centre: the usual case, without the guards)
-            return (r - 1.0) * r / gn, g / gn[..., None]
-        rho = np.where(safe, (r - 1.0) * r / np.where(safe, gn, 1.0), -np.min(a, axis=-1))
-        normal = np.where(safe[..., None], g / np.where(safe, gn, 1.0)[..., None], np.array([1.0, 0.0]))
-        return rho, normal
 
     def distance(self, points: np.ndarray, t: float) -> np.ndarray:
         """(P, O) signed 3D distance to each obstacle's surface, m (negative inside)."""

@@ -31,3 +31,24 @@ def compiled_simulator():
     from sim_vehicle.physics import QuadFleet
     fleet = QuadFleet(1)
     fleet.step(CascadedController(1).update(0.0, fleet, SetpointBatch.hold(np.zeros(3), np.zeros(1))))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_coordinator():
+    """Compile (or load from numba's cache) the coordinator's kernels (mission.kernels) once,
+    before any test: a fresh checkout compiles them for ~30 s, which must not land inside a
+    flight's timeout. One step of every controller on a scenario with obstacles reaches each
+    kernel (the baselines call the per-function entry points, the coordinator the fused ones)."""
+    import dataclasses
+
+    from mission.config import ObstacleSpec, load_scenario
+    from mission.coordinator import make_controller
+    from mission.runner import FleetState
+    configs = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+    sc = load_scenario(os.path.join(configs, "triangle.yaml"))
+    sc = dataclasses.replace(sc, obstacles=(ObstacleSpec(kind="cylinder", center=(5.0, 0.0, 0.0), radii=(1.0, 1.0, 5.0)),))
+    for method in ("apf-cd", "leader-follower", "virtual-structure", "behavior"):
+        ctl = make_controller(dataclasses.replace(sc, method=method), sc.vehicles.spawn)
+        n = sc.vehicles.count
+        ctl.step(0.1, FleetState(t=0.1, pos=ctl.ref_pos.copy(), vel=ctl.ref_vel.copy(), tilt=[0.0] * n,
+                                 healthy=[True] * n))
