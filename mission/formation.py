@@ -19,7 +19,6 @@ Rigidity in 3D (what `auto_rigid_edges` builds and what it verifies):
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 SHAPES = ("triangle", "line", "grid", "polygon", "circle", "explicit")
 EDGE_MODES = ("auto-rigid", "all-pairs", "explicit")
@@ -235,6 +234,8 @@ def reconfigure(shape: str, spacing: float, offsets: np.ndarray, keep: np.ndarra
     if shape in ("line", "grid") or (shape in ("polygon", "circle") and k >= 3):
         new = slot_offsets(shape, k, spacing)
         cost = ((current_rel[:, None, :] - new[None, :, :]) ** 2).sum(axis=2)
+        # (imported here: scipy.optimize is ~0.6 s of every process's start-up; only a loss needs it)
+        from scipy.optimize import linear_sum_assignment
         rows, cols = linear_sum_assignment(cost)
         out = np.empty_like(new)
         out[rows] = new[cols]
