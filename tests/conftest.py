@@ -36,8 +36,8 @@ def compiled_simulator():
 @pytest.fixture(scope="session", autouse=True)
 def compiled_coordinator():
     """Compile (or load from numba's cache) the coordinator's kernels (mission.kernels) once,
-    before any test: a fresh checkout compiles them for ~30 s, which must not land inside a
-    flight's timeout. One step of every controller on a scenario with obstacles reaches each
+    before any test: a fresh checkout compiles them for ~70 s (measured on the loaded 2-core
+    machine), which must not land inside a flight's timeout. One step of every controller on a scenario with obstacles reaches each
     kernel (the baselines call the per-function entry points, the coordinator the fused ones)."""
     import dataclasses
 
