@@ -5,6 +5,8 @@ import sys
 
 import pytest
 
+import bridge  # noqa: F401  (before numpy: one OpenBLAS thread, see bridge/__init__.py)
+
 sys.path.insert(0, os.path.dirname(__file__))   # so tests can `from simproc import start_sim`
 
 from simproc import start_sim  # noqa: E402
