@@ -38,7 +38,7 @@ from bridge.link import LinkConfig, LinkError
 from bridge.tlog import TlogWriter, direction_of, read_tlog
 from mission.assembly import assign_slots, plan_assembly
 from mission.config import Scenario, beyond_bounds, fence_items
-from mission.coordinator import make_controller
+from mission.coordinator import make_controller, warm_up
 from mission.geofence import Geofence, SetpointFence
 from mission.launcher import PX4_LISTEN_OFFSET, SimVehicles
 from mission.outputs import write_outputs
@@ -284,6 +284,10 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
     # ArduPilot's GCS failsafe (FS_GCS_TIMEOUT) counts in the vehicle's time: one heartbeat per
     # vehicle second at any sim speedup
     link_cfg = dataclasses.replace(link_cfg, gcs_heartbeat_hz=max(link_cfg.gcs_heartbeat_hz, speedup))
+    compile_s = time.monotonic()
+    warm_up(scenario)   # before any vehicle is armed: a kernel's first call can take seconds
+    if time.monotonic() - compile_s > 2.0:
+        _say(f"coordinator compiled in {time.monotonic() - compile_s:.0f} s (numba caches it for the next runs)")
     with TlogWriter(tlog_path) as tlog:
         _say(f"connecting to {n} vehicle(s) on {', '.join(endpoints[:3])}{' ...' if len(endpoints) > 3 else ''}")
         links = open_links(endpoints, n, backend=backend, cfg=link_cfg, tlog=tlog, timeout_s=ready_timeout_s)

@@ -39,18 +39,15 @@ def compiled_simulator():
 def compiled_coordinator():
     """Compile (or load from numba's cache) the coordinator's kernels (mission.kernels) once,
     before any test: a fresh checkout compiles them for ~70 s (measured on the loaded 2-core
-    machine), which must not land inside a flight's timeout. One step of every controller on a scenario with obstacles reaches each
-    kernel (the baselines call the per-function entry points, the coordinator the fused ones)."""
+    machine), which must not land inside a flight's timeout. mission.coordinator.warm_up of every
+    controller on a scenario with an obstacle reaches each kernel (the baselines call the
+    per-function entry points, the coordinator the fused ones)."""
     import dataclasses
 
-    from mission.config import ObstacleSpec, load_scenario
-    from mission.coordinator import make_controller
-    from mission.runner import FleetState
+    from mission.config import METHODS, ObstacleSpec, load_scenario
+    from mission.coordinator import warm_up
     configs = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
     sc = load_scenario(os.path.join(configs, "triangle.yaml"))
     sc = dataclasses.replace(sc, obstacles=(ObstacleSpec(kind="cylinder", center=(5.0, 0.0, 0.0), radii=(1.0, 1.0, 5.0)),))
-    for method in ("apf-cd", "leader-follower", "virtual-structure", "behavior"):
-        ctl = make_controller(dataclasses.replace(sc, method=method), sc.vehicles.spawn)
-        n = sc.vehicles.count
-        ctl.step(0.1, FleetState(t=0.1, pos=ctl.ref_pos.copy(), vel=ctl.ref_vel.copy(), tilt=[0.0] * n,
-                                 healthy=[True] * n))
+    for method in METHODS:
+        warm_up(dataclasses.replace(sc, method=method))
