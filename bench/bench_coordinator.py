@@ -17,10 +17,10 @@ import time
 
 import numpy as np
 
+from contracts.fleet import FleetState
 from mission.config import ConstraintParams, FieldParams, FormationSpec, LimitParams, ObstacleSpec, Scenario, VehicleSpec
 from mission.coordinator import Coordinator
 from mission.formation import slot_offsets
-from mission.runner import FleetState
 
 SPACING_M = 4.0
 TARGETS_MS = {10: 0.2, 100: 0.5, 1000: 5.0}    # issue 10, on a ~4x faster machine than CI's

@@ -20,13 +20,15 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from simproc import free_base_port  # noqa: E402
 
+from contracts.constants import PX4_LISTEN_OFFSET  # noqa: E402
 from sim_vehicle.personas import Mode  # noqa: E402
 from sim_vehicle.server import SimConfig, SimServer  # noqa: E402
 
 
 def bench(count: int, wall_s: float, rate_hz: float) -> None:
-    base = free_base_port(min(count, 40))
-    listen = base + 40 if count <= 40 else 45000   # > 40 vehicles: base+40.. would overlap the send ports
+    base = free_base_port(min(count, PX4_LISTEN_OFFSET))
+    # more vehicles than the offset: base+offset.. would overlap the send ports
+    listen = base + PX4_LISTEN_OFFSET if count <= PX4_LISTEN_OFFSET else 45000
     config = SimConfig(count=count, base_port=base, listen_base=listen, speedup=math.inf,
                        rates_hz=(("LOCAL_POSITION_NED", rate_hz), ("ATTITUDE", rate_hz)))
     server = SimServer(config)

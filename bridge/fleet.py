@@ -1,4 +1,4 @@
-"""N vehicle links as one `mission.runner.Fleet`, plus the start/stop sequences of a flight.
+"""N vehicle links as one `contracts.fleet.Fleet`, plus the start/stop sequences of a flight.
 
 Frames: every vehicle reports LOCAL_POSITION_NED about its own origin (its EKF origin; for
 sim-vehicle and PX4 multi-vehicle SITL its spawn point). ``origins_enu[i]`` is vehicle i's local
@@ -57,10 +57,10 @@ from typing import Protocol
 
 import numpy as np
 
-from bridge.frames import geodetic_to_ned_offset, ned_to_enu
 from bridge.link import LinkConfig, LinkError, LinkTimeout, MavConnection, Telemetry
 from bridge.tlog import TlogWriter
-from mission.runner import FleetSetpoint, FleetState
+from contracts.fleet import FleetSetpoint, FleetState
+from contracts.frames import geodetic_to_ned_offset, ned_to_enu
 
 
 # Longest a setpoint is moved forward to meet the vehicle's clock (latency compensation).

@@ -10,7 +10,7 @@ was last heard from (pymavlink alone would send every frame to every peer).
 link statistics, an event list, commands with COMMAND_ACK handling, retries and timeouts
 (``CommandError`` names the vehicle, the command and the result), parameters in the dialect's
 encoding, actions (arm, takeoff, land, hold, offboard/guided via the autopilot strategy) and
-setpoints in the vehicle's LOCAL frame given in ENU (converted to NED by bridge.frames).
+setpoints in the vehicle's LOCAL frame given in ENU (converted to NED by contracts.frames).
 
 Timeouts here are wall-clock bounds on waiting for a reply, never a model of vehicle time; the
 vehicle's own clock (time_boot_ms) is exposed as ``Telemetry.clock_s``.
@@ -33,9 +33,9 @@ os.environ.setdefault("MAVLINK20", "1")  # before mavutil picks its wire protoco
 from pymavlink import mavutil  # noqa: E402
 
 from bridge.autopilots import AutopilotStrategy, UnsupportedAutopilot, strategy_for  # noqa: E402
-from bridge.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
 from bridge.statustext import StatusTexts  # noqa: E402
 from bridge.tlog import GCS_COMPID, GCS_SYSID, TlogWriter  # noqa: E402
+from contracts.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # someone imported mavutil in v1 mode first
     mavutil.set_dialect(mavutil.current_dialect)

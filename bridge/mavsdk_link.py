@@ -40,12 +40,12 @@ from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from bridge.autopilots import AutopilotStrategy, UnsupportedAutopilot, strategy_for  # noqa: E402
-from bridge.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
 from bridge.statustext import StatusTexts  # noqa: E402
 from bridge.link import (ClockRate, CommandError, Event, LinkWaits, LinkConfig, LinkError, LinkStats,  # noqa: E402
                          LinkTimeout, SampleRing, SeqLossCounter, Telemetry, _tilt, parse_datagram,
                          prearm_from_sys_status, sample_from)
 from bridge.tlog import TlogWriter  # noqa: E402
+from contracts.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
 
 # MAVSDK logs every STATUSTEXT and discovery at debug/info level to stdout; keep warnings and errors
 # except its note that we subscribe to raw bytes before adding the raw connection (on purpose).

@@ -35,11 +35,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from contracts.fleet import FleetSetpoint, FleetState
 from mission.config import Scenario
 from mission.coordinator import Coordinator
 from mission.reference import (enforce_separation, feasible_scale, limit_acceleration, limit_speed,
                                rate_limit, separation_force, speed_governor)
-from mission.runner import FleetSetpoint, FleetState
 
 # Leader-follower tracking gains: critically damped (KD_F = 2 sqrt(KP_F)).
 KP_F = 4.0             # 1/s^2

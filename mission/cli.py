@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from bridge.link import LinkError
+from contracts.constants import PX4_BASE_PORT
 from mission.config import METHODS, ConfigError, Scenario, load_scenario
 
 
@@ -61,7 +62,7 @@ def _default_out(scenario: Scenario, suffix: str = "") -> Path:
 
 def run_fast(scenario: Scenario, out_dir: Path | None, show_progress: bool = True, plots: bool = True) -> dict:
     """Coordinator in-process against the built-in vehicle model, as fast as the CPU allows."""
-    from bridge.inproc import InProcessFleet
+    from mission.inproc import InProcessFleet
     from mission.coordinator import make_controller
     from mission.outputs import write_outputs
     from mission.runner import fly_mission
@@ -316,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     fp.add_argument("--count", type=int, default=1, help="number of vehicle links to relay")
     fp.add_argument("--listen-base", type=int, required=True,
                     help="vehicles send here (sim-vehicle --target-port); link i uses LISTEN_BASE+i")
-    fp.add_argument("--forward-base", type=int, default=14540, help="the ground station's ports (link i: +i)")
+    fp.add_argument("--forward-base", type=int, default=PX4_BASE_PORT, help="the ground station's ports (link i: +i)")
     fp.add_argument("--time-scale", type=float, default=1.0, help="sim speedup: delays are in vehicle seconds")
     fp.add_argument("--seed", type=int, default=0)
     _fault_args(fp)

@@ -57,6 +57,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from contracts.constants import PX4_BASE_PORT, PX4_LISTEN_OFFSET, PX4_SITL_HOME
 from mission.formation import SHAPES, build_edges, slot_offsets
 
 Vec3 = tuple[float, float, float]
@@ -139,12 +140,12 @@ class VehicleSpec:
 class SimSpec:
     """How `formation run` starts the built-in vehicles."""
     persona: str = "px4"           # "px4" | "ardupilot"
-    base_port: int = 14540
+    base_port: int = PX4_BASE_PORT
     vehicles_per_process: int = 10
     wind_enu_mps: Vec3 = (0.0, 0.0, 0.0)
     gust_std_mps: float = 0.0
     gps_noise_m: float = 0.0       # std of the vehicles' reported position noise (sim-vehicle --gps-noise)
-    home: Vec3 = (47.397742, 8.545594, 488.0)   # lat deg, lon deg, alt m (PX4 SITL default)
+    home: Vec3 = PX4_SITL_HOME     # lat deg, lon deg, alt m AMSL
 
 
 @dataclass(frozen=True)
@@ -233,7 +234,6 @@ PERSONAS = ("px4", "ardupilot")
 EDGE_MODES = ("auto-rigid", "all-pairs", "explicit")
 G = 9.81
 MAX_VEHICLES = 10000
-_PORT_SPAN = 40            # PX4 SITL layout: vehicle i sends to base + i and listens on base + 40 + i
 
 _UNIT_SUFFIXES = ("_mps3", "_mps2", "_mps", "_rad", "_per_s", "_m", "_s")
 _YAML_NAME = {"wind_enu_mps": "wind"}
@@ -798,8 +798,8 @@ def beyond_bounds(fence: GeofenceSpec, point) -> str | None:
 
 def _parse_sim(ctx: _Ctx, raw, n: int) -> SimSpec:
     sim = _params(ctx, "sim", raw, SimSpec, {})
-    if sim.base_port + _PORT_SPAN + n - 1 > 65535:
-        ctx.fail("sim.base_port", f"too high for {n} vehicles (listen ports base + {_PORT_SPAN} + i "
+    if sim.base_port + PX4_LISTEN_OFFSET + n - 1 > 65535:
+        ctx.fail("sim.base_port", f"too high for {n} vehicles (listen ports base + {PX4_LISTEN_OFFSET} + i "
                  "must stay <= 65535)", sim.base_port)
     _check_lla(ctx, "sim.home", sim.home)
     return sim

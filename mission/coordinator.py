@@ -33,6 +33,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from contracts.controller import Controller
+from contracts.fleet import FleetSetpoint, FleetState
 from mission import kernels
 from mission.config import Scenario
 from mission.dynamics import ConstraintDynamics
@@ -40,7 +42,6 @@ from mission.field import Field
 from mission.formation import build_edges, desired_distances, rigidity_report, reconfigure
 from mission.obstacles import Obstacles
 from mission.reference import SEPARATION_RANGE, kernel_limits
-from mission.runner import FleetSetpoint, FleetState
 
 LEASH_DEADBAND_M = 1.0
 LEASH_GAIN = 4.0          # 1/s^2
@@ -244,11 +245,11 @@ def _leash_args(q, v, meas, follow):
             np.ascontiguousarray(meas, dtype=float), np.ascontiguousarray(follow, dtype=np.bool_))
 
 
-def make_controller(scenario: Scenario, start_pos: np.ndarray):
+def make_controller(scenario: Scenario, start_pos: np.ndarray) -> Controller:
     """The controller for scenario.method: the Coordinator for "apf-cd", else a baseline.
 
     Baselines live in mission.baselines as BASELINES: {method name: class with the same
-    interface (__init__(scenario, start_pos), step, remove_vehicle, ref_pos, edges, desired)}.
+    interface (__init__(scenario, start_pos), the contracts.controller.Controller protocol, ref_pos)}.
     """
     if scenario.method == "apf-cd":
         return Coordinator(scenario, start_pos)

@@ -11,13 +11,11 @@ again. The first time a pair is guarded (and each time again after a release) is
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-if TYPE_CHECKING:  # the mission loop imports this module
-    from mission.runner import FleetSetpoint, FleetState
+from contracts.fleet import FleetSetpoint, FleetState
 
 # A guarded pair is released this far apart (x distance_m): no chattering at the threshold.
 RELEASE_FACTOR = 1.5
@@ -28,8 +26,8 @@ class SeparationGuard:
         self.distance_m = float(distance_m)
         self._held: set[tuple[int, int]] = set()
 
-    def apply(self, state: "FleetState", sp: "FleetSetpoint", flying: np.ndarray, t: float,
-              events: list) -> "FleetSetpoint":
+    def apply(self, state: FleetState, sp: FleetSetpoint, flying: np.ndarray, t: float,
+              events: list) -> FleetSetpoint:
         """sp with every too-close pair among the ``flying`` vehicles braked and pushed apart."""
         if self.distance_m <= 0:
             return sp

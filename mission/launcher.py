@@ -21,10 +21,8 @@ import sys
 import tempfile
 from dataclasses import dataclass
 
+from contracts.constants import PX4_LISTEN_OFFSET
 from mission.config import Scenario
-
-
-PX4_LISTEN_OFFSET = 40
 
 
 @dataclass(frozen=True)

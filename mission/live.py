@@ -36,15 +36,17 @@ from bridge.fault_proxy import FaultProxy, Impairment, Route
 from bridge.fleet import FleetError, LinkFleet, TakeOverRefused, open_links
 from bridge.link import LinkConfig, LinkError
 from bridge.tlog import TlogWriter, direction_of, read_tlog
+from contracts.constants import PX4_LISTEN_OFFSET
+from contracts.fleet import FleetSetpoint
 from mission.assembly import assign_slots, plan_assembly
 from mission.config import Scenario, beyond_bounds, fence_items
 from mission.coordinator import make_controller, warm_up
 from mission.geofence import Geofence, SetpointFence
-from mission.launcher import PX4_LISTEN_OFFSET, SimVehicles
+from mission.launcher import SimVehicles
 from mission.outputs import write_outputs
 from mission.report import write_json_atomic
 from mission.replay import FlightMeta, meta_path_for, trajectory_from_tlog
-from mission.runner import FleetSetpoint, fly_mission
+from mission.runner import fly_mission
 
 ASSEMBLY_TOLERANCE_M = 0.3
 # A vehicle with no fresh position for this long (vehicle seconds) is unhealthy;

@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from bridge.fleet import origin_from_global
-from bridge.frames import ned_to_enu
 from bridge.link import INTERP_MAX_GAP_S
 from bridge.tlog import direction_of, read_tlog
+from contracts.frames import ned_to_enu
 from mission.report import write_json_atomic
 from mission.trajectory import FormationSegment, Trajectory
 

@@ -1,17 +1,19 @@
 """The one mission loop, for every backend (in-process physics, MAVLink over UDP, ...).
 
-A backend implements `Fleet`; a controller (the APF + constraint-dynamics `Coordinator` or a
-baseline) maps `FleetState` -> `FleetSetpoint`. Time is the vehicles' clock, never wall time.
+A backend implements `contracts.fleet.Fleet`; a `contracts.controller.Controller` (the APF +
+constraint-dynamics `Coordinator` or a baseline) maps `FleetState` -> `FleetSetpoint`. Time is the
+vehicles' clock, never wall time.
 """
 from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Callable
 
 import numpy as np
 
+from contracts.controller import Controller
+from contracts.fleet import Fleet, FleetState
 from mission.config import Scenario
 from mission.geofence import SetpointFence
 from mission.guard import SeparationGuard
@@ -23,49 +25,6 @@ SETTLE_HOLD_S = 3.0
 # A vehicle unhealthy (no/non-finite telemetry) this long is lost: the formation reconfigures
 # without it. Before that it is only not followed (a telemetry glitch is not a loss).
 LOST_AFTER_S = 0.5
-
-
-@dataclass(frozen=True)
-class FleetState:
-    t: float                 # s, vehicle clock since mission start
-    pos: np.ndarray          # (N, 3) ENU m, common frame
-    vel: np.ndarray          # (N, 3) ENU m/s
-    tilt: np.ndarray         # (N,) rad
-    healthy: np.ndarray      # (N,) bool; False = telemetry missing/non-finite, do not follow
-    battery: np.ndarray | None = None   # (N,) remaining charge fraction, NaN unknown; None: no data
-
-
-@dataclass(frozen=True)
-class FleetSetpoint:
-    pos: np.ndarray          # (N, 3) ENU m; a row of NaN = do not command that vehicle
-    vel: np.ndarray          # (N, 3) ENU m/s feed-forward
-    acc: np.ndarray          # (N, 3) ENU m/s^2 feed-forward
-
-
-class Fleet(Protocol):
-    n: int
-
-    def state(self) -> FleetState: ...
-
-    def send(self, sp: FleetSetpoint) -> None: ...
-
-    def advance_to(self, t: float) -> FleetState:
-        """Return once the vehicles' clock reached t (in-process: step physics; UDP: receive)."""
-        ...
-
-    def retire(self, i: int, reason: str) -> None:
-        """Take vehicle i out of the formation for good and land it; it gets no more setpoints."""
-        ...
-
-
-class Controller(Protocol):
-    ref_pos: np.ndarray
-    edges: np.ndarray
-    desired: np.ndarray
-
-    def step(self, t: float, state: FleetState) -> FleetSetpoint: ...
-
-    def remove_vehicle(self, i: int) -> None: ...
 
 
 # Telemetry beyond these is garbage, not a vehicle: it is treated as unhealthy, never followed.
@@ -90,7 +49,7 @@ def _since(cond: np.ndarray, since: np.ndarray, t: float) -> np.ndarray:
     return np.where(cond, np.where(np.isnan(since), t, since), np.nan)
 
 
-def fly_mission(scenario: Scenario, fleet: Fleet, controller,
+def fly_mission(scenario: Scenario, fleet: Fleet, controller: Controller,
                 progress: Callable[[float, str], None] | None = None) -> Trajectory:
     """Fly until duration_s, or SETTLE_HOLD_S after every active vehicle is within tolerance.
 

@@ -1,1 +1,1 @@
-import bridge  # noqa: F401  (before numpy: one OpenBLAS thread, see bridge/__init__.py)
+import contracts  # noqa: F401  (before numpy: one OpenBLAS thread, see contracts/__init__.py)

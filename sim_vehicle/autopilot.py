@@ -19,7 +19,7 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
-from bridge.frames import geodetic_to_ned_offset, ned_offset_to_geodetic
+from contracts.frames import geodetic_to_ned_offset, ned_offset_to_geodetic
 from sim_vehicle.controller import FlightLimits, SetpointBatch
 from sim_vehicle.params import ParamStore, decode_value, encode_value
 from sim_vehicle.personas import Action, FrameRule, Mode, Persona, SetpointError, SetpointUse

@@ -12,8 +12,9 @@ import signal
 import stat
 import sys
 
+from contracts.constants import PX4_BASE_PORT, PX4_LISTEN_OFFSET, PX4_SITL_HOME
 from sim_vehicle.personas import PERSONAS
-from sim_vehicle.server import PX4_SITL_HOME, SimConfig, SimServer
+from sim_vehicle.server import SimConfig, SimServer
 
 
 class _Parser(argparse.ArgumentParser):
@@ -137,8 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="sim-vehicle", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--count", type=_int_range(1, 1000), default=1, help="number of vehicles (default 1)")
     p.add_argument("--persona", choices=sorted(PERSONAS), default="px4", help="autopilot to emulate (default px4)")
-    p.add_argument("--base-port", type=_int_range(1, 65535), default=14540,
-                   help="vehicle i sends to BASE+K+i and listens on BASE+40+K+i (default 14540)")
+    p.add_argument("--base-port", type=_int_range(1, 65535), default=PX4_BASE_PORT,
+                   help=f"vehicle i sends to BASE+K+i and listens on BASE+{PX4_LISTEN_OFFSET}+K+i"
+                        f" (default {PX4_BASE_PORT})")
     p.add_argument("--instance", type=_int_range(0, 249), default=0, help="first instance number K (sysid K+1)")
     p.add_argument("--speedup", type=_speedup, default=1.0, help="sim time / wall time (default 1; inf = max)")
     p.add_argument("--home", type=_floats(3, "LAT,LON,ALT"), default=PX4_SITL_HOME, metavar="LAT,LON,ALT",

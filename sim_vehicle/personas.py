@@ -16,6 +16,7 @@ from enum import IntEnum
 import numpy as np
 from pymavlink.dialects.v20 import common as mav
 
+from contracts.constants import px4_custom_mode, px4_split_custom_mode
 from sim_vehicle.params import ParamDef, ParamStore
 
 
@@ -214,14 +215,6 @@ _PX4_DEC = {v: k for k, v in _PX4_ENC.items()}
 _PX4_NAMES = {Mode.MANUAL: "MANUAL", Mode.ALTCTL: "ALTCTL", Mode.POSCTL: "POSCTL",
               Mode.TAKEOFF: "AUTO.TAKEOFF", Mode.LOITER: "AUTO.LOITER", Mode.RTL: "AUTO.RTL",
               Mode.LAND: "AUTO.LAND", Mode.OFFBOARD: "OFFBOARD"}
-
-
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    return (main << 16) | (sub << 24)
-
-
-def px4_split_custom_mode(custom_mode: int) -> tuple[int, int]:
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
 
 
 class PX4(Persona):

@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bridge.frames import enu_to_ned
+from contracts.constants import PX4_BASE_PORT, PX4_LISTEN_OFFSET, PX4_SITL_HOME
+from contracts.frames import enu_to_ned
 from sim_vehicle.airframe import DEFAULT_AIRFRAME, Airframe
 from sim_vehicle.autopilot import STREAM_NAMES, Autopilot
 from sim_vehicle.controller import CascadedController, ControllerGains, FlightLimits
@@ -27,8 +28,6 @@ from sim_vehicle.endpoint import Endpoint
 from sim_vehicle.personas import PERSONAS, make_persona
 from sim_vehicle.physics import QuadFleet, Wind
 
-PX4_SITL_HOME = (47.397742, 8.545594, 488.0)   # PX4 SITL's default home (lat, lon deg, alt m AMSL)
-LISTEN_OFFSET = 40
 MAX_LAG_S = 0.25          # wall seconds behind schedule before the clock is re-based
 
 
@@ -41,7 +40,7 @@ class SimConfig:
     """Everything `sim-vehicle` takes on its command line. Positions ENU metres from home."""
     count: int = 1
     persona: str = "px4"
-    base_port: int = 14540
+    base_port: int = PX4_BASE_PORT
     instance: int = 0
     speedup: float = 1.0
     home: tuple[float, float, float] = PX4_SITL_HOME
@@ -77,7 +76,7 @@ class SimConfig:
                 socket.inet_aton(getattr(self, name))
             except (OSError, TypeError):
                 bad(name, getattr(self, name), "must be an IPv4 address like 127.0.0.1")
-        lb = self.listen_base if self.listen_base is not None else self.base_port + LISTEN_OFFSET
+        lb = self.listen_base if self.listen_base is not None else self.base_port + PX4_LISTEN_OFFSET
         tb = self.target_base if self.target_base is not None else self.base_port
         for name, port in (("base_port", self.base_port), ("listen_base", lb), ("target_base", tb)):
             if not isinstance(port, int) or not (_port_ok(port + self.instance) and _port_ok(port + self.instance + self.count - 1)):
@@ -85,7 +84,7 @@ class SimConfig:
         if lb + self.instance < tb + self.instance + self.count and tb + self.instance < lb + self.instance + self.count \
                 and self.listen_addr == self.target_addr:
             bad("listen_base", lb, f"overlaps the send ports {tb + self.instance}..{tb + self.instance + self.count - 1}"
-                                   " (more than 40 vehicles need a separate listen port range)")
+                                   f" (more than {PX4_LISTEN_OFFSET} vehicles need a separate listen port range)")
         if not (self.speedup > 0 and not math.isnan(self.speedup)):
             bad("speedup", self.speedup, "must be > 0 (inf: as fast as possible)")
         lat, lon, alt = self.home if len(self.home) == 3 else bad("home", self.home, "must be LAT,LON,ALT")
@@ -137,7 +136,7 @@ class SimConfig:
         return self.instance + i + 1
 
     def listen(self, i: int) -> tuple[str, int]:
-        base = self.listen_base if self.listen_base is not None else self.base_port + LISTEN_OFFSET
+        base = self.listen_base if self.listen_base is not None else self.base_port + PX4_LISTEN_OFFSET
         return self.listen_addr, base + self.instance + i
 
     def target(self, i: int) -> tuple[str, int]:

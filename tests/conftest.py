@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-import bridge  # noqa: F401  (before numpy: one OpenBLAS thread, see bridge/__init__.py)
+import contracts  # noqa: F401  (before numpy: one OpenBLAS thread, see contracts/__init__.py)
 
 sys.path.insert(0, os.path.dirname(__file__))   # so tests can `from simproc import start_sim`
 

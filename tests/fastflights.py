@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge.inproc import InProcessFleet
+from contracts.fleet import FleetState
 from mission.config import load_scenario
 from mission.coordinator import make_controller
 from mission.metrics import compute_metrics
-from mission.runner import FleetState, fly_mission
+from mission.inproc import InProcessFleet
+from mission.runner import fly_mission
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

@@ -31,6 +31,7 @@ from pathlib import Path
 from pymavlink import mavutil
 
 from bridge.tlog import read_tlog
+from contracts.constants import PX4_LISTEN_OFFSET
 from mission.live import setpoint_timing
 
 READY_TIMEOUT_S = 15.0
@@ -116,7 +117,7 @@ class SimProcess:
 def _ports_free(base: int, count: int) -> bool:
     socks = []
     try:
-        for port in [base + i for i in range(count)] + [base + 40 + i for i in range(count)]:
+        for port in [base + i for i in range(count)] + [base + PX4_LISTEN_OFFSET + i for i in range(count)]:
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             socks.append(s)
             s.bind(("127.0.0.1", port))
@@ -129,8 +130,8 @@ def _ports_free(base: int, count: int) -> bool:
 
 
 def free_base_port(count: int = 1) -> int:
-    if count > 40:
-        raise ValueError(f"count {count}: at most 40 vehicles per base port")
+    if count > PX4_LISTEN_OFFSET:
+        raise ValueError(f"count {count}: at most {PX4_LISTEN_OFFSET} vehicles per base port")
     bases = list(range(20000, 40000, 100))
     random.shuffle(bases)
     for base in bases:

@@ -8,11 +8,12 @@ from typing import TYPE_CHECKING
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.autopilots.base import AutopilotStrategy
+from contracts.constants import px4_split_custom_mode
 
 if TYPE_CHECKING:
     from bridge.link import VehicleLink
 
-# px4_custom_mode.h: custom_mode = main_mode << 16 | sub_mode << 24
+# custom_mode main/sub modes (px4_custom_mode.h; packed by contracts.constants.px4_custom_mode)
 _MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
          7: "STABILIZED", 8: "RATTITUDE"}
 _AUTO_SUB = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
@@ -24,10 +25,6 @@ _MODES.update({f"AUTO.{name}": (4, sub) for sub, name in _AUTO_SUB.items()})
 _PX4_INT_TYPES = frozenset({mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32,
                             mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_UINT16,
                             mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT8})
-
-
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    return (main << 16) | (sub << 24)
 
 
 class PX4Strategy(AutopilotStrategy):
@@ -86,8 +83,7 @@ class PX4Strategy(AutopilotStrategy):
     def decode_mode(self, base_mode: int, custom_mode: int) -> str:
         if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return "UNKNOWN"
-        main = (custom_mode >> 16) & 0xFF
-        sub = (custom_mode >> 24) & 0xFF
+        main, sub = px4_split_custom_mode(custom_mode)
         if main == 4:
             return f"AUTO.{_AUTO_SUB.get(sub, f'SUB{sub}')}"
         return _MAIN.get(main, f"MAIN{main}")

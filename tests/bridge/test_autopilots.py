@@ -14,10 +14,10 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from bridge.autopilots import ArduCopterStrategy, PX4Strategy, UnsupportedAutopilot, strategy_for  # noqa: E402
-from bridge.autopilots.px4 import px4_custom_mode  # noqa: E402
 from bridge.fleet import origin_from_global  # noqa: E402
-from bridge.frames import enu_to_ned, ned_offset_to_geodetic  # noqa: E402
 from bridge.link import CommandError, LinkConfig, MavConnection  # noqa: E402
+from contracts.constants import px4_custom_mode  # noqa: E402
+from contracts.frames import enu_to_ned, ned_offset_to_geodetic  # noqa: E402
 
 M = mavlink2
 

@@ -160,7 +160,7 @@ def test_mavsdk_offboard_start_after_one_setpoint_px4(sim_vehicle):
 # ------------------------------------- flow 3: SET_POSITION_TARGET_GLOBAL_INT and DO_REPOSITION --
 def _global_of(gcs: MavClient, north: float, east: float) -> tuple[int, int]:
     """degE7 lat/lon `north`/`east` metres from the vehicle's home (its local origin)."""
-    from bridge.frames import ned_offset_to_geodetic
+    from contracts.frames import ned_offset_to_geodetic
     h = gcs.latest["HOME_POSITION"]
     lat, lon, _ = ned_offset_to_geodetic(h.latitude * 1e-7, h.longitude * 1e-7, h.altitude * 1e-3, (north, east, 0.0))
     return round(float(lat) * 1e7), round(float(lon) * 1e7)
@@ -197,7 +197,7 @@ async def _mavsdk_goto(base_port: int):
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
     from mavsdk.plugins.telemetry import FlightMode
 
-    from bridge.frames import ned_offset_to_geodetic
+    from contracts.frames import ned_offset_to_geodetic
 
     async def until(probe, what, timeout=40.0):
         deadline = asyncio.get_running_loop().time() + timeout

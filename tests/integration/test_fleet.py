@@ -6,7 +6,7 @@ import pytest
 from bridge.fleet import FleetError, LinkFleet, open_links
 from bridge.link import LinkConfig
 from bridge.tlog import TlogWriter, direction_of, read_tlog
-from mission.runner import FleetSetpoint
+from contracts.fleet import FleetSetpoint
 
 BACKENDS = ["pymavlink", "mavsdk"]
 HOME = (47.397742, 8.545594, 488.0)

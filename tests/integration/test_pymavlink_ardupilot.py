@@ -6,7 +6,7 @@ import pytest
 from pymavlink import mavutil
 from simproc import MavClient
 
-from bridge.frames import geodetic_to_ned_offset, ned_to_enu
+from contracts.frames import geodetic_to_ned_offset, ned_to_enu
 
 pytestmark = pytest.mark.slow
 M = mavutil.mavlink

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from contracts.fleet import FleetSetpoint, FleetState
 from mission.baselines import BASELINES, LeaderFollower, VirtualStructure
 from mission.config import parse_scenario
 from mission.coordinator import make_controller
-from mission.runner import FleetSetpoint, FleetState, fly_mission
+from mission.runner import fly_mission
 
 TRACK_KP, TRACK_KD = 16.0, 8.0      # stand-in autopilot: critically damped position loop, 1/s^2, 1/s
 PHYS_DT = 0.005

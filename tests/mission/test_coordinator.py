@@ -1,5 +1,5 @@
 """The coordinator flying sim_vehicle's 6-DOF quadrotors in-process (issue 3 targets), its
-reconfiguration API, the mission loop and the in-process fleet."""
+reconfiguration API and the mission loop (the in-process fleet itself: test_inproc.py)."""
 from __future__ import annotations
 
 import dataclasses
@@ -7,10 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from bridge.inproc import InProcessFleet
+from contracts.fleet import FleetState
 from mission.coordinator import Coordinator, make_controller
 from mission.formation import rigidity_report
-from mission.runner import LOST_AFTER_S, FleetSetpoint, FleetState, fly_mission
+from mission.inproc import InProcessFleet
+from mission.runner import LOST_AFTER_S, fly_mission
 
 from fastflights import SilentAfter, flight, fly, scenario
 
@@ -121,19 +122,6 @@ def test_progress_callback_each_second():
     seen = []
     fly_mission(sc, fleet, make_controller(sc, fleet.state().pos), progress=lambda t, msg: seen.append(t))
     assert len(seen) == 3 and np.all(np.diff(seen) > 0.9)
-
-
-def test_inprocess_fleet_frames_and_ground_start():
-    sc = scenario("triangle", duration=5.0)
-    fleet = InProcessFleet(sc)
-    st = fleet.state()
-    np.testing.assert_allclose(st.pos, sc.vehicles.spawn)                    # on the ground at spawn
-    target = np.asarray(sc.vehicles.spawn) + [0.0, 2.0, 3.0]                  # 2 m north, 3 m up (ENU)
-    zeros = np.zeros((3, 3))
-    fleet.send(FleetSetpoint(pos=target, vel=zeros, acc=zeros))
-    st = fleet.advance_to(6.0)
-    assert abs(st.t - 6.0) < 1e-6
-    np.testing.assert_allclose(st.pos, target, atol=0.1)
 
 
 def test_bad_start_positions_are_rejected():

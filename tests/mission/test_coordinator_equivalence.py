@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from contracts.fleet import FleetState
 from mission.config import FieldParams, ObstacleSpec, load_scenario
 from mission.coordinator import Coordinator
 from mission.field import Field
 from mission.obstacles import Obstacles
-from mission.runner import FleetState
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 FIXTURE = Path(__file__).resolve().parent / "data" / "coordinator_equivalence.npz"

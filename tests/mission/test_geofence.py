@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from contracts.fleet import FleetSetpoint
 from mission.config import GeofenceSpec
 from mission.geofence import Geofence, SetpointFence, points_in_polygon
-from mission.runner import FleetSetpoint
 
 SQUARE = ((-10.0, -10.0), (10.0, -10.0), (10.0, 10.0), (-10.0, 10.0))
 # an L: the square minus its upper right quarter (concave corner at the origin)

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
+from contracts.fleet import FleetSetpoint, FleetState
 from mission.guard import RELEASE_FACTOR, SeparationGuard
-from mission.runner import FleetSetpoint, FleetState
 
 
 def _state(pos):

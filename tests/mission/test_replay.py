@@ -60,7 +60,7 @@ def test_truncated_log_replays_up_to_last_complete_message(tmp_path):
 
 
 def test_origins_from_global_position(tmp_path):
-    from bridge.frames import enu_to_ned, ned_offset_to_geodetic
+    from contracts.frames import enu_to_ned, ned_offset_to_geodetic
     path = tmp_path / "g.tlog"
     mav = _encoder(3)
     origin_enu = np.array([12.0, -7.0, 0.0])

@@ -3,9 +3,10 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from contracts.fleet import FleetState
 from mission.config import load_scenario
 from mission.coordinator import make_controller
-from mission.runner import FleetState, sanitize
+from mission.runner import sanitize
 
 SCENARIO = load_scenario("configs/pentagon.yaml")
 N = SCENARIO.vehicles.count

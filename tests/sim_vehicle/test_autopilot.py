@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav
 
-from bridge.frames import ned_offset_to_geodetic
+from contracts.constants import px4_custom_mode, px4_split_custom_mode
+from contracts.frames import ned_offset_to_geodetic
 from sim_vehicle.params import ParamDef, ParamStore, decode_value, encode_value
-from sim_vehicle.personas import (ArduPilot, Mode, PX4, SetpointError, make_persona,
-                                  px4_custom_mode, px4_split_custom_mode)
+from sim_vehicle.personas import ArduPilot, Mode, PX4, SetpointError, make_persona
 from sim_vehicle.server import SimConfig, SimServer
 
 NAN = math.nan

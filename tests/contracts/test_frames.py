@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from bridge import frames
+from contracts import frames
 
 
 def test_enu_ned_axes():

@@ -1,6 +1,6 @@
 """In-process fleet (`formation run --fast`): sim_vehicle's physics and onboard controller, no network.
 
-Implements mission.runner.Fleet. Each vehicle's local NED frame has its origin at its spawn
+Implements contracts.fleet.Fleet. Each vehicle's local NED frame has its origin at its spawn
 point on the ground (as a real autopilot's EKF origin); the common ENU frame is spawn + local.
 Vehicles start on the ground, armed, holding their spawn point. Physics steps at 250 Hz between
 coordinator cycles; time is the simulation clock.
@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from bridge.frames import enu_to_ned, ned_to_enu
+from contracts.fleet import FleetSetpoint, FleetState
+from contracts.frames import enu_to_ned, ned_to_enu
 from mission.config import Scenario
-from mission.runner import FleetSetpoint, FleetState
 from sim_vehicle.controller import CascadedController, FlightLimits, SetpointBatch
 from sim_vehicle.physics import QuadFleet, Wind
 
