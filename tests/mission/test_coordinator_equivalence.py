@@ -16,9 +16,22 @@ its commit: python tests/mission/test_coordinator_equivalence.py --record
   the cached LU with iterative refinement before it stopped at a relative residual of 1e-8, an
   error its recording carried (2.5e-6 m by the last period). That same code refined to 1e-14
   agrees with the direct solve to 4e-11 m; the other runs were unchanged, bit for bit.
+- All runs were re-recorded on an AMD EPYC (AVX2, FMA) host: numpy's SIMD reductions and
+  OpenBLAS's kernels are chosen per CPU, and the recording's host rounded differently (triangle,
+  cylinders, moving_obstacle: within 2.3e-11 m; swarm100: 1.9e-8 m, LAPACK's banded Cholesky;
+  pentagon: 4.6e-3 m). The code was the same: the numpy implementation before mission.kernels and
+  the kernels agree bit for bit on both hosts.
+
+Where the pin holds. The pentagon run is ill-conditioned: its lost
+vehicle and slow leader keep the limits switching (feasible scales, clamps), so a 1e-12 m change of
+the start moves it by 0.01-0.14 m (measured with the vehicle lost at period 250, 280, 300 or 320).
+It is pinned only where this host reproduces the recording's arithmetic (the triangle run equal
+bit for bit), and skipped with that reason elsewhere; the other runs hold across hosts within TOL
+(swarm100 within SOLVER_TOL, as its solve is LAPACK's).
 """
 from __future__ import annotations
 
+import functools
 import sys
 from pathlib import Path
 
@@ -34,6 +47,8 @@ from mission.obstacles import Obstacles
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 FIXTURE = Path(__file__).resolve().parent / "data" / "coordinator_equivalence.npz"
 TOL = 1e-9
+SOLVER_TOL = 1e-7          # swarm100: LAPACK's banded Cholesky differs by CPU (1.9e-8 m measured)
+ILL_CONDITIONED = {"pentagon"}
 FOLLOW_GAIN = 0.3          # fraction of the reference error a stand-in vehicle closes per period
 SLOW_SPEED_MPS = 3.0       # vehicle 0 flies at most this fast (the reference runs ahead of it)
 FAST_SPEED_MPS = 8.0
@@ -49,6 +64,7 @@ RUNS = {
 }
 
 
+@functools.cache
 def run(name: str) -> dict[str, np.ndarray]:
     """The recorded setpoints (pos, vel, acc: (K, N, 3)) and vortex states (K, O) of one run."""
     config, periods, every, lost, skipped, gap = RUNS[name]
@@ -117,9 +133,14 @@ def test_field_matches_the_recorded_one():
 @pytest.mark.parametrize("name", RUNS)
 def test_setpoints_match_the_recorded_ones(name):
     ref = np.load(FIXTURE)
+    if name in ILL_CONDITIONED and not all(np.array_equal(run("triangle")[key], ref[f"triangle/{key}"], equal_nan=True)
+                                           for key in ("pos", "vel", "acc")):
+        pytest.skip(f"{name} is pinned only on the recording's arithmetic (a 1e-12 m change of its start "
+                    "moves it by centimetres), and this host rounds the triangle run differently")
     got = run(name)
+    atol = SOLVER_TOL if name == "swarm100" else TOL
     for key in ("pos", "vel", "acc"):
-        np.testing.assert_allclose(got[key], ref[f"{name}/{key}"], rtol=0.0, atol=TOL, equal_nan=True,
+        np.testing.assert_allclose(got[key], ref[f"{name}/{key}"], rtol=0.0, atol=atol, equal_nan=True,
                                    err_msg=f"{name} {key}")
     np.testing.assert_array_equal(got["vortex"], ref[f"{name}/vortex"])
 
