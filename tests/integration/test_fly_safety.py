@@ -122,7 +122,9 @@ def test_an_error_after_arming_lands_every_vehicle(tmp_path, persona, how, code)
             watch_vehicles(sim, 3) as clients:
         watch = Watch(clients)
         if how == "assembly timeout":
-            proc = fly(TRIANGLE, sim, "--assemble-timeout", "0.5", out=tmp_path)
+            # the first phase climbs >= 3 m: >= 1 s of vehicle time, >= 0.2 s wall at speedup 5
+            # however fast the host (0.5 s was met by a quiet one: 0.3-0.4 s a phase)
+            proc = fly(TRIANGLE, sim, "--assemble-timeout", "0.1", out=tmp_path)
         else:
             proc = fly(TRIANGLE, sim, out=tmp_path)
             # mid-assembly: every vehicle in the air, the first phase under way
@@ -138,7 +140,7 @@ def test_an_error_after_arming_lands_every_vehicle(tmp_path, persona, how, code)
                                                  for c in clients]
     assert all(-c.latest["LOCAL_POSITION_NED"].z < 0.3 for c in clients)
     assert ("interrupted; landing every armed vehicle" if how == "Ctrl-C"
-            else "not reached within 0.5 s") in err, err[-3000:]
+            else "not reached within 0.1 s") in err, err[-3000:]
     for sysid in (1, 2, 3):
         assert f"formation: vehicle {sysid}: LAND; disarmed" in err, err[-3000:]
     lands = {r.msg.target_system for r in read_tlog(tmp_path / "flight.tlog", types={"COMMAND_LONG"})
