@@ -115,10 +115,16 @@ def test_reader_matches_pymavlink_for_v1_signed_and_ardupilot_frames(tmp_path):
         for k, frame in enumerate(frames * 3):
             w.write(frame, 1_700_000_000.0 + 0.01 * k)
     ours = list(read_tlog(path))
-    conn = mavutil.mavlink_connection(str(path))
-    theirs = []
-    while (m := conn.recv_msg()) is not None:
-        theirs.append(m)
+    # pymavlink's dialect is process-wide and whoever connected last chose it (tests/simproc's
+    # clients choose "common", which has no SIMSTATE): ask for ours, put theirs back
+    previous = mavutil.current_dialect
+    try:
+        conn = mavutil.mavlink_connection(str(path), dialect="all")
+        theirs = []
+        while (m := conn.recv_msg()) is not None:
+            theirs.append(m)
+    finally:
+        mavutil.set_dialect(previous)
     assert len(ours) == len(theirs) == 15
     for a, b in zip(ours, theirs):
         assert (a.msg.get_type(), a.msg.get_srcSystem(), a.t) == (b.get_type(), b.get_srcSystem(), b._timestamp)
