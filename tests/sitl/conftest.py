@@ -27,6 +27,9 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="session", autouse=True)
 def _sitl_available():
+    if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:
+        pytest.skip("the sitl tier runs in one process (python -m pytest -n 0 -m sitl ...): two real SITL "
+                    "fleets must not share the cores")
     why = sitlproc.available()
     if why:
         pytest.skip(why)
