@@ -1,6 +1,7 @@
 """Shared fixtures. `sim_vehicle` starts real sim-vehicle processes (see tests/simproc.py)."""
 import contextlib
 import os
+import subprocess
 import sys
 
 import pytest
@@ -23,11 +24,8 @@ def sim_vehicle():
         yield start
 
 
-@pytest.fixture(scope="session", autouse=True)
-def compiled_simulator():
-    """Compile (or load from numba's cache) the simulator's kernels once, before any test: on a
-    fresh checkout the first compile takes ~10 s, which must not land inside the start-up timeout
-    of whichever sim-vehicle process happens to come first."""
+def compile_simulator() -> None:
+    """Compile (or load from numba's cache) the simulator's kernels (sim_vehicle/kernels.py)."""
     import numpy as np
     from sim_vehicle.controller import CascadedController, SetpointBatch
     from sim_vehicle.physics import QuadFleet
@@ -35,13 +33,10 @@ def compiled_simulator():
     fleet.step(CascadedController(1).update(0.0, fleet, SetpointBatch.hold(np.zeros(3), np.zeros(1))))
 
 
-@pytest.fixture(scope="session", autouse=True)
-def compiled_coordinator():
-    """Compile (or load from numba's cache) the coordinator's kernels (mission.kernels) once,
-    before any test: a fresh checkout compiles them for ~70 s (measured on the loaded 2-core
-    machine), which must not land inside a flight's timeout. mission.coordinator.warm_up of every
-    controller on a scenario with an obstacle reaches each kernel (the baselines call the
-    per-function entry points, the coordinator the fused ones)."""
+def compile_coordinator() -> None:
+    """Compile (or load from numba's cache) the coordinator's kernels (mission/kernels.py):
+    mission.coordinator.warm_up of every controller on a scenario with an obstacle reaches each
+    kernel (the baselines call the per-function entry points, the coordinator the fused ones)."""
     import dataclasses
 
     from mission.config import METHODS, ObstacleSpec, load_scenario
@@ -51,3 +46,26 @@ def compiled_coordinator():
     sc = dataclasses.replace(sc, obstacles=(ObstacleSpec(kind="cylinder", center=(5.0, 0.0, 0.0), radii=(1.0, 1.0, 5.0)),))
     for method in METHODS:
         warm_up(dataclasses.replace(sc, method=method))
+
+
+def pytest_sessionstart(session):
+    """Fill numba's cache once, before any worker starts: a fresh checkout compiles the
+    coordinator's kernels for ~30 s and the simulator's for ~8 s (measured on the 2-core host), in
+    two processes at once here; each pytest-xdist worker compiling both itself took 57 s of the
+    suite's first minute. A compile must never land inside a flight's timeout either (the
+    sim-vehicle processes and `formation` load the same cache)."""
+    if hasattr(session.config, "workerinput"):
+        return      # a worker: the controller has done it
+    here = os.path.dirname(os.path.abspath(__file__))
+    procs = [subprocess.Popen([sys.executable, "-c", f"import conftest; conftest.{name}()"], cwd=here)
+             for name in ("compile_coordinator", "compile_simulator")]
+    failed = [p.args[-1] for p in procs if p.wait() != 0]
+    if failed:
+        raise pytest.UsageError(f"compiling the kernels failed: {failed}")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels():
+    """Load the kernels numba's cache holds (pytest_sessionstart compiled them) before any test."""
+    compile_simulator()
+    compile_coordinator()
