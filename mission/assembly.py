@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 
 @dataclass(frozen=True)
@@ -29,6 +28,8 @@ def assign_slots(current: np.ndarray, slots: np.ndarray) -> np.ndarray:
     if current.shape != slots.shape or current.ndim != 2 or current.shape[1] != 3:
         raise ValueError(f"current and slots must both be (N, 3), got {current.shape} and {slots.shape}")
     cost = np.linalg.norm(current[:, None, :] - slots[None, :, :], axis=-1)
+    # imported here: scipy.optimize is ~0.3 s of every `formation` process's start-up (mission.live)
+    from scipy.optimize import linear_sum_assignment
     vehicles, slot_idx = linear_sum_assignment(cost)
     slot_of_vehicle = np.empty(len(current), dtype=int)
     slot_of_vehicle[vehicles] = slot_idx
