@@ -59,11 +59,13 @@ import numpy as np
 
 from bridge.link import LinkConfig, LinkError, LinkTimeout, MavConnection, Telemetry
 from bridge.tlog import TlogWriter
+from contracts.feedforward import carry
 from contracts.fleet import FleetSetpoint, FleetState
 from contracts.frames import geodetic_to_ned_offset, ned_to_enu
 
 
-# Longest a setpoint is moved forward to meet the vehicle's clock (latency compensation).
+# Longest a setpoint is moved forward to meet the vehicle's clock (latency compensation): the
+# coordinator's compute plus the link's delay; more is a stall, not latency.
 MAX_LEAD_S = 0.25
 # take_over: above this over its local origin a vehicle without a landed state is in the air
 AIRBORNE_M = 0.5
@@ -534,10 +536,8 @@ class LinkFleet:
                 # is already further on its clock (our compute + the link); move the position along
                 # its own feed-forward to the vehicle's estimated now. The velocity stays: moved by
                 # the acceleration too it could pass the coordinator's speed cap.
-                age = float(np.clip(link.clock_now() - (self.t0_boot_s[i] + self._t), 0.0, MAX_LEAD_S))
-                if age > 0:
-                    a_ff = a if a is not None else np.zeros(3)
-                    local[i] = local[i] + (v + 0.5 * a_ff * age) * age
+                age = link.clock_now() - (self.t0_boot_s[i] + self._t)
+                local[i], _ = carry(local[i], v, a if a is not None else np.zeros(3), age, MAX_LEAD_S)
             try:
                 link.send_setpoint(pos_enu=local[i], vel_enu=v, acc_enu=a)
             except LinkError as e:  # one vehicle's link trouble must not stop the others

@@ -35,6 +35,7 @@ from pymavlink import mavutil  # noqa: E402
 from bridge.autopilots import AutopilotStrategy, UnsupportedAutopilot, strategy_for  # noqa: E402
 from bridge.statustext import StatusTexts  # noqa: E402
 from bridge.tlog import GCS_COMPID, GCS_SYSID, TlogWriter  # noqa: E402
+from contracts.feedforward import carry  # noqa: E402
 from contracts.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # someone imported mavutil in v1 mode first
@@ -510,12 +511,12 @@ def _carried(sp: _Setpoint, age_s: float) -> _Setpoint:
         return sp
     acc_given = bool(np.all(np.isfinite(sp.acc)))
     acc = np.array(sp.acc) if acc_given else np.zeros(3)
-    age = min(age_s, KEEPALIVE_CARRY_MAX_S)
-    pos = tuple(float(x) for x in np.array(sp.pos) + (vel + 0.5 * acc * age) * age)
+    pos, vel = carry(np.array(sp.pos), vel, acc, age_s, KEEPALIVE_CARRY_MAX_S)
+    pos = tuple(float(x) for x in pos)
     if age_s >= KEEPALIVE_CARRY_MAX_S:
         stop = (0.0, 0.0, 0.0)
         return replace(sp, pos=pos, vel=stop, acc=stop if acc_given else sp.acc)
-    return replace(sp, pos=pos, vel=tuple(float(x) for x in vel + acc * age))
+    return replace(sp, pos=pos, vel=tuple(float(x) for x in vel))
 
 
 class VehicleLink(LinkWaits):

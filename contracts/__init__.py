@@ -2,8 +2,9 @@
 
 Numpy and the standard library only, so every package may import it: `fleet` (FleetState,
 FleetSetpoint, the Fleet protocol), `controller` (the Controller protocol), `frames` (ENU/NED,
-geodetic), `constants` (PX4's port layout, SITL home and custom_mode packing). Otherwise imports
-go one way: mission -> bridge; sim_vehicle imports neither (it is the other end of the wire).
+geodetic), `constants` (PX4's port layout, SITL home and custom_mode packing), `feedforward`
+(a setpoint carried along its feed-forward). Otherwise imports go one way: mission -> bridge;
+sim_vehicle imports neither (it is the other end of the wire).
 
 Imported first by `bridge`, `mission` and `sim_vehicle` (and the tests), for one setting that must
 precede numpy: OpenBLAS's own threads. Our matrices are small (a constraint solve, a rigidity

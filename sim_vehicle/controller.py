@@ -19,7 +19,9 @@ from sim_vehicle.physics import QuadFleet
 
 # Beyond this (m, m/s, m/s^2, rad, rad/s) a setpoint is garbage, and products of it could overflow to NaN.
 SETPOINT_ABS_MAX = 1e6
-STAMP_AGE_MAX_S = 0.5  # longest a stamped setpoint is carried forward along its feed-forward
+# Longest a stamped setpoint is carried along its feed-forward (contracts.feedforward.carry, in
+# sim_vehicle.kernels): a stream silent for longer has stalled, and its target must not run away.
+STAMP_AGE_MAX_S = 0.5
 
 
 @dataclass(frozen=True)

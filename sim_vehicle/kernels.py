@@ -17,7 +17,11 @@ import math
 import numpy as np
 from numba import njit
 
+from contracts.feedforward import carry
 from sim_vehicle.airframe import GRAVITY_MPS2   # a global: numba freezes it into the code
+
+# A stamped setpoint carried along its feed-forward, per axis (the helper bridge uses on arrays)
+_carry = njit(inline="always")(carry)
 
 
 @njit(cache=True, inline="always")
@@ -117,13 +121,6 @@ def controller_step(dt, t, pos, vel, acc, quat, omega, on_ground,
     yaw_t = np.empty(4)
     for i in range(n):
         airborne = not on_ground[i]
-        age = 0.0
-        if has_stamp:   # setpoint age, capped so a stale stream cannot run the target away
-            age = t - stamp[i]
-            if math.isnan(age) or age < 0.0:
-                age = 0.0
-            elif age > stamp_age_max:
-                age = stamp_age_max
         # position P with velocity feed-forward, per axis (NaN = not given)
         for k in range(3):
             pg = not math.isnan(sp_pos[i, k])
@@ -132,9 +129,9 @@ def controller_step(dt, t, pos, vel, acc, quat, omega, on_ground,
             vff = sp_vel[i, k] if vg else 0.0
             aff = sp_acc[i, k] if ag else 0.0
             psp = sp_pos[i, k] if pg else 0.0
-            if has_stamp:
-                psp = psp + (vff + 0.5 * aff * age) * age
-                vff = vff + aff * age if vg else 0.0
+            if has_stamp:   # its age capped at stamp_age_max: a stale stream cannot run the target away
+                psp, vc = _carry(psp, vff, aff, t - stamp[i], stamp_age_max)
+                vff = vc if vg else 0.0
             vel_sp[k] = kp_pos[k] * (psp - pos[i, k]) + vff if pg else vff
             vel_ctrl[k] = pg or vg or not ag
             acc_sp[k] = aff   # the velocity-loop part is added below, once vel_sp is clipped
