@@ -57,7 +57,9 @@ from typing import Protocol
 
 import numpy as np
 
-from bridge.link import LinkConfig, LinkError, LinkTimeout, MavConnection, Telemetry
+from bridge.errors import LinkError, LinkTimeout
+from bridge.link import LinkConfig, MavConnection
+from bridge.telemetry import Telemetry
 from bridge.tlog import TlogWriter
 from contracts.feedforward import carry
 from contracts.fleet import FleetSetpoint, FleetState

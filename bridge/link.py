@@ -23,7 +23,6 @@ import select
 import socket
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
@@ -33,8 +32,12 @@ os.environ.setdefault("MAVLINK20", "1")  # before mavutil picks its wire protoco
 from pymavlink import mavutil  # noqa: E402
 
 from bridge.autopilots import AutopilotStrategy, UnsupportedAutopilot, strategy_for  # noqa: E402
+from bridge.errors import CommandError, LinkError, LinkTimeout  # noqa: E402
+from bridge.stats import ClockRate, LinkStats, RoundTrip, SampleRing, SeqLossCounter, sample_from  # noqa: E402
 from bridge.statustext import StatusTexts  # noqa: E402
+from bridge.telemetry import Event, Telemetry  # noqa: E402
 from bridge.tlog import GCS_COMPID, GCS_SYSID, TlogWriter  # noqa: E402
+from bridge.wire import parse_datagram  # noqa: E402
 from contracts.feedforward import carry  # noqa: E402
 from contracts.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
 
@@ -44,106 +47,15 @@ mavlink = mavutil.mavlink
 
 # Shortest wall time a command or parameter round trip is given before it is resent.
 MIN_ROUND_TRIP_S = 0.1
-# Longest (wall s) the measured round trip and its back-off may make one attempt wait (RoundTrip).
-MAX_ROUND_TRIP_S = 3.0
 # TEMPORARILY_REJECTED commands are asked again after this (wall s), doubling up to the max.
 BUSY_BACKOFF_S = 0.5
 BUSY_BACKOFF_MAX_S = 4.0
 # How long a refused command waits for the vehicle's STATUSTEXT saying why (wall s).
 REASON_WAIT_S = 0.3
-# Samples further apart than this are not interpolated between (a gap in the telemetry).
-INTERP_MAX_GAP_S = 1.0
 # Longest a keepalive carries the last setpoint along its feed-forward (vehicle s): see _carried.
 KEEPALIVE_CARRY_MAX_S = 0.5
-_HISTORY = 4096  # samples kept per vehicle (80 s at 50 Hz): a coordinator lagging its vehicles still finds its instant
 _LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
 _NAN3 = (math.nan, math.nan, math.nan)
-
-
-class LinkError(RuntimeError):
-    """Base of every error raised by a vehicle link."""
-
-
-class CommandError(LinkError):
-    """A command (or parameter/mode request) failed; names the vehicle, command and result."""
-
-    def __init__(self, sysid: int, command: str, result: str, detail: str = ""):
-        self.sysid, self.command, self.result, self.detail = sysid, command, result, detail
-        msg = f"vehicle {sysid}: {command} failed: {result}"
-        super().__init__(msg + (f" ({detail})" if detail else ""))
-
-
-class LinkTimeout(LinkError):
-    """A state the caller waited for was not reached in time."""
-
-
-class SampleRing:
-    """The last `size` samples (vehicle clock, values...) in a numpy ring, searchable by clock.
-
-    Clocks are kept non-decreasing: a sample older than the newest (a reordered datagram) is
-    dropped, and a clock that jumps back by more than 1 s (a reboot) restarts the ring.
-    """
-
-    def __init__(self, width: int, size: int = _HISTORY):
-        self._buf = np.full((size, width + 1), np.nan)
-        self._n = 0
-        self.dropped = 0
-
-    def append(self, clock: float, values) -> None:
-        size = len(self._buf)
-        if self._n:
-            newest = self._buf[(self._n - 1) % size, 0]
-            if clock < newest - 1.0:
-                self._n = 0            # reboot: the old clock means nothing any more
-            elif clock < newest:
-                self.dropped += 1
-                return
-        row = self._buf[self._n % size]
-        row[0] = clock
-        row[1:] = values
-        self._n += 1
-
-    def at(self, clock: float) -> np.ndarray | None:
-        """The row at ``clock``: interpolated linearly between the rows around it when they are at
-        most INTERP_MAX_GAP_S apart, else the latest row at or before it (1 us slack); None before
-        the first. Each vehicle samples on its own ticks: the latest sample alone would skew the
-        positions of simultaneous vehicles by up to a telemetry period times their speed. The tlog
-        replay uses the same rule (mission.replay); it also sorts in the reordered samples this
-        ring drops, so on a reordering link the report sees slightly more than the coordinator."""
-        size, n, lim = len(self._buf), self._n, clock + 1e-6
-        if n == 0:
-            return None
-        if n <= size:
-            k = int(np.searchsorted(self._buf[:n, 0], lim, side="right")) - 1
-            if k < 0:
-                return None
-        else:
-            w = n % size               # oldest row; [0, w) holds the newest ones
-            if w and self._buf[0, 0] <= lim:
-                k = int(np.searchsorted(self._buf[:w, 0], lim, side="right")) - 1
-            else:
-                k = int(np.searchsorted(self._buf[w:, 0], lim, side="right")) - 1
-                if k < 0:
-                    return None
-                k += w
-        row = self._buf[k].copy()
-        if k == (n - 1) % size:
-            return row                 # the newest sample: nothing after it yet
-        nxt = self._buf[(k + 1) % size]
-        gap = nxt[0] - row[0]
-        if 0.0 < gap <= INTERP_MAX_GAP_S:
-            w_next = min(max((clock - row[0]) / gap, 0.0), 1.0)
-            row = row + w_next * (nxt - row)
-        return row
-
-
-def sample_from(pos_hist: SampleRing, att_hist: SampleRing, clock_s: float):
-    """(pos_enu, vel_enu, tilt, sample clock) at clock_s from a link's two rings."""
-    pos = pos_hist.at(clock_s)
-    if pos is None:
-        return np.full(3, np.nan), np.full(3, np.nan), math.nan, math.nan
-    att = att_hist.at(clock_s)
-    return ned_to_enu(pos[1:4]), ned_to_enu(pos[4:7]), (float(att[1]) if att is not None else math.nan), float(pos[0])
 
 
 def _tilt(roll: float, pitch: float) -> float:
@@ -217,133 +129,6 @@ class LinkConfig:
         for name in ("command_retries", "param_retries", "udp_rcvbuf_bytes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"LinkConfig.{name} must be >= 0, got {getattr(self, name)}")
-
-
-class ClockRate:
-    """A vehicle's clock against wall time: its rate (vehicle s per wall s, the sim speedup; 1 for
-    a real vehicle), measured over >= 2 s windows, and two estimates of its value now.
-
-    ``estimate`` extrapolates the latest message: never ahead of the vehicle, even when a
-    simulator runs behind its schedule (latency compensation leads setpoints by it).
-
-    ``estimate_fastest`` extrapolates the message that came through fastest in the last
-    ``window_s`` of wall time (the largest clock - rate * arrival). On a jittery link the latest
-    message is late by a random amount, so vehicles that share one clock (one sim process) get
-    estimates up to the jitter apart from ``estimate``, and a mission clock started from those
-    flies them that far apart in time (50 +/- 20 ms of jitter: 0.19 m of formation error at
-    5 m/s); the fastest frame is nearly the same for all of them. It runs ahead of a simulator
-    behind its schedule, so it only aligns mission time (LinkFleet.start_clock). A message later
-    than the fastest by more than ``stall_s`` (wall) means the clock fell back (a simulator
-    re-basing after a stall: sim_vehicle.server.MAX_LAG_S): the window restarts from it."""
-
-    def __init__(self, window_s: float = 0.5, stall_s: float = 0.1):
-        self.rate = 1.0
-        self.window_s, self.stall_s = window_s, stall_s
-        self._anchor = (math.nan, math.nan)      # (wall, clock) where the rate window starts
-        self._last = (math.nan, math.nan)        # (wall, clock) of the latest message
-        self._fastest: deque = deque()           # (wall, clock, key) with decreasing key
-
-    def restart(self, now: float, clock: float) -> None:
-        self._anchor = (now, clock)
-        self._fastest.clear()
-
-    def update(self, now: float, clock: float) -> None:
-        self._last = (now, clock)
-        wall0, clock0 = self._anchor
-        if not math.isfinite(wall0):
-            self._anchor = (now, clock)
-        elif now - wall0 >= 2.0:
-            rate = (clock - clock0) / (now - wall0)
-            if rate > 0:
-                new_rate = max(1.0, rate)   # never resend slower than keepalive_hz
-                if new_rate != self.rate:   # keys depend on the rate
-                    self._fastest = deque((w, c, c - new_rate * w) for w, c, _ in self._fastest)
-                self.rate = new_rate
-            self._anchor = (now, clock)
-        key = clock - self.rate * now
-        q = self._fastest
-        while q and now - q[0][0] > self.window_s:
-            q.popleft()
-        if q and q[0][2] - key > self.stall_s * self.rate:
-            q.clear()
-        while q and q[-1][2] <= key:
-            q.pop()
-        q.append((now, clock, key))
-
-    def estimate(self, now: float) -> float:
-        wall, clock = self._last
-        return clock + (now - wall) * self.rate
-
-    def estimate_fastest(self, now: float) -> float:
-        if not self._fastest:
-            return math.nan
-        return self._fastest[0][2] + self.rate * now
-
-
-class RoundTrip:
-    """How long this vehicle takes to answer, measured as TCP measures it (RFC 6298): a smoothed
-    round trip and its deviation from answers to requests sent once (Karn: an answer after a resend
-    may belong to either copy), and a back-off that doubles the wait after each unanswered attempt
-    and holds until the next clean sample.
-
-    Why: an answer's wall time is not the vehicle's clock. PX4's MAVLink receiver handles what it
-    gets in order and hands every SET_MESSAGE_INTERVAL to its main loop, waiting for it
-    (Mavlink::configure_stream_threadsafe), and a coordinator short of CPU reads its socket late:
-    on a loaded 2-core host (3 PX4 SITL at speed factor 3) answers were seen 0.2-7 s after their
-    request, where 1 s of vehicle time at the measured clock rate allowed 0.35 s. Every resend
-    that early is one more request queued on both sides, and the PARAM_REQUEST_READs behind them
-    timed out through all 8 attempts."""
-
-    def __init__(self):
-        self.srtt = math.nan
-        self.rttvar = math.nan
-        self.backoff = 1.0
-        self.samples = 0
-
-    def sample(self, rtt: float) -> None:
-        if not (math.isfinite(rtt) and rtt >= 0):
-            return
-        if self.samples == 0:
-            self.srtt, self.rttvar = rtt, rtt / 2
-        else:
-            self.rttvar = 0.75 * self.rttvar + 0.25 * abs(self.srtt - rtt)
-            self.srtt = 0.875 * self.srtt + 0.125 * rtt
-        self.samples += 1
-        self.backoff = 1.0
-
-    def timed_out(self) -> None:
-        self.backoff = min(2.0 * self.backoff, 64.0)
-
-    def timeout(self, floor_s: float) -> float:
-        """The wall time one attempt waits: at least floor_s (the vehicle-time rule), at least the
-        measured round trip plus four deviations, times the back-off, at most MAX_ROUND_TRIP_S
-        (never below floor_s)."""
-        rto = max(floor_s, self.srtt + 4.0 * self.rttvar) if self.samples else floor_s
-        return max(floor_s, min(rto * self.backoff, MAX_ROUND_TRIP_S))
-
-
-class SeqLossCounter:
-    """Frames lost on a link, from the MAVLink sequence number of each sending component. A frame
-    behind the last one (a jittery link reorders) is a late arrival of one counted lost when it
-    was skipped: it is taken back, and the sequence goes on from the newest frame."""
-
-    def __init__(self):
-        self.lost = 0
-        self._last: dict = {}
-
-    def count(self, source, seq: int) -> None:
-        last = self._last.get(source)
-        if last is None:
-            self._last[source] = seq
-            return
-        gap = (seq - last - 1) % 256
-        if gap == 255:
-            return                      # a duplicate of the newest frame
-        if gap < 128:
-            self.lost += gap
-            self._last[source] = seq
-        elif self.lost > 0:
-            self.lost -= 1
 
 
 class LinkWaits:
@@ -421,67 +206,6 @@ class LinkWaits:
         with self._cv:
             st = self.statustext.latest(since)
         return f"; vehicle said: {st.text!r}" if st is not None else ""
-
-
-@dataclass(frozen=True)
-class Telemetry:
-    """A snapshot of one vehicle. NaN = not heard yet. Local frame = the vehicle's own origin."""
-    sysid: int
-    autopilot: str
-    mode: str
-    armed: bool
-    landed_state: str
-    pos_ned: np.ndarray           # (3,) m, LOCAL_POSITION_NED
-    vel_ned: np.ndarray
-    pos_enu: np.ndarray           # (3,) m, the same in ENU
-    vel_enu: np.ndarray
-    roll: float                   # rad (NED body attitude)
-    pitch: float
-    yaw_ned: float                # rad, clockwise from north
-    tilt: float                   # rad, angle between body z and vertical
-    battery_v: float
-    battery_pct: float
-    gps_fix_type: int
-    global_lla: np.ndarray        # (3,) lat deg, lon deg, alt m AMSL (GLOBAL_POSITION_INT)
-    home_lla: np.ndarray          # (3,) HOME_POSITION
-    home_local_ned: np.ndarray    # (3,) HOME_POSITION x, y, z: home in the vehicle's local frame
-    clock_s: float                # vehicle clock, s since its boot (latest time_boot_ms)
-    pos_clock_s: float            # vehicle clock of the latest LOCAL_POSITION_NED
-    last_heard: float             # wall time.monotonic() of the last frame
-    lost: bool                    # no HEARTBEAT for heartbeat_timeout_s
-    # SYS_STATUS's MAV_SYS_STATUS_PREARM_CHECK: the autopilot's own pre-arm checks pass (what
-    # QGroundControl shows as "Ready To Fly"); None while the vehicle does not report it
-    prearm_ok: bool | None = None
-
-    @property
-    def finite(self) -> bool:
-        return bool(np.all(np.isfinite(self.pos_ned)) and np.all(np.isfinite(self.vel_ned))
-                    and math.isfinite(self.tilt))
-
-
-@dataclass
-class LinkStats:
-    received: int = 0
-    lost: int = 0                 # by sequence-number gaps
-    bad: int = 0                  # bad CRC / parse errors / bad signature attributed to this vehicle
-    sent: int = 0
-    setpoints: int = 0
-    keepalives: int = 0
-    command_retries: int = 0
-    command_failures: int = 0
-    max_setpoint_gap_s: float = 0.0   # wall gap between consecutive send_setpoint calls
-
-    def as_dict(self) -> dict:
-        return dict(self.__dict__)
-
-
-@dataclass(frozen=True)
-class Event:
-    t_wall: float                 # time.time()
-    clock_s: float                # vehicle clock at the event (NaN if unknown)
-    sysid: int
-    name: str                     # armed, disarmed, mode, lost, regained, landed, in_air, ...
-    detail: str = ""
 
 
 @dataclass
@@ -1103,25 +827,6 @@ _HANDLERS: dict[str, Callable[[VehicleLink, object], None]] = {
     "PARAM_VALUE": VehicleLink._on_param,
     "STATUSTEXT": VehicleLink._on_statustext,
 }
-
-
-def parse_datagram(mav, data: bytes) -> list | None:
-    """The frames of one UDP datagram; None if some of it was unusable (then counted as bad).
-
-    A datagram never continues in the next one, so an incomplete frame left at its end (junk
-    that looked like a header) is dropped instead of swallowing the next datagram's frames.
-    """
-    try:
-        msgs = mav.parse_buffer(data) or []
-    except Exception:  # robust_parsing makes this rare; never let it escape the receive loop
-        msgs = None
-    if mav.buf_len() > 0:
-        mav.buf = bytearray()
-        mav.buf_index = 0
-        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
-        if msgs is not None:
-            msgs.append(mavlink.MAVLink_bad_data(b"", "incomplete frame at the end of a datagram"))
-    return msgs
 
 
 class MavConnection:

@@ -41,10 +41,12 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from bridge.autopilots import AutopilotStrategy, UnsupportedAutopilot, strategy_for  # noqa: E402
 from bridge.statustext import StatusTexts  # noqa: E402
-from bridge.link import (ClockRate, CommandError, Event, LinkWaits, LinkConfig, LinkError, LinkStats,  # noqa: E402
-                         LinkTimeout, SampleRing, SeqLossCounter, Telemetry, _tilt, parse_datagram,
-                         prearm_from_sys_status, sample_from)
+from bridge.errors import CommandError, LinkError, LinkTimeout  # noqa: E402
+from bridge.link import LinkConfig, LinkWaits, _tilt, prearm_from_sys_status  # noqa: E402
+from bridge.stats import ClockRate, LinkStats, SampleRing, SeqLossCounter, sample_from  # noqa: E402
+from bridge.telemetry import Event, Telemetry  # noqa: E402
 from bridge.tlog import TlogWriter  # noqa: E402
+from bridge.wire import parse_datagram  # noqa: E402
 from contracts.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
 
 # MAVSDK logs every STATUSTEXT and discovery at debug/info level to stdout; keep warnings and errors

@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from bridge.link import LinkError
+from bridge.errors import LinkError
 from contracts.constants import PX4_BASE_PORT
 from mission.config import METHODS, ConfigError, Scenario, load_scenario
 

@@ -33,8 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from bridge.fault_proxy import FaultProxy, Impairment, Route
+from bridge.errors import LinkError
 from bridge.fleet import FleetError, LinkFleet, TakeOverRefused, open_links
-from bridge.link import LinkConfig, LinkError
+from bridge.link import LinkConfig
 from bridge.tlog import TlogWriter, direction_of, read_tlog
 from contracts.constants import PX4_LISTEN_OFFSET
 from contracts.fleet import FleetSetpoint

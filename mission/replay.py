@@ -10,7 +10,7 @@ where t0_i is that vehicle's clock at mission start. Each vehicle samples on its
 the latest sample instead would skew simultaneous positions by up to one telemetry period times the
 speed (10 cm at 5 m/s and 50 Hz, more on a lossy link) and show it as formation error. Across a gap
 longer than INTERP_MAX_GAP_S, and after the last sample, the latest sample is held. The live
-coordinator samples its telemetry by the same rule (bridge.link.SampleRing.at). Positions are moved into the common
+coordinator samples its telemetry by the same rule (bridge.stats.SampleRing.at). Positions are moved into the common
 ENU frame with each vehicle's local origin (``origins_enu``).
 """
 from __future__ import annotations
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from bridge.fleet import origin_from_global
-from bridge.link import INTERP_MAX_GAP_S
+from bridge.stats import INTERP_MAX_GAP_S
 from bridge.tlog import direction_of, read_tlog
 from contracts.frames import ned_to_enu
 from mission.report import write_json_atomic

@@ -15,8 +15,11 @@ from typing import TYPE_CHECKING, ClassVar
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridge.errors import CommandError
+
 if TYPE_CHECKING:  # the link imports the strategies; strategies only call back into it
-    from bridge.link import Telemetry, VehicleLink
+    from bridge.link import VehicleLink
+    from bridge.telemetry import Telemetry
 
 # SET_POSITION_TARGET_LOCAL_NED.type_mask bits (POSITION_TARGET_TYPEMASK): a set bit = ignore.
 _POS_BITS = 0b111
@@ -121,7 +124,6 @@ class AutopilotStrategy(ABC):
         A refused interval is not fatal (the vehicle may stream it anyway); the refusals are
         returned and recorded as link events.
         """
-        from bridge.link import CommandError  # the link module imports this one
         fast = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE)
         # global position only aligns frames and feeds ground stations: a few Hz is plenty
         medium = (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,)

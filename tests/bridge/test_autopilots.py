@@ -15,7 +15,8 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from bridge.autopilots import ArduCopterStrategy, PX4Strategy, UnsupportedAutopilot, strategy_for  # noqa: E402
 from bridge.fleet import origin_from_global  # noqa: E402
-from bridge.link import CommandError, LinkConfig, MavConnection  # noqa: E402
+from bridge.errors import CommandError  # noqa: E402
+from bridge.link import LinkConfig, MavConnection  # noqa: E402
 from contracts.constants import px4_custom_mode  # noqa: E402
 from contracts.frames import enu_to_ned, ned_offset_to_geodetic  # noqa: E402
 
@@ -380,7 +381,7 @@ def test_heartbeat_timeout_marks_lost_then_regained():
 
 
 def test_sample_ring_lookup_wraparound_reorder_and_reboot():
-    from bridge.link import SampleRing
+    from bridge.stats import SampleRing
     ring = SampleRing(1, size=8)
     assert ring.at(1.0) is None
     for k in range(20):                       # wraps: keeps k = 12..19, clocks 1.60 .. 1.95

@@ -9,7 +9,7 @@ import pytest
 from bridge.autopilots.ardupilot import ArduCopterStrategy
 from bridge.autopilots.px4 import PX4Strategy
 from bridge.fleet import LinkFleet, TakeOverRefused
-from bridge.link import CommandError, LinkTimeout
+from bridge.errors import CommandError, LinkTimeout
 
 
 class FakeLink:

@@ -128,7 +128,7 @@ class _ScriptedLink:
 
     def __init__(self, sysid, origin_pos):
         import threading
-        from bridge.link import LinkStats, SampleRing
+        from bridge.stats import LinkStats, SampleRing
         self.sysid, self.name, self.events, self.stats = sysid, f"vehicle {sysid}", [], LinkStats()
         self.pos_clock_s, self.lost = float("nan"), False
         self.battery_fraction = float("nan")   # no battery reported
@@ -149,7 +149,7 @@ class _ScriptedLink:
                 cv.notify_all()
 
     def sample_at(self, clock_s):
-        from bridge.link import sample_from
+        from bridge.stats import sample_from
         with self._lock:
             return sample_from(self._pos, self._att, clock_s)
 

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from bridge.link import CommandError, LinkConfig, MavConnection, connect, mavlink
+from bridge.errors import CommandError
+from bridge.link import LinkConfig, MavConnection, connect, mavlink
 from bridge.tlog import TlogWriter, direction_of, read_tlog, vehicle_of
 
 BACKENDS = ["pymavlink", "mavsdk"]

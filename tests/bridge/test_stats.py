@@ -3,7 +3,7 @@ import random
 
 import pytest
 
-from bridge.link import ClockRate, SeqLossCounter
+from bridge.stats import ClockRate, SeqLossCounter
 
 
 def feed(clock: ClockRate, speedup: float, latencies, period_s: float = 0.005, t_wall0: float = 100.0):
