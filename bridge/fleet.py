@@ -53,13 +53,13 @@ import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from typing import Protocol
 
 import numpy as np
 
 from bridge.errors import LinkError, LinkTimeout
-from bridge.link import LinkConfig, MavConnection
-from bridge.telemetry import Telemetry
+from bridge.link import MavConnection
+from bridge.linkapi import VehicleLinkApi
+from bridge.linkcore import LinkConfig
 from bridge.tlog import TlogWriter
 from contracts.feedforward import carry
 from contracts.fleet import FleetSetpoint, FleetState
@@ -71,34 +71,6 @@ from contracts.frames import geodetic_to_ned_offset, ned_to_enu
 MAX_LEAD_S = 0.25
 # take_over: above this over its local origin a vehicle without a landed state is in the air
 AIRBORNE_M = 0.5
-
-
-class VehicleLinkLike(Protocol):
-    """What the fleet needs from a link (bridge.link.VehicleLink, bridge.mavsdk_link.MavsdkLink)."""
-    sysid: int
-    name: str
-    events: list
-    stats: object
-
-    pos_clock_s: float   # vehicle clock of the latest position sample
-    lost: bool
-    battery_fraction: float   # remaining charge 0..1, NaN if not reported
-
-    def telemetry(self) -> Telemetry: ...
-    def clock_now(self) -> float: ...
-    def clock_aligned_now(self) -> float: ...
-    def sample_at(self, clock_s: float) -> tuple[np.ndarray, np.ndarray, float, float]: ...
-    def add_listener(self, cv: threading.Condition) -> None: ...
-    def wait_heartbeat(self, timeout_s: float): ...
-    def wait_until(self, pred, timeout_s: float, what: str) -> Telemetry: ...
-    def request_streams(self, rate_hz: float | None = None) -> list[str]: ...
-    def send_setpoint(self, pos_enu=None, vel_enu=None, acc_enu=None, yaw=None) -> None: ...
-    def engage(self, takeoff_alt_m: float, timeout_s: float = 30.0) -> None: ...
-    def arm(self, timeout_s: float = 5.0) -> None: ...
-    def land(self) -> None: ...
-    def hold_here(self) -> None: ...
-    def reset_setpoint_gap(self) -> None: ...
-    def note(self, name: str, detail: str = "") -> None: ...
 
 
 class FleetError(LinkError):
@@ -178,7 +150,7 @@ def open_links(endpoints: Sequence[str], count: int, *, backend: str = "pymavlin
 class LinkFleet:
     """Fleet over vehicle links (see the module doc for frames, time and health)."""
 
-    def __init__(self, links: Sequence[VehicleLinkLike], *, spawn_enu: np.ndarray | None = None,
+    def __init__(self, links: Sequence[VehicleLinkApi], *, spawn_enu: np.ndarray | None = None,
                  home_lla: Sequence[float] | None = None, stale_s: float = 1.0,
                  progress_timeout_s: float = 10.0, use_acc: bool = True, max_lag_s: float = 0.25):
         if not links:
@@ -284,7 +256,7 @@ class LinkFleet:
                 return
             if now - start > timeout_s:
                 raise LinkTimeout(f"not ready within {timeout_s:g} s: " + "; ".join(
-                    f"{self.links[i].name} waits for {w}{self.links[i]._last_text()}"
+                    f"{self.links[i].name} waits for {w}{self.links[i].last_text()}"
                     for i, w in waiting.items() if w is not None))
             with self._cv:
                 self._cv.wait(0.1)

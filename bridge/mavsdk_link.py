@@ -1,21 +1,23 @@
-"""A vehicle link backed by MAVSDK 4.x (the native ctypes binding, asyncio API).
+"""A vehicle link backed by MAVSDK 4.x (the native ctypes binding, asyncio API): the MAVSDK
+transport of the link core.
 
-The same interface as ``bridge.link.VehicleLink`` (telemetry snapshot, sample_at, arm, disarm,
-takeoff, land, hold, start/stop offboard, engage, send_setpoint in the vehicle's local frame in
-ENU), so ``bridge.fleet.LinkFleet`` and the integration tests run over either backend.
+The same contract as ``bridge.link.VehicleLink`` (bridge.linkapi.VehicleLinkApi; none of its
+capabilities), so ``bridge.fleet.LinkFleet``, mission.live and the integration tests run over
+either backend; everything but the transport is bridge.linkcore.LinkCore's.
 
 MAVSDK's asyncio loop runs in a background thread; every public method is synchronous and waits
 for its coroutine. MAVSDK does the control path (actions, offboard with its 20 Hz setpoint
-resend, takeoff altitude) and the telemetry plugin supplies position, velocity, attitude, armed,
-landed state, battery, GPS and home.
+resend, takeoff altitude) and the telemetry plugin supplies position, velocity,
+attitude, landed state, battery, GPS and home.
 
 The UDP socket is ours, not MAVSDK's: MAVSDK runs on a ``raw://`` connection and we pass it every
 datagram and send every frame it emits. That tap is what lets this backend write the same tlog as
-the pymavlink link (every frame in and out) and keep the same link statistics, and it supplies the
-two things MAVSDK's telemetry API does not expose: the vehicle's clock (time_boot_ms, which
-stamps the position samples) and the flight mode name in the dialect's own terms (GUIDED vs
-OFFBOARD) via the autopilot strategy. Supported URLs: udpin:HOST:PORT and udpout:HOST:PORT.
-MAVLink signing is not available on this backend.
+the pymavlink link (every frame in and out) and keep the same link statistics, and it feeds the
+core what MAVSDK's telemetry API does not expose: the vehicle's clock (time_boot_ms, which stamps
+the position samples), the HEARTBEAT (armed, loss, and the flight mode name in the dialect's own
+terms, GUIDED vs OFFBOARD, via the autopilot strategy), STATUSTEXT, the pre-arm bit and home in
+the local frame. Supported URLs: udpin:HOST:PORT and udpout:HOST:PORT. MAVLink signing is not
+available on this backend.
 """
 from __future__ import annotations
 
@@ -39,15 +41,11 @@ from mavsdk.asyncio.plugins.offboard import (AccelerationNed, OffboardAsync, Off
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from bridge.autopilots import AutopilotStrategy, UnsupportedAutopilot, strategy_for  # noqa: E402
-from bridge.statustext import StatusTexts  # noqa: E402
+from bridge.autopilots import AutopilotStrategy  # noqa: E402
 from bridge.errors import CommandError, LinkError, LinkTimeout  # noqa: E402
-from bridge.link import LinkConfig, LinkWaits, _tilt, prearm_from_sys_status  # noqa: E402
-from bridge.stats import ClockRate, LinkStats, SampleRing, SeqLossCounter, sample_from  # noqa: E402
-from bridge.telemetry import Event, Telemetry  # noqa: E402
+from bridge.linkcore import LinkConfig, LinkCore, Setpoint  # noqa: E402
 from bridge.tlog import TlogWriter  # noqa: E402
 from bridge.wire import parse_datagram  # noqa: E402
-from contracts.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned  # noqa: E402
 
 # MAVSDK logs every STATUSTEXT and discovery at debug/info level to stdout; keep warnings and errors
 # except its note that we subscribe to raw bytes before adding the raw connection (on purpose).
@@ -56,7 +54,6 @@ log_subscribe(lambda level, message, file, line: level < LogLevel.WARN or "No ra
 # MAVSDK result names -> the MAV_RESULT-style names the pymavlink link reports
 _RESULTS = {"COMMAND_DENIED": "DENIED", "COMMAND_DENIED_NOT_LANDED": "DENIED",
             "COMMAND_DENIED_LANDED_STATE_UNKNOWN": "DENIED", "BUSY": "TEMPORARILY_REJECTED"}
-_LANDED = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
 
 
 def parse_udp_url(url: str) -> tuple[str, tuple[str, int]]:
@@ -69,7 +66,7 @@ def parse_udp_url(url: str) -> tuple[str, tuple[str, int]]:
     return kind, (host, int(port))
 
 
-class MavsdkLink(LinkWaits):
+class MavsdkLink(LinkCore):
     """One vehicle over MAVSDK (see the module doc)."""
 
     backend = "mavsdk"
@@ -78,7 +75,8 @@ class MavsdkLink(LinkWaits):
                  timeout_s: float = 15.0):
         if cfg.signing_key is not None:
             raise LinkError("MAVLink signing is not available on the mavsdk backend (use pymavlink)")
-        self.url, self.cfg, self.tlog = url, cfg, tlog
+        super().__init__(cfg, 0, f"vehicle ? on {url}")
+        self.url, self.tlog = url, tlog
         kind, addr = parse_udp_url(url)
         self._udpin = kind == "udpin"
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -90,35 +88,8 @@ class MavsdkLink(LinkWaits):
             self._sock.bind(("0.0.0.0", 0))
             self._peer = addr
         self._sock.setblocking(False)
-        self.sysid = 0
-        self.name = f"vehicle ? on {url}"
-        self.stats = LinkStats()
-        self.events: list[Event] = []
-        self.statustext = StatusTexts()
-        self.strategy: AutopilotStrategy | None = None
-        self.strategy_error: UnsupportedAutopilot | None = None
-        self._cv = threading.Condition()
-        self._listeners: list[threading.Condition] = []
         self._parser = mavlink.MAVLink(None)
         self._parser.robust_parsing = True
-        self._seq = SeqLossCounter()
-        self._pos_hist = SampleRing(6)
-        self._att_hist = SampleRing(1)
-        # cache
-        self._mode, self._armed, self._landed = "UNKNOWN", False, "UNDEFINED"
-        self._pos_ned, self._vel_ned = np.full(3, np.nan), np.full(3, np.nan)
-        self._att = (math.nan, math.nan, math.nan)
-        self._batt = (math.nan, math.nan)
-        self._fix = 0
-        self._prearm: bool | None = None
-        self._global, self._home = np.full(3, np.nan), np.full(3, np.nan)
-        self._home_local = np.full(3, np.nan)
-        self._clock = self._pos_clock = self._last_heard = self._last_hb = math.nan
-        self._rate = ClockRate()
-        self._lost = False
-        self._has_sp = False
-        self._sp_stream_clock0 = math.nan
-        self._sp_user_wall = math.nan
         self._running = True
         self._tasks: list[asyncio.Task] = []
 
@@ -172,7 +143,7 @@ class MavsdkLink(LinkWaits):
                 self.note("stream_refused", f"{setter.__name__}: {e}")
         subs: list[tuple[Callable, Callable]] = [
             (t.subscribe_position_velocity_ned, self._on_pv), (t.subscribe_attitude_euler, self._on_att),
-            (t.subscribe_armed, self._on_armed), (t.subscribe_landed_state, self._on_landed),
+            (t.subscribe_landed_state, self._set_landed),
             (t.subscribe_battery, self._on_battery), (t.subscribe_gps_info, self._on_gps),
             (t.subscribe_position, self._on_position), (t.subscribe_home, self._on_home)]
         for sub, cb in subs:
@@ -184,12 +155,7 @@ class MavsdkLink(LinkWaits):
                 cb(item)
                 self._cv.notify_all()
             if cb == self._on_pv:  # what fleet waiters wait for
-                self._notify()
-
-    def _notify(self):
-        for cv in self._listeners:
-            with cv:
-                cv.notify_all()
+                self._notify_listeners()
 
     # ------------------------------------------------------------------ the UDP tap
     def _tx(self, data: bytes) -> None:
@@ -251,84 +217,31 @@ class MavsdkLink(LinkWaits):
                 self._cv.notify_all()
 
     def _tap_one(self, m) -> None:
-        self.stats.received += 1
-        self._seq.count((m.get_srcSystem(), m.get_srcComponent()), m.get_seq())
-        self.stats.lost = self._seq.lost
-        self._last_heard = time.monotonic()
+        """What the core takes from the wire itself (MAVSDK's telemetry has the rest)."""
+        self._frame(m, time.monotonic())
         mtype = m.get_type()
-        tb = getattr(m, "time_boot_ms", None)
-        if tb is not None:
-            self._clock = tb * 1e-3
-            self._rate.update(self._last_heard, self._clock)
         if mtype == "LOCAL_POSITION_NED":
-            self._pos_clock = tb * 1e-3
-        elif mtype == "HEARTBEAT" and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
-            self._last_hb = time.monotonic()
-            if not self.sysid:
+            self._pos_clock = m.time_boot_ms * 1e-3   # stamps the position MAVSDK reports next
+        elif mtype == "HEARTBEAT":
+            if not self.sysid and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
                 self.sysid = m.get_srcSystem()  # before MAVSDK reports it, so events name the vehicle
-            if self._lost:
-                self._lost = False
-                self._event("regained")
-            if self.strategy is None and self.strategy_error is None:
-                try:
-                    self.strategy = strategy_for(m.autopilot, m.get_srcSystem())
-                    self._event("heartbeat", self.strategy.name)
-                except UnsupportedAutopilot as e:
-                    self.strategy_error = e
-            if self.strategy is not None:
-                mode = self.strategy.decode_mode(m.base_mode, m.custom_mode)
-                if mode != self._mode:
-                    self._mode = mode
-                    self._event("mode", mode)
+            self._on_heartbeat(m)
         elif mtype == "STATUSTEXT":
-            self.statustext.add(time.monotonic(), m.severity, m.text, getattr(m, "id", 0), getattr(m, "chunk_seq", 0))
+            self._on_statustext(m)
         elif mtype == "SYS_STATUS":
-            self._prearm = prearm_from_sys_status(m, self.strategy)
+            self._on_prearm(m)
         elif mtype == "HOME_POSITION":
             self._home_local = np.array([m.x, m.y, m.z], dtype=float)
 
-    def _check_lost(self, now: float) -> None:
-        with self._cv:
-            if not self._lost and math.isfinite(self._last_hb) and now - self._last_hb > self.cfg.heartbeat_timeout_s:
-                self._lost = True
-                self._event("lost", f"no HEARTBEAT for {now - self._last_hb:.1f} s")
-                self._cv.notify_all()
-        if self._lost:
-            self._notify()
-
     # ------------------------------------------------------------------ telemetry callbacks (under _cv)
-    def _event(self, name: str, detail: str = "") -> None:
-        self.events.append(Event(time.time(), self._clock, self.sysid, name, detail))
-
-    def note(self, name: str, detail: str = "") -> None:
-        with self._cv:
-            self._event(name, detail)
-
     def _on_pv(self, pv) -> None:
         p, v = pv.position, pv.velocity
-        self._pos_ned = np.array([p.north_m, p.east_m, p.down_m], dtype=float)
-        self._vel_ned = np.array([v.north_m_s, v.east_m_s, v.down_m_s], dtype=float)
         # stamped with the clock of the LOCAL_POSITION_NED the tap just passed to MAVSDK
-        if math.isfinite(self._pos_clock):
-            self._pos_hist.append(self._pos_clock, (*self._pos_ned, *self._vel_ned))
+        self._set_position(self._pos_clock, (p.north_m, p.east_m, p.down_m), (v.north_m_s, v.east_m_s, v.down_m_s))
 
     def _on_att(self, e) -> None:
-        roll, pitch, yaw = (math.radians(e.roll_deg), math.radians(e.pitch_deg), math.radians(e.yaw_deg))
-        self._att = (roll, pitch, yaw)
         clock = e.timestamp_us * 1e-6 if e.timestamp_us else self._clock
-        if math.isfinite(clock):
-            self._att_hist.append(clock, (_tilt(roll, pitch),))
-
-    def _on_armed(self, armed: bool) -> None:
-        if bool(armed) != self._armed:
-            self._armed = bool(armed)
-            self._event("armed" if armed else "disarmed")
-
-    def _on_landed(self, state) -> None:
-        landed = _LANDED.get(int(state), "UNDEFINED")
-        if landed != self._landed:
-            self._landed = landed
-            self._event({"ON_GROUND": "landed", "IN_AIR": "in_air"}.get(landed, landed.lower()))
+        self._set_attitude(clock, math.radians(e.roll_deg), math.radians(e.pitch_deg), math.radians(e.yaw_deg))
 
     def _on_battery(self, b) -> None:
         self._batt = (b.voltage_v, b.remaining_percent)
@@ -342,31 +255,10 @@ class MavsdkLink(LinkWaits):
     def _on_home(self, h) -> None:
         self._home = np.array([h.latitude_deg, h.longitude_deg, h.absolute_altitude_m], dtype=float)
 
-    # ------------------------------------------------------------------ state (same as VehicleLink)
+    # ------------------------------------------------------------------ transport
     @property
     def endpoint_url(self) -> str:
         return self.url
-
-    def add_listener(self, cv: threading.Condition) -> None:
-        self._listeners.append(cv)
-
-    def telemetry(self) -> Telemetry:
-        with self._cv:
-            roll, pitch, yaw = self._att
-            return Telemetry(
-                sysid=self.sysid, autopilot=self.strategy.name if self.strategy else "unknown",
-                mode=self._mode, armed=self._armed, landed_state=self._landed,
-                pos_ned=self._pos_ned.copy(), vel_ned=self._vel_ned.copy(),
-                pos_enu=ned_to_enu(self._pos_ned), vel_enu=ned_to_enu(self._vel_ned),
-                roll=roll, pitch=pitch, yaw_ned=yaw, tilt=_tilt(roll, pitch),
-                battery_v=self._batt[0], battery_pct=self._batt[1], gps_fix_type=self._fix,
-                global_lla=self._global.copy(), home_lla=self._home.copy(),
-                home_local_ned=self._home_local.copy(), clock_s=self._clock, pos_clock_s=self._pos_clock,
-                last_heard=self._last_heard, lost=self._lost, prearm_ok=self._prearm)
-
-    def sample_at(self, clock_s: float):
-        with self._cv:
-            return sample_from(self._pos_hist, self._att_hist, clock_s)
 
     def request_streams(self, rate_hz: float | None = None) -> list[str]:
         """Rates were set when the link opened; a different rate is asked through MAVSDK."""
@@ -381,10 +273,6 @@ class MavsdkLink(LinkWaits):
                 self.note("stream_refused", refused[-1])
         return refused
 
-    @property
-    def streaming(self) -> bool:
-        return self._has_sp
-
     # ------------------------------------------------------------------ actions
     def _act(self, what: str, coro_fn, timeout_s: float = 15.0) -> None:
         started = time.monotonic()
@@ -394,7 +282,7 @@ class MavsdkLink(LinkWaits):
             self.stats.command_failures += 1
             raw = getattr(e.result, "name", str(e.result))
             raise CommandError(self.sysid, what, _RESULTS.get(raw, raw),
-                               f"MAVSDK {raw}{self._last_text(started)}") from None
+                               f"MAVSDK {raw}{self.last_text(started)}") from None
         except LinkTimeout:
             self.stats.command_failures += 1
             raise CommandError(self.sysid, what, "TIMEOUT", f"MAVSDK gave no result within {timeout_s:g} s") from None
@@ -407,24 +295,26 @@ class MavsdkLink(LinkWaits):
         self._act("disarm", self._action.kill if force else self._action.disarm)
         self.wait_until(lambda t: not t.armed, timeout_s, "disarmed")
 
-    def takeoff(self, alt_m: float) -> None:
-        if not (math.isfinite(alt_m) and alt_m > 0):
-            raise ValueError(f"{self.name}: takeoff altitude must be a positive number, got {alt_m!r}")
+    def _takeoff(self, strategy: AutopilotStrategy, alt_m: float) -> None:
         self._act("set takeoff altitude", lambda: self._action.set_takeoff_altitude(float(alt_m)))
         self._act("takeoff", self._action.takeoff)
 
     def land(self) -> None:
-        self._stop_sp()
+        self.commanded_mode = self._require_strategy().land_mode
+        self.stop_streaming()
         self._act("land", self._action.land)
 
     def hold(self, timeout_s: float = 5.0) -> None:
-        self._stop_sp()
+        self.commanded_mode = self._require_strategy().hold_mode
+        self.stop_streaming()
         self._act("hold", self._action.hold)
 
-    def start_offboard(self, timeout_s: float = 10.0) -> None:
-        if not self._has_sp:
+    def enter_offboard(self, timeout_s: float = 10.0) -> None:
+        """MAVSDK's offboard start (PX4: OFFBOARD, ArduPilot: GUIDED). The plugin wants a setpoint
+        first, and resends the last one by itself from then on: the current position if nothing
+        streams yet."""
+        if not self.streaming:
             self.hold_here()
-        self.wait_setpoint_stream(1.0, timeout_s)
         # MAVSDK stops resending (and start() says NO_SETPOINT_SET) once a heartbeat shows the
         # vehicle outside offboard more than 3 s after the plugin last started: set it again first.
         for attempt in range(3):
@@ -435,61 +325,19 @@ class MavsdkLink(LinkWaits):
             except CommandError as e:
                 if "NO_SETPOINT_SET" not in str(e) or attempt == 2:
                     raise
-        strategy = self.wait_heartbeat(timeout_s)
+        strategy = self._require_strategy()
         self.wait_until(lambda t: t.mode == strategy.offboard_mode, timeout_s, f"mode {strategy.offboard_mode}")
 
     def stop_offboard(self, timeout_s: float = 5.0) -> None:
         self._act("offboard stop", self._offboard.stop)
-        self._has_sp = False
-
-    def engage(self, takeoff_alt_m: float, timeout_s: float = 30.0) -> None:
-        """PX4: stream the current position, arm on the ground, OFFBOARD (the setpoints lift it).
-        ArduPilot: GUIDED (MAVSDK's offboard start), arm, take off to takeoff_alt_m, hold there."""
-        strategy = self.wait_heartbeat(timeout_s)
-        if strategy.autopilot_id == mavlink.MAV_AUTOPILOT_PX4:
-            self.hold_here()
-            self.wait_setpoint_stream(1.0, timeout_s)
-            if not self.telemetry().armed:
-                self.arm()
-            self.start_offboard(timeout_s)
-            return
-        self.hold_here()
-        self.start_offboard(timeout_s)
-        if not self.telemetry().armed:
-            self.arm()
-        here = self.telemetry().pos_enu
-        z0 = here[2]
-        # MAVSDK keeps resending the last setpoint: make it the take-off point, not the ground
-        self.send_setpoint(pos_enu=here + [0.0, 0.0, takeoff_alt_m])
-        self.takeoff(takeoff_alt_m)
-        self.wait_until(lambda t: t.pos_enu[2] - z0 >= 0.9 * takeoff_alt_m, timeout_s,
-                        f"take-off to {takeoff_alt_m:.1f} m")
-        self.hold_here()
-
-    def _stop_sp(self) -> None:
-        with self._cv:
-            self._has_sp = False
-            self._sp_user_wall = math.nan
+        self.stop_streaming()
 
     # ------------------------------------------------------------------ setpoints
-    def send_setpoint(self, pos_enu=None, vel_enu=None, acc_enu=None, yaw: float | None = None) -> None:
-        """Setpoint in the vehicle's local frame, ENU; MAVSDK resends the last one at 20 Hz."""
-        strategy = self.wait_heartbeat(5.0)
-        ned = []
-        for label, v in (("pos_enu", pos_enu), ("vel_enu", vel_enu), ("acc_enu", acc_enu)):
-            if v is None:
-                ned.append(None)
-                continue
-            a = np.asarray(v, dtype=float)
-            if a.shape != (3,) or not np.all(np.isfinite(a)):
-                raise ValueError(f"{self.name}: setpoint {label} must be 3 finite numbers, got {v!r}")
-            ned.append([float(x) for x in enu_to_ned(a)])
-        if yaw is not None and not math.isfinite(yaw):
-            raise ValueError(f"{self.name}: setpoint yaw must be finite, got {yaw!r}")
-        pos, vel, acc = ned
-        strategy.type_mask(pos is not None, vel is not None, acc is not None, yaw is not None)  # validates
-        if yaw is not None:
-            yaw_deg = math.degrees(float(yaw_enu_to_ned(yaw)))
+    def _transmit_setpoint(self, sp: Setpoint, yaw_given: bool) -> None:
+        """Through the offboard plugin, which resends the last one at 20 Hz."""
+        pos, vel, acc = (list(v) if math.isfinite(v[0]) else None for v in (sp.pos, sp.vel, sp.acc))
+        if yaw_given:
+            yaw_deg = math.degrees(sp.yaw)
         else:  # MAVSDK always sends a yaw: keep the current heading
             y = self.telemetry().yaw_ned
             yaw_deg = math.degrees(y) if math.isfinite(y) else 0.0
@@ -510,33 +358,11 @@ class MavsdkLink(LinkWaits):
         else:
             def make():
                 return off.set_acceleration_ned(AccelerationNed(*acc))
-        now = time.monotonic()
         self._last_sp = make
-        with self._cv:
-            if not self._has_sp:
-                self._sp_stream_clock0 = self._clock
-            elif math.isfinite(self._sp_user_wall):
-                self.stats.max_setpoint_gap_s = max(self.stats.max_setpoint_gap_s, now - self._sp_user_wall)
-            self._has_sp = True
-            self._sp_user_wall = now
-        self.stats.setpoints += 1
         try:
             self._run(make(), 5.0)
         except OffboardError as e:
             raise CommandError(self.sysid, "offboard setpoint", getattr(e.result, "name", str(e))) from None
-
-    def stop_streaming(self) -> None:
-        self._stop_sp()
-
-    def wait_setpoint_stream(self, vehicle_s: float, timeout_s: float) -> None:
-        with self._cv:
-            if not self._has_sp:
-                raise LinkError(f"{self.name}: no setpoint stream running")
-            if not math.isfinite(self._sp_stream_clock0):
-                self._sp_stream_clock0 = self._clock
-        self.wait_until(lambda t: math.isfinite(self._sp_stream_clock0)
-                        and t.clock_s - self._sp_stream_clock0 >= vehicle_s,
-                        timeout_s, f"{vehicle_s:g} s of setpoint streaming")
 
     # ------------------------------------------------------------------ teardown
     def close(self) -> None:

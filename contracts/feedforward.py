@@ -6,7 +6,7 @@ caller's argument, with the caller's reason):
 - bridge.fleet (latency compensation, MAX_LEAD_S): a setpoint for mission time t reaches a vehicle
   already further on its clock; only the position is moved (the velocity moved by the acceleration
   too could pass the coordinator's speed cap);
-- bridge.link (keepalives, KEEPALIVE_CARRY_MAX_S): the last setpoint resent by a link while the
+- bridge.linkcore (keepalives, KEEPALIVE_CARRY_MAX_S): the last setpoint resent by a link while the
   coordinator is silent; past the cap the vehicle is held, not flown on;
 - sim_vehicle.kernels (stamped setpoints, sim_vehicle.controller.STAMP_AGE_MAX_S): the simulated
   controller between two setpoints of a 20-50 Hz stream, compiled by numba.

@@ -35,7 +35,8 @@ import numpy as np
 from bridge.fault_proxy import FaultProxy, Impairment, Route
 from bridge.errors import LinkError
 from bridge.fleet import FleetError, LinkFleet, TakeOverRefused, open_links
-from bridge.link import LinkConfig
+from bridge.linkapi import MODES_BY_NAME, PARAMS
+from bridge.linkcore import LinkConfig
 from bridge.tlog import TlogWriter, direction_of, read_tlog
 from contracts.constants import PX4_LISTEN_OFFSET
 from contracts.fleet import FleetSetpoint
@@ -101,7 +102,7 @@ def _apply_onboard_limits(fleet: LinkFleet, scenario: Scenario) -> None:
     autopilot never clips a reference the coordinator already made feasible."""
     xy, up, dn = scenario.limits.onboard_velocity_limits()
     for link in fleet.links:
-        if not hasattr(link, "set_param"):  # the MAVSDK link has no parameter access
+        if PARAMS not in link.capabilities:
             link.note("params_skipped", "onboard velocity limits left at the autopilot's values")
             continue
         for name, value in link.strategy.velocity_limit_params(xy, up, dn).items():
@@ -116,7 +117,7 @@ def _apply_fence(fleet: LinkFleet, scenario: Scenario) -> None:
         return
     alt, dist = fence.onboard_limits(fleet.origins_enu)
     for i, link in enumerate(fleet.links):
-        if not hasattr(link, "set_param"):  # the MAVSDK link has no parameter access
+        if PARAMS not in link.capabilities:
             link.note("params_skipped", "onboard geofence not set: the coordinator's clamp only")
             continue
         params = link.strategy.fence_params(float(alt[i]), float(dist[i]), fence.action)
@@ -129,7 +130,7 @@ def _apply_coordinator_loss(fleet: LinkFleet, scenario: Scenario) -> None:
     """Set what each vehicle does by itself once the coordinator is gone (failsafe.coordinator_lost)."""
     action = scenario.failsafe.coordinator_lost
     for link in fleet.links:
-        if not hasattr(link, "set_param"):  # the MAVSDK link has no parameter access
+        if PARAMS not in link.capabilities:
             link.note("params_skipped", f"coordinator-loss action ({action}) left at the autopilot's")
             continue
         params = link.strategy.coordinator_loss_params(action)
@@ -168,7 +169,7 @@ def _hold_instead(link, land_error: Exception) -> str:
     """Where LAND failed: the autopilot's hold, else its RTL (said on stderr); returns what was done."""
     strategy = link.strategy
     tries = [(strategy.hold_mode, link.hold)]
-    if hasattr(link, "set_mode"):   # the MAVSDK link has hold() but no mode by name
+    if MODES_BY_NAME in link.capabilities:   # MAVSDK: hold() and land(), no mode by name
         tries.append((strategy.rtl_mode, lambda: link.set_mode(strategy.rtl_mode)))
     error = land_error
     for mode, switch in tries:

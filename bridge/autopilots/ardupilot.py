@@ -11,6 +11,7 @@ from bridge.autopilots.base import AutopilotStrategy
 
 if TYPE_CHECKING:
     from bridge.link import VehicleLink
+    from bridge.linkapi import VehicleLinkApi
 
 _COPTER_MODES: dict[int, str] = dict(mavutil.mode_mapping_acm)
 _COPTER_NUMBERS = {name: num for num, name in _COPTER_MODES.items()}
@@ -101,15 +102,21 @@ class ArduCopterStrategy(AutopilotStrategy):
                      confirmed=lambda: (link.telemetry().landed_state in ("TAKEOFF", "IN_AIR")
                                         or link.telemetry().pos_enu[2] - z0 > 0.2 * alt_m))
 
-    def start_offboard(self, link: "VehicleLink", timeout_s: float) -> None:
-        link.set_mode(self.offboard_mode, timeout_s)
+    def start_offboard(self, link: "VehicleLinkApi", timeout_s: float) -> None:
+        link.enter_offboard(timeout_s)
 
-    def engage(self, link: "VehicleLink", takeoff_alt_m: float, timeout_s: float) -> None:
-        """GUIDED, arm, NAV_TAKEOFF to takeoff_alt_m, wait for it, then hold there by setpoint."""
-        link.set_mode(self.offboard_mode, timeout_s)
+    def engage(self, link: "VehicleLinkApi", takeoff_alt_m: float, timeout_s: float) -> None:
+        """GUIDED, arm, NAV_TAKEOFF to takeoff_alt_m, wait for it, then hold there by setpoint.
+
+        A link already streaming a setpoint (MAVSDK's offboard plugin needs one to enter GUIDED,
+        and resends the last one by itself) streams the take-off point from then on, not the
+        ground it would pull the vehicle back to."""
+        link.enter_offboard(timeout_s)
         if not link.telemetry().armed:
             link.arm()
-        self.takeoff(link, takeoff_alt_m)
+        if link.streaming:
+            link.send_setpoint(pos_enu=link.telemetry().pos_enu + [0.0, 0.0, takeoff_alt_m])
+        link.takeoff(takeoff_alt_m)
         z0 = link.telemetry().pos_enu[2]
         link.wait_until(lambda t: t.pos_enu[2] - z0 >= self.takeoff_tolerance * takeoff_alt_m,
                         timeout_s, f"take-off to {takeoff_alt_m:.1f} m")

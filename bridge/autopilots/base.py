@@ -4,8 +4,11 @@ A strategy knows how a dialect encodes flight modes and parameters, which
 SET_POSITION_TARGET_LOCAL_NED type_masks it accepts, how it wants telemetry streams requested,
 when a vehicle counts as ready (position fix), and the command sequences that take a vehicle
 from the ground to external setpoint control. It talks to the vehicle only through the link's
-public methods (``command``, ``set_mode``, ``set_param``, ``send_setpoint``, ``wait_until`` ...),
-so the same strategy serves any transport.
+public methods. The sequences (``engage``, ``start_offboard``) use bridge.linkapi.VehicleLinkApi
+alone (``arm``, ``takeoff``, ``enter_offboard``, ``send_setpoint``, ``wait_until`` ...), so the
+same strategy serves either transport; the wire-level pieces (``takeoff``'s NAV_TAKEOFF,
+``request_streams``) are what the pymavlink transport calls them for (bridge.link.VehicleLink,
+capabilities COMMANDS and PARAMS); MAVSDK does those itself.
 """
 from __future__ import annotations
 
@@ -17,8 +20,9 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.errors import CommandError
 
-if TYPE_CHECKING:  # the link imports the strategies; strategies only call back into it
+if TYPE_CHECKING:  # the links import the strategies; strategies only call back into them
     from bridge.link import VehicleLink
+    from bridge.linkapi import VehicleLinkApi
     from bridge.telemetry import Telemetry
 
 # SET_POSITION_TARGET_LOCAL_NED.type_mask bits (POSITION_TARGET_TYPEMASK): a set bit = ignore.
@@ -170,12 +174,13 @@ class AutopilotStrategy(ABC):
     # ---- sequences -----------------------------------------------------------------------
     @abstractmethod
     def takeoff(self, link: "VehicleLink", alt_m: float) -> None:
-        """Command a take-off to alt_m above the ground (vehicle armed, in the right mode)."""
+        """Command a take-off to alt_m above the ground (vehicle armed, in the right mode): the
+        dialect's NAV_TAKEOFF, for the pymavlink transport's ``takeoff``."""
 
     @abstractmethod
-    def start_offboard(self, link: "VehicleLink", timeout_s: float) -> None:
+    def start_offboard(self, link: "VehicleLinkApi", timeout_s: float) -> None:
         """Switch into the mode that follows external setpoints and confirm it from HEARTBEAT."""
 
     @abstractmethod
-    def engage(self, link: "VehicleLink", takeoff_alt_m: float, timeout_s: float) -> None:
+    def engage(self, link: "VehicleLinkApi", takeoff_alt_m: float, timeout_s: float) -> None:
         """From armed-able on the ground to following setpoints (the fleet's start sequence)."""

@@ -12,6 +12,7 @@ from contracts.constants import px4_split_custom_mode
 
 if TYPE_CHECKING:
     from bridge.link import VehicleLink
+    from bridge.linkapi import VehicleLinkApi
 
 # custom_mode main/sub modes (px4_custom_mode.h; packed by contracts.constants.px4_custom_mode)
 _MAIN = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
@@ -110,13 +111,13 @@ class PX4Strategy(AutopilotStrategy):
         link.set_param("MIS_TAKEOFF_ALT", float(alt_m))
         link.command(mavlink.MAV_CMD_NAV_TAKEOFF, [-1.0, 0, 0, math.nan, math.nan, math.nan, math.nan])
 
-    def start_offboard(self, link: "VehicleLink", timeout_s: float) -> None:
+    def start_offboard(self, link: "VehicleLinkApi", timeout_s: float) -> None:
         if not link.streaming:
             link.hold_here()
         link.wait_setpoint_stream(self.offboard_prestream_s, timeout_s)
-        link.set_mode(self.offboard_mode, timeout_s)
+        link.enter_offboard(timeout_s)
 
-    def engage(self, link: "VehicleLink", takeoff_alt_m: float, timeout_s: float) -> None:
+    def engage(self, link: "VehicleLinkApi", takeoff_alt_m: float, timeout_s: float) -> None:
         """Stream the current position, arm on the ground, switch to OFFBOARD.
 
         The vehicle stays on the ground until the setpoints (the formation reference) lift it,
@@ -127,4 +128,4 @@ class PX4Strategy(AutopilotStrategy):
         link.wait_setpoint_stream(self.offboard_prestream_s, timeout_s)
         if not link.telemetry().armed:
             link.arm()
-        link.set_mode(self.offboard_mode, timeout_s)
+        link.enter_offboard(timeout_s)

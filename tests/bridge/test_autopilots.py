@@ -16,7 +16,8 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 from bridge.autopilots import ArduCopterStrategy, PX4Strategy, UnsupportedAutopilot, strategy_for  # noqa: E402
 from bridge.fleet import origin_from_global  # noqa: E402
 from bridge.errors import CommandError  # noqa: E402
-from bridge.link import LinkConfig, MavConnection  # noqa: E402
+from bridge.link import MavConnection  # noqa: E402
+from bridge.linkcore import LinkConfig  # noqa: E402
 from contracts.constants import px4_custom_mode  # noqa: E402
 from contracts.frames import enu_to_ned, ned_offset_to_geodetic  # noqa: E402
 

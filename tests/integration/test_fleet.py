@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from bridge.fleet import FleetError, LinkFleet, open_links
-from bridge.link import LinkConfig
+from bridge.linkcore import LinkConfig
 from bridge.tlog import TlogWriter, direction_of, read_tlog
 from contracts.fleet import FleetSetpoint
 

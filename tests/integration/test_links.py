@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from bridge.errors import CommandError
-from bridge.link import LinkConfig, MavConnection, connect, mavlink
+from bridge.link import MavConnection, connect, mavlink
+from bridge.linkcore import LinkConfig
 from bridge.tlog import TlogWriter, direction_of, read_tlog, vehicle_of
 
 BACKENDS = ["pymavlink", "mavsdk"]
