@@ -1,13 +1,14 @@
 """A vehicle link backed by MAVSDK 4.x (the native ctypes binding, asyncio API): the MAVSDK
 transport of the link core.
 
-The same contract as ``bridge.link.VehicleLink`` (bridge.linkapi.VehicleLinkApi; none of its
-capabilities), so ``bridge.fleet.LinkFleet``, mission.live and the integration tests run over
-either backend; everything but the transport is bridge.linkcore.LinkCore's.
+The same contract as ``bridge.link.VehicleLink`` (bridge.linkapi.VehicleLinkApi; of its
+capabilities PARAMS, through MAVSDK's Param plugin), so ``bridge.fleet.LinkFleet``, mission.live
+and the integration tests run over either backend; everything but the transport is
+bridge.linkcore.LinkCore's.
 
 MAVSDK's asyncio loop runs in a background thread; every public method is synchronous and waits
 for its coroutine. MAVSDK does the control path (actions, offboard with its 20 Hz setpoint
-resend, takeoff altitude) and the telemetry plugin supplies position, velocity,
+resend, takeoff altitude, parameters) and the telemetry plugin supplies position, velocity,
 attitude, landed state, battery, GPS and home.
 
 The UDP socket is ours, not MAVSDK's: MAVSDK runs on a ``raw://`` connection and we pass it every
@@ -38,11 +39,13 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError  # noqa: E402
 from mavsdk.asyncio.plugins.offboard import (AccelerationNed, OffboardAsync, OffboardError,  # noqa: E402
                                              PositionNedYaw, VelocityNedYaw)
+from mavsdk.asyncio.plugins.param import ParamAsync, ParamError, ParamResult  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from bridge.autopilots import AutopilotStrategy  # noqa: E402
 from bridge.errors import CommandError, LinkError, LinkTimeout  # noqa: E402
+from bridge.linkapi import PARAMS  # noqa: E402
 from bridge.linkcore import LinkConfig, LinkCore, Setpoint  # noqa: E402
 from bridge.tlog import TlogWriter  # noqa: E402
 from bridge.wire import parse_datagram  # noqa: E402
@@ -54,6 +57,10 @@ log_subscribe(lambda level, message, file, line: level < LogLevel.WARN or "No ra
 # MAVSDK result names -> the MAV_RESULT-style names the pymavlink link reports
 _RESULTS = {"COMMAND_DENIED": "DENIED", "COMMAND_DENIED_NOT_LANDED": "DENIED",
             "COMMAND_DENIED_LANDED_STATE_UNKNOWN": "DENIED", "BUSY": "TEMPORARILY_REJECTED"}
+# The Param plugin's answers to a read of the other type (an int parameter read as a float ...)
+_WRONG_TYPE = frozenset({ParamResult.WRONG_TYPE, ParamResult.TYPE_MISMATCH})
+# Longest (wall s) one Param plugin request may take (the plugin resends on its own)
+PARAM_TIMEOUT_S = 15.0
 
 
 def parse_udp_url(url: str) -> tuple[str, tuple[str, int]]:
@@ -70,6 +77,7 @@ class MavsdkLink(LinkCore):
     """One vehicle over MAVSDK (see the module doc)."""
 
     backend = "mavsdk"
+    capabilities = frozenset({PARAMS})
 
     def __init__(self, url: str, cfg: LinkConfig = LinkConfig(), tlog: TlogWriter | None = None,
                  timeout_s: float = 15.0):
@@ -90,6 +98,7 @@ class MavsdkLink(LinkCore):
         self._sock.setblocking(False)
         self._parser = mavlink.MAVLink(None)
         self._parser.robust_parsing = True
+        self._param_int: dict[str, bool] = {}   # parameter name -> an int parameter (else float)
         self._running = True
         self._tasks: list[asyncio.Task] = []
 
@@ -109,6 +118,7 @@ class MavsdkLink(LinkCore):
             self._action = ActionAsync(system)
             self._offboard = OffboardAsync(system)
             self._telemetry = TelemetryAsync(system)
+            self._param = ParamAsync(system)
             self._run(self._subscribe(), 10.0)
             self.wait_heartbeat(timeout_s)
         except BaseException:
@@ -331,6 +341,55 @@ class MavsdkLink(LinkCore):
     def stop_offboard(self, timeout_s: float = 5.0) -> None:
         self._act("offboard stop", self._offboard.stop)
         self.stop_streaming()
+
+    # ------------------------------------------------------------------ parameters (PARAMS)
+    def get_param(self, name: str, timeout_s: float | None = None) -> float:
+        """Read a parameter through the Param plugin (an int one as int, else as float)."""
+        return self._param_call(f"PARAM_REQUEST_READ {name}", self._read_param(name), timeout_s)
+
+    def set_param(self, name: str, value: float, param_type: int | None = None,
+                  timeout_s: float | None = None) -> float:
+        """Write a parameter through the Param plugin (its type read first, once) and read it back;
+        returns the new value. param_type is not needed: MAVSDK knows the dialect's encoding."""
+        if not math.isfinite(float(value)):
+            raise ValueError(f"{self.name}: parameter {name} value must be finite, got {value!r}")
+        what = f"PARAM_SET {name}={value}"
+        if name not in self._param_int:
+            self.get_param(name, timeout_s)
+        if self._param_int[name]:
+            if float(value) != round(float(value)):
+                raise ValueError(f"{self.name}: parameter {name} is an integer, got {value!r}")
+            self._param_call(what, self._param.set_param_int(name, int(round(float(value)))), timeout_s)
+        else:
+            self._param_call(what, self._param.set_param_float(name, float(value)), timeout_s)
+        now = self.get_param(name, timeout_s)
+        if not math.isclose(now, float(value), rel_tol=1e-6, abs_tol=1e-6):
+            raise CommandError(self.sysid, what, "REJECTED", f"the vehicle kept {now}{self.last_text()}")
+        return now
+
+    async def _read_param(self, name: str) -> float:
+        if not self._param_int.get(name, True):
+            return float(await self._param.get_param_float(name))
+        try:
+            value = float(await self._param.get_param_int(name))
+        except ParamError as e:
+            if e.result not in _WRONG_TYPE:
+                raise
+            self._param_int[name] = False
+            return float(await self._param.get_param_float(name))
+        self._param_int[name] = True
+        return value
+
+    def _param_call(self, what: str, coro, timeout_s: float | None):
+        wait_s = PARAM_TIMEOUT_S if timeout_s is None else timeout_s
+        try:
+            return self._run(coro, wait_s)
+        except ParamError as e:
+            self.stats.command_failures += 1
+            raise CommandError(self.sysid, what, e.result.name, f"MAVSDK Param plugin{self.last_text()}") from None
+        except LinkTimeout:
+            self.stats.command_failures += 1
+            raise CommandError(self.sysid, what, "TIMEOUT", f"MAVSDK gave no result within {wait_s:g} s") from None
 
     # ------------------------------------------------------------------ setpoints
     def _transmit_setpoint(self, sp: Setpoint, yaw_given: bool) -> None:

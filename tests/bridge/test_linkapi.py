@@ -45,4 +45,4 @@ def test_every_transport_has_the_whole_api_and_what_its_capabilities_promise(tra
 def test_the_capabilities_of_the_two_transports():
     _, mavsdk = _transports()
     assert VehicleLink.capabilities == {PARAMS, MODES_BY_NAME, COMMANDS}
-    assert mavsdk.capabilities == frozenset()
+    assert mavsdk.capabilities == {PARAMS}

@@ -9,6 +9,7 @@ import pytest
 
 from bridge.errors import CommandError
 from bridge.link import MavConnection, connect, mavlink
+from bridge.linkapi import PARAMS
 from bridge.linkcore import LinkConfig
 from bridge.tlog import TlogWriter, direction_of, read_tlog, vehicle_of
 
@@ -137,6 +138,26 @@ def test_unsupported_command_and_param_round_trip(sim_vehicle, link_factory):
     assert link.set_param("COM_OBL_RC_ACT", 4) == 4
     assert link.get_param("COM_OBL_RC_ACT") == 4
     assert link.set_param("MIS_TAKEOFF_ALT", 3.25) == pytest.approx(3.25)
+
+
+@pytest.mark.parametrize("persona,int_param,float_param", [("px4", ("COM_OBL_RC_ACT", 4), ("MPC_XY_VEL_MAX", 3.5)),
+                                                            ("ardupilot", ("FENCE_ACTION", 4), ("FENCE_ALT_MAX", 25.0))])
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_parameters_over_either_backend(sim_vehicle, link_factory, backend, persona, int_param, float_param):
+    """PARAMS on both transports (pymavlink: PARAM_SET in the dialect's encoding; MAVSDK: its Param
+    plugin): ints and floats round trip, and the strategy's onboard limits are set as mission.live sets them."""
+    sim = sim_vehicle(count=1, persona=persona, speedup=SPEEDUP)
+    link = link_factory(backend, f"udpin:127.0.0.1:{sim.send_port(0)}")
+    strategy = link.wait_heartbeat(5)
+    assert PARAMS in link.capabilities
+    for name, value in (int_param, float_param):
+        assert link.get_param(name) != pytest.approx(value)
+        assert link.set_param(name, value) == pytest.approx(value)
+        assert link.get_param(name) == pytest.approx(value)
+    for name, value in strategy.fence_params(40.0, 150.0, "land").items():
+        assert link.set_param(name, value) == pytest.approx(value)
+    with pytest.raises(CommandError, match="vehicle 1: PARAM_REQUEST_READ NO_SUCH_PARAM failed"):
+        link.get_param("NO_SUCH_PARAM", timeout_s=1.0)
 
 
 def test_client_to_listen_port_with_udpout(sim_vehicle, link_factory):
