@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge.fault_proxy import FaultProxy, Impairment, Route
 from bridge.errors import LinkError
+from bridge.fault_proxy import FaultProxy, Impairment, Route
 from bridge.fleet import FleetError, LinkFleet, TakeOverRefused, open_links
 from bridge.linkapi import MODES_BY_NAME, PARAMS
 from bridge.linkcore import LinkConfig
