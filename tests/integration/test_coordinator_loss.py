@@ -79,8 +79,12 @@ def test_killed_coordinator_vehicles_fail_safe_and_land(tmp_path, persona):
                     c.pump(0.01)
             assert all(mode_of(c) == strategy.offboard_mode for c in clients)
             os.kill(proc.pid, signal.SIGKILL)
-            kill_clock = [c.t for c in clients]
             proc.wait(timeout=10)
+            # each vehicle's clock once the coordinator is dead: what queued up for the watcher
+            # read first (a loaded host left it 0.1 s of vehicle time behind the coordinator's view)
+            for c in clients:
+                c.drain()
+            kill_clock = [c.t for c in clients]
         finally:
             if proc.poll() is None:
                 proc.kill()
