@@ -4,7 +4,7 @@ drones in a grid formation with 10 obstacles. Run by hand: python bench/bench_co
 Targets (issue 10): <= 0.2 ms, 0.5 ms, 5 ms a step, measured on a machine ~4x faster than the
 2-core CI host; each line prints the step against its target as a ratio (> 1: slower). The
 reference formation is fed back as the measured state (no physics), so only the coordinator is
-timed. The step's kernels are compiled (mission.kernels): an untimed step of a separate
+timed. The step's kernels are compiled (mission.method.kernels): an untimed step of a separate
 coordinator first loads them from numba's cache (or compiles them, ~1 min on a fresh checkout).
 Both wall time (perf_counter) and the process's CPU time (process_time, so LAPACK's threads
 count too) are reported: on a shared machine the CPU time is the figure that does not
@@ -19,8 +19,8 @@ import numpy as np
 
 from contracts.fleet import FleetState
 from mission.config import ConstraintParams, FieldParams, FormationSpec, LimitParams, ObstacleSpec, Scenario, VehicleSpec
-from mission.coordinator import Coordinator
-from mission.formation import slot_offsets
+from mission.method.coordinator import Coordinator
+from mission.method.formation import slot_offsets
 
 SPACING_M = 4.0
 TARGETS_MS = {10: 0.2, 100: 0.5, 1000: 5.0}    # issue 10, on a ~4x faster machine than CI's

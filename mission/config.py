@@ -58,7 +58,7 @@ import numpy as np
 import yaml
 
 from contracts.constants import PX4_BASE_PORT, PX4_LISTEN_OFFSET, PX4_SITL_HOME
-from mission.formation import SHAPES, build_edges, slot_offsets
+from mission.method.formation import SHAPES, build_edges, slot_offsets
 
 Vec3 = tuple[float, float, float]
 
@@ -175,7 +175,7 @@ class FailsafeSpec:
     # ArduPilot FS_GCS_ENABLE): "land", or "hold" for a flight `formation fly --resume` takes over.
     coordinator_lost: str = "land"
     # Two vehicles whose *measured* positions come closer than this are braked and pushed apart
-    # whatever the reference says (mission.guard): the last line when timing or tracking fails.
+    # whatever the reference says (mission.method.guard): the last line when timing or tracking fails.
     separation_guard_m: float = 0.5
 
 
@@ -209,7 +209,7 @@ class Scenario:
     security: SecuritySpec = field(default_factory=SecuritySpec)
     failsafe: FailsafeSpec = field(default_factory=FailsafeSpec)
     # lat deg, lon deg, alt m of the ENU origin: the `origin` key or an explicitly written
-    # sim.home; None: `formation fly` takes it from the vehicles (mission.live)
+    # sim.home; None: `formation fly` takes it from the vehicles (mission.app.live)
     origin: Vec3 | None = None
 
     @property

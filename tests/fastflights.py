@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 
 from contracts.fleet import FleetState
+from mission.app.inproc import InProcessFleet
+from mission.app.runner import fly_mission
 from mission.config import load_scenario
-from mission.coordinator import make_controller
-from mission.metrics import compute_metrics
-from mission.inproc import InProcessFleet
-from mission.runner import fly_mission
+from mission.method.coordinator import make_controller
+from mission.method.metrics import compute_metrics
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

@@ -4,7 +4,7 @@
         sim.base_port   # vehicle i sends to base_port+i, listens on base_port+40+i
 
 `MavClient` is a minimal pymavlink ground station for tests that wait in vehicle time.
-`formation(...)` / `formation_popen(...)` run the `formation` command (python -m mission.cli) from
+`formation(...)` / `formation_popen(...)` run the `formation` command (python -m mission.app.cli) from
 the repository root, as every integration test does.
 
 Base ports are picked at random in 20000-40000 (steps of 100, never PX4's 14540, so tests can run
@@ -32,7 +32,7 @@ from pymavlink import mavutil
 
 from bridge.tlog import read_tlog
 from contracts.constants import PX4_LISTEN_OFFSET
-from mission.live import setpoint_timing
+from mission.app.live import setpoint_timing
 
 READY_TIMEOUT_S = 15.0
 REPO = Path(__file__).resolve().parents[1]
@@ -74,7 +74,7 @@ def formation_popen(*args, merge_stderr: bool = True, plots: bool = False) -> su
     A run or fly writes no PNG plots unless asked (matplotlib costs ~6 s of CPU per flight)."""
     if args and args[0] in ("run", "fly") and not plots:
         args = (*args, "--no-plots")
-    return subprocess.Popen([sys.executable, "-m", "mission.cli", *map(str, args)], cwd=REPO,
+    return subprocess.Popen([sys.executable, "-m", "mission.app.cli", *map(str, args)], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT if merge_stderr else subprocess.PIPE,
                             text=True)
 
@@ -369,7 +369,7 @@ def mission_time_of_last_word(out, sysid: int) -> float:
 
 def mission_setpoint_gaps(out) -> dict[int, float]:
     """Per system id: the largest gap between two setpoints sent to that vehicle during the mission
-    of the flight in DIR `out`, in the vehicle's own clock (mission.live.setpoint_timing, from the
+    of the flight in DIR `out`, in the vehicle's own clock (mission.app.live.setpoint_timing, from the
     tlog and flight.json)."""
     out = Path(out)
     meta = json.loads((out / "flight.json").read_text())

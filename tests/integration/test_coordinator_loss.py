@@ -63,7 +63,7 @@ def test_killed_coordinator_vehicles_fail_safe_and_land(tmp_path, persona):
                       expect=mav.MAV_RESULT_ACCEPTED)
 
         endpoints = [a for i in range(3) for a in ("--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}")]
-        proc = subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", "--no-plots", TRIANGLE, "--no-assemble",
+        proc = subprocess.Popen([sys.executable, "-m", "mission.app.cli", "fly", "--no-plots", TRIANGLE, "--no-assemble",
                                  "--speedup", str(SPEEDUP), *endpoints, "--out", str(out)],
                                 cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         try:
@@ -152,7 +152,7 @@ def test_killed_coordinator_vehicles_fail_safe_and_land(tmp_path, persona):
         assert f["disarmed_after_s"] >= f["touchdown_after_s"]
 
     # the tlog up to the kill replays: a report with samples, marked incomplete
-    res = subprocess.run([sys.executable, "-m", "mission.cli", "replay", str(out / "flight.tlog"),
+    res = subprocess.run([sys.executable, "-m", "mission.app.cli", "replay", str(out / "flight.tlog"),
                           "--out", str(tmp_path / "replay")], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr[-3000:]
     report = json.loads((tmp_path / "replay" / "report.json").read_text())

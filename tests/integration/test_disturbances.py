@@ -10,7 +10,7 @@ the minimum separation or the obstacle's clearance, all land.
 The mission is cut at 12 s (past the climb out and into the avoidance manoeuvre): that the goal
 is still reached under the same gusts and noise, and that the formation error measured on noisy
 positions is the noise's, not the flight's, is asserted in-process on the same physics, where
-load cannot move it (tests/mission/test_failsafe.py::test_gusts_and_gps_noise_flown_in_process;
+load cannot move it (tests/mission/app/test_failsafe.py::test_gusts_and_gps_noise_flown_in_process;
 over UDP on a loaded machine the ground station's catch-up steps add their own error: 0.64 m
 measured). That the reference does not chase the noise: test_failsafe.py too.
 """

@@ -36,7 +36,7 @@ mav = mavutil.mavlink
 
 def fly(config, sim, *args: str, out: Path) -> subprocess.Popen:
     endpoints = [a for i in range(3) for a in ("--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}")]
-    return subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", "--no-plots", str(config), *endpoints,
+    return subprocess.Popen([sys.executable, "-m", "mission.app.cli", "fly", "--no-plots", str(config), *endpoints,
                              "--speedup", str(SPEEDUP), "--out", str(out), *args],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 

@@ -6,7 +6,7 @@ tests of this module; each test checks one promise of the bridge issue against t
 Two tiers: here, that the UDP flight happened correctly (reached, armed, landed, events, link and
 setpoint statistics in vehicle time, artifacts, replay); the triangle's quality targets (settle
 <= 21 s, formation error <= 0.08 m, tilt <= 0.22 rad, speed <= 5.2 m/s) are asserted on the
-in-process flight (tests/mission/test_coordinator.py::test_triangle_tuned_meets_the_targets),
+in-process flight (tests/mission/method/test_coordinator.py::test_triangle_tuned_meets_the_targets),
 where the machine's load cannot move them. Over UDP at speedup 4 every wall-clock stall of the
 ground station is magnified 4x in vehicle time, so on a loaded 2-core machine the same numbers
 measure the machine (settle 18-28 s, formation error 0.01-0.1 m): the bounds below are those

@@ -21,8 +21,8 @@ from pymavlink import mavutil
 from simproc import MavClient, free_base_port
 
 from bridge.tlog import direction_of, read_tlog
+from mission.app.replay import FlightMeta
 from mission.config import load_scenario
-from mission.replay import FlightMeta
 
 pytestmark = pytest.mark.slow
 M = mavutil.mavlink
@@ -60,7 +60,7 @@ def test_formation_run_clamps_a_path_that_climbs_above_the_fence(tmp_path):
     cfg = REPO / "configs" / "fenced_triangle.yaml"
     scenario = load_scenario(cfg)
     ceiling = scenario.geofence.max_altitude_m
-    res = subprocess.run([sys.executable, "-m", "mission.cli", "run", "--no-plots", str(cfg), "--speedup", str(SPEEDUP),
+    res = subprocess.run([sys.executable, "-m", "mission.app.cli", "run", "--no-plots", str(cfg), "--speedup", str(SPEEDUP),
                           "--base-port", str(free_base_port(3)), "--out", str(tmp_path)],
                          cwd=REPO, capture_output=True, text=True, timeout=150)
     assert res.returncode == 0, res.stderr[-3000:]

@@ -102,7 +102,7 @@ def test_lossy_slow_link_still_reaches_the_triangle(lossy):
 def test_outage_vehicles_fail_safe_then_the_coordinator_lands_them(tmp_path):
     res = run(tmp_path, "--link-faults", "--outage", f"{OUTAGE_START_S:g}+{OUTAGE_S:g}")
     # every vehicle was released by the failsafe and dropped from the formation; the flight ends
-    # cleanly with a report. (Exit 0 or 3: mission.metrics counts a formation whose vehicles were
+    # cleanly with a report. (Exit 0 or 3: mission.method.metrics counts a formation whose vehicles were
     # all dropped as within tolerance, so `reached` depends on when the last one was dropped.)
     assert res.returncode in (0, 3), res.stderr[-3000:]
     r = json.loads((tmp_path / "report.json").read_text())

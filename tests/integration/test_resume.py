@@ -71,7 +71,7 @@ def sim(tmp_path_factory):
 
 
 def formation(config: Path, *args: str, out: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", "--no-plots", str(config), "--speedup", str(SPEEDUP),
+    return subprocess.Popen([sys.executable, "-m", "mission.app.cli", "fly", "--no-plots", str(config), "--speedup", str(SPEEDUP),
                              *args, "--out", str(out)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
 

@@ -4,7 +4,7 @@ fly on towards their new slots with no collision; the report lists the event and
 
 The mission is cut at 16 s (detection at ~9.3 s, then the survivors close ranks): that they then
 reach their slots is the same coordinator's job in-process
-(tests/mission/test_coordinator.py::test_pentagon_loses_a_vehicle_survivors_close_ranks_and_arrive).
+(tests/mission/method/test_coordinator.py::test_pentagon_loses_a_vehicle_survivors_close_ranks_and_arrive).
 """
 import contextlib
 import json
@@ -15,10 +15,10 @@ import time
 import numpy as np
 import pytest
 
+from mission.app.live import STALE_S
+from mission.app.runner import LOST_AFTER_S
 from mission.config import load_scenario
-from mission.formation import rigidity_rank
-from mission.live import STALE_S
-from mission.runner import LOST_AFTER_S
+from mission.method.formation import rigidity_rank
 from simproc import (CONFIGS, formation_popen, latest_mission_time, mission_setpoint_gaps, mission_time_of_last_word,
                      spawn_args, start_sim)
 

@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from mission.config import ConfigError, load_scenario, parse_scenario
-from mission.formation import slot_offsets
+from mission.method.formation import slot_offsets
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 SHIPPED = sorted(CONFIGS.glob("*.yaml"))

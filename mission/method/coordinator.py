@@ -1,0 +1,279 @@
+"""The 3D-APF + constraint-dynamics formation coordinator (method "apf-cd").
+
+Each call to `step` (one coordinator period 1/rate_hz) integrates the reference (virtual)
+formation in sub-steps of scenario.dt_s:
+
+    f_goal  = speed_governor(cap(attraction + vertical + separation + leash - drag v))
+    f_avoid = repulsion + vortex
+    v+  = constraint-dynamics step (linearly implicit, mission.method.dynamics), split by linearity into
+          a_corr (constraint spring + damping) and the responses a_goal, a_avoid to the forces;
+          the rigid-rotation part of a_avoid is removed (one member's repulsion must not pitch
+          the formation); a_ext = a_goal + a_avoid
+    a_ext *= the largest scales in [0, 1] (horizontal, vertical) that keep every vehicle's
+          a_corr + a_ext inside its caps (one pair for the whole formation), then rate-limited
+          (jerk_max, again one fraction for all)
+    a   = limit_acceleration(a_corr + a_ext) (per vehicle, a safety net), v+ = limit_speed(v + a dt)
+    q+  = q + v+ dt
+    q+, v+ = enforce_separation(q+, v+)
+
+and sends every vehicle its reference position with velocity and acceleration feed-forward.
+Everything is in the scenario's common ENU frame.
+
+Leash: the metrics are on measured positions, so the reference must not run away from vehicles
+that cannot follow (wind, a weak motor). A reference drone farther than LEASH_DEADBAND_M from its
+measured vehicle gets a pull back, LEASH_GAIN * (|e| - deadband) along -e; inside the deadband
+the leash is off, so with good tracking the reference dynamics are exactly the method's. As a
+last resort the reference is clamped to LEASH_MAX_M of its vehicle (the paper parameter set
+commands far more than a quadrotor can fly; without the clamp its reference runs away).
+
+With constraints disabled the reference drones fly the field independently (drag only); `edges`
+and `desired` still describe the formation graph, so formation error stays measurable.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from contracts.controller import Controller
+from contracts.fleet import FleetSetpoint, FleetState
+from mission.config import Scenario
+from mission.method import kernels
+from mission.method.dynamics import ConstraintDynamics
+from mission.method.field import Field
+from mission.method.formation import build_edges, desired_distances, rigidity_report, reconfigure
+from mission.method.obstacles import Obstacles
+from mission.method.reference import SEPARATION_RANGE, kernel_limits
+
+LEASH_DEADBAND_M = 1.0
+LEASH_GAIN = 4.0          # 1/s^2
+LEASH_MAX_M = 3.0         # hard limit: the reference is kept within this of its measured vehicle
+LEASH_MIN_SPEED_MPS = 0.1 # below this the reference has no direction of motion: the leash is symmetric
+# After a reconfiguration the constraint lengths move from the current distances to the new
+# desired ones on a trapezoidal profile (rate and its change limited), so the survivors close
+# ranks smoothly: the stiff constraints turn any step in a length into a jolt.
+RECONFIG_RATE_MPS = 0.5
+RECONFIG_ACCEL_MPS2 = 0.25
+# A ground station that falls behind its vehicles (load, a slow link) skips cycles; the reference
+# then catches up on vehicle time, at most this many periods at once so a long stall is not replayed.
+MAX_CATCHUP_PERIODS = 5
+# The Coordinator catches up with sub-steps up to this many times dt_s long instead of more of
+# them: a step that costs more the further behind it is falls further behind (on ArduCopter SITL
+# at speedup 3 a 10-sub-step catch-up cost 66 ms a cycle and the reference ran at half speed).
+# The constraint step is linearly implicit, so the longer sub-step stays stable.
+CATCHUP_DT_FACTOR = 4
+
+
+class Coordinator:
+    def __init__(self, scenario: Scenario, start_pos: np.ndarray):
+        start = np.asarray(start_pos, dtype=float)
+        n = scenario.vehicles.count
+        if start.shape != (n, 3) or not np.all(np.isfinite(start)):
+            raise ValueError(f"start_pos must be finite ({n}, 3) ENU, got shape {start.shape}")
+        if not scenario.rate_hz > 0 or not scenario.dt_s > 0:
+            raise ValueError(f"rate_hz and dt must be > 0, got rate_hz={scenario.rate_hz!r} dt={scenario.dt_s!r}")
+        self.scenario = scenario
+        self.n = n
+        self.obstacles = Obstacles.from_specs(scenario.obstacles)
+        self.field = Field(scenario.field, self.obstacles, n)
+        self.active = np.ones(n, dtype=bool)
+        self.offsets = np.array(scenario.formation.offsets, dtype=float)
+        self.goals = np.asarray(scenario.target, dtype=float) + self.offsets
+        self.ref_pos = start.copy()
+        self.ref_vel = np.zeros((n, 3))
+        self.ref_acc = np.zeros((n, 3))
+        self._a_ext = np.zeros((n, 3))    # last limited response to the external forces
+        self.n_sub = max(1, int(round(1.0 / (scenario.rate_hz * scenario.dt_s))))
+        self.dt = 1.0 / (scenario.rate_hz * self.n_sub)   # sub-steps tile the period exactly
+        self._t: float | None = None     # vehicle time the reference was last integrated to
+        lim = scenario.limits
+        self._kernel_limits = kernel_limits(lim)
+        self._kernel_separation = (float(lim.min_separation_m), float(scenario.field.separation_gain), SEPARATION_RANGE)
+        self._kernel_leash = (LEASH_MIN_SPEED_MPS, LEASH_DEADBAND_M, LEASH_GAIN)
+        self._rebuild(scenario.constraints.edges, scenario.constraints.explicit_edges)
+
+    def _substeps(self, t: float) -> int:
+        """Sub-steps that bring the reference to vehicle time t: one period per call at the
+        coordinator rate, more when cycles were skipped (the reference keeps vehicle time)."""
+        elapsed = 1.0 / self.scenario.rate_hz if self._t is None else t - self._t
+        self._t = t
+        return int(np.clip(round(elapsed / self.dt), 1, MAX_CATCHUP_PERIODS * self.n_sub))
+
+    def _catchup(self, t: float) -> tuple[int, float]:
+        """(sub-steps, their length) to vehicle time t: on time exactly the method's dt; behind,
+        the same time span in sub-steps at most CATCHUP_DT_FACTOR x dt long."""
+        n = self._substeps(t)
+        if n <= self.n_sub:
+            return n, self.dt
+        m = max(self.n_sub, int(np.ceil(n / CATCHUP_DT_FACTOR)))
+        return m, n * self.dt / m
+
+    # ---- formation graph ---------------------------------------------------------------------
+    def _rebuild(self, mode: str, explicit=(), from_current: bool = False) -> None:
+        idx = np.flatnonzero(self.active)
+        c = self.scenario.constraints
+        # The formation graph exists (for the metrics) even when its constraints are disabled.
+        local = build_edges(mode, self.offsets[idx], explicit) if idx.size >= 2 else np.zeros((0, 2), int)
+        self.edges = idx[local]
+        self.desired = desired_distances(self.offsets, self.edges)
+        self._idx = idx
+        used = local if c.enabled else np.zeros((0, 2), int)
+        # drag is applied (explicitly, it is not stiff) with the field force, before the caps
+        start = self.desired[:used.shape[0]]
+        if from_current and used.shape[0]:
+            start = np.linalg.norm(self.ref_pos[self.edges[:, 0]] - self.ref_pos[self.edges[:, 1]], axis=1)
+        self.dynamics = ConstraintDynamics(idx.size, used, start, c.ks, c.kd)
+        self._length_rate = np.zeros(used.shape[0]) if from_current and used.shape[0] else None
+
+    def _ramp_lengths(self, period: float) -> None:
+        """Move the constraint lengths towards `desired` (trapezoidal profile, see RECONFIG_*)."""
+        gap = self.desired - self.dynamics.desired
+        want = np.sign(gap) * np.minimum(RECONFIG_RATE_MPS, np.sqrt(2.0 * RECONFIG_ACCEL_MPS2 * np.abs(gap)))
+        self._length_rate += np.clip(want - self._length_rate, -RECONFIG_ACCEL_MPS2 * period,
+                                     RECONFIG_ACCEL_MPS2 * period)
+        step = self._length_rate * period
+        # never step past the target
+        self.dynamics.desired = np.where(np.abs(step) >= np.abs(gap), self.desired, self.dynamics.desired + step)
+        if np.array_equal(self.dynamics.desired, self.desired):
+            self._length_rate = None
+
+    def remove_vehicle(self, i: int) -> None:
+        """Reconfigure without vehicle i: new slots, a new rigid edge set, new desired distances
+        (`desired`; the constraints reach them at RECONFIG_RATE_MPS from the current distances)."""
+        if not (0 <= i < self.n):
+            raise ValueError(f"remove_vehicle: index {i} out of range for {self.n} vehicles")
+        if not self.active[i]:
+            return
+        self.active[i] = False
+        keep = np.flatnonzero(self.active)
+        self.field.keep(keep)
+        f = self.scenario.formation
+        if keep.size:
+            rel = self.ref_pos[keep] - self.ref_pos[keep].mean(axis=0)
+            self.offsets[keep] = reconfigure(f.shape, f.spacing_m, self.offsets, keep, rel)
+            self.goals[keep] = np.asarray(self.scenario.target, dtype=float) + self.offsets[keep]
+        mode = self.scenario.constraints.edges
+        explicit = ()
+        if mode == "explicit":
+            # keep the user's edges among survivors if still rigid, else fall back to auto-rigid
+            pos = {int(v): k for k, v in enumerate(keep)}
+            kept = [(pos[a], pos[b]) for a, b in self.scenario.constraints.explicit_edges
+                    if a in pos and b in pos]
+            if keep.size >= 3 and kept and rigidity_report(self.offsets[keep], np.array(kept))["rigid"]:
+                explicit = tuple(kept)
+            else:
+                mode = "auto-rigid" if keep.size >= 3 else "all-pairs"
+        elif mode == "auto-rigid" and keep.size < 3:
+            mode = "all-pairs"
+        self._rebuild(mode, explicit, from_current=True)
+
+    # ---- one coordinator period --------------------------------------------------------------
+    def step(self, t: float, state: FleetState) -> FleetSetpoint:
+        idx = self._idx
+        sc = self.scenario
+        if idx.size == 0:
+            nan = np.full((self.n, 3), np.nan)
+            return FleetSetpoint(pos=nan, vel=nan.copy(), acc=nan.copy())
+        q, v = self.ref_pos[idx], self.ref_vel[idx]
+        goals = self.goals[idx]
+        meas = np.asarray(state.pos, dtype=float)[idx]
+        follow = np.asarray(state.healthy, dtype=bool)[idx] & np.all(np.isfinite(meas), axis=1)
+        meas = np.where(follow[:, None], meas, 0.0)     # rows not followed are masked below
+        coupled = self.dynamics.edges.shape[0] > 0
+        n_steps, dt = self._catchup(t)
+        if coupled and self._length_rate is not None:
+            self._ramp_lengths(n_steps * dt)
+        lim = sc.limits
+        a_ext_prev = self._a_ext[idx]
+        field, obstacles = self.field, self.obstacles
+        idx64 = idx.astype(np.int64)
+        drag, min_sep, jerk = float(lim.drag_per_s), float(lim.min_separation_m), lim.jerk_max_mps3
+        # One sub-step (mission.method.kernels, compiled; the formulas are the functions named here):
+        #   f_goal = speed_governor(limit_acceleration(field goal part + separation_force
+        #            + leash - drag v)), f_avoid = the field's avoidance part
+        # Goal seeking is capped per vehicle to what it can fly (the quadratic attraction
+        # is tens of m/s^2 far out); avoidance stays whole so that, spread over a rigid
+        # formation, one member's repulsion still outweighs the others' capped pull.
+        #   the constraint solve (split_step), then coordinator_integrate:
+        # One member's repulsion would pitch or yaw the whole formation about its centroid:
+        # the avoidance response keeps no rigid rotation (remove_rotation, when coupled; goal
+        # seeking keeps it, as that turns the formation onto its world-fixed slots).
+        # Limits act on the response to the external forces only, as one scale pair (and one
+        # rate-limit fraction) for the whole formation: that keeps the motion constraint-
+        # consistent (J dv = 0), and the constraint correction is never weakened or delayed
+        # (feasible_scale, rate_limit); then limit_acceleration(a_corr + a_ext), limit_speed,
+        # q+ = q + v+ dt and enforce_separation.
+        for k in range(n_steps):
+            ts = t + k * dt
+            f_goal, f_avoid = kernels.coordinator_forces(
+                q, v, goals, meas, follow, dt, idx64, field._att, obstacles.kernel_args(ts),
+                field.kernel_params, field.stall_time, field.best_dist, field.v_avg, field.vortex,
+                self._kernel_separation, self._kernel_leash, drag, self._kernel_limits)
+            a_corr, (a_goal, a_avoid) = self.dynamics.split_step(q, v, np.array([f_goal, f_avoid]), dt)
+            q, v, acc, a_ext_prev = kernels.coordinator_integrate(
+                q, v, a_corr, a_goal, a_avoid, a_ext_prev, coupled, self._kernel_limits, jerk * dt, min_sep, dt)
+        q, v = self._hard_leash(q, v, meas, follow)
+        self._a_ext[idx] = a_ext_prev
+        self.ref_pos[idx], self.ref_vel[idx], self.ref_acc[idx] = q, v, acc
+        pos = np.full((self.n, 3), np.nan)
+        vel = np.full((self.n, 3), np.nan)
+        acc_out = np.full((self.n, 3), np.nan)
+        pos[idx], vel[idx], acc_out[idx] = q, v, acc
+        return FleetSetpoint(pos=pos, vel=vel, acc=acc_out)
+
+    @staticmethod
+    def _lead(q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray) -> np.ndarray:
+        """How far each reference runs ahead of its vehicle: q - meas without the part where the
+        vehicle is *ahead* along the reference's motion. A vehicle overshooting its reference
+        (a real autopilot's own shaping, stale setpoints) is brought back by its own position
+        loop; dragging the reference along with it feeds the overshoot back into the setpoints
+        (seen on ArduCopter SITL: references dragged up to 75 m above a 30 m goal)."""
+        return kernels.lead(*_leash_args(q, v, meas, follow), LEASH_MIN_SPEED_MPS)
+
+    @classmethod
+    def _hard_leash(cls, q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray):
+        """Clamp the reference to LEASH_MAX_M ahead of its vehicle, dropping the velocity that
+        would take it farther (only reached when a vehicle cannot fly what it is sent)."""
+        return kernels.hard_leash(*_leash_args(q, v, meas, follow), LEASH_MIN_SPEED_MPS, LEASH_MAX_M)
+
+    @classmethod
+    def _leash(cls, q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray) -> np.ndarray:
+        """The pull back LEASH_GAIN * (|e| - deadband) along -e of the lead e (module docstring)."""
+        return kernels.leash(*_leash_args(q, v, meas, follow), LEASH_MIN_SPEED_MPS, LEASH_DEADBAND_M, LEASH_GAIN)
+
+
+def _leash_args(q, v, meas, follow):
+    return (np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(v, dtype=float),
+            np.ascontiguousarray(meas, dtype=float), np.ascontiguousarray(follow, dtype=np.bool_))
+
+
+def make_controller(scenario: Scenario, start_pos: np.ndarray) -> Controller:
+    """The controller for scenario.method: the Coordinator for "apf-cd", else a baseline.
+
+    Baselines live in mission.method.baselines as BASELINES: {method name: class with the same
+    interface (__init__(scenario, start_pos), the contracts.controller.Controller protocol, ref_pos)}.
+    """
+    if scenario.method == "apf-cd":
+        return Coordinator(scenario, start_pos)
+    from mission.method import baselines  # imported lazily: optional module, owned by the config engineer
+    table = getattr(baselines, "BASELINES", {})
+    if scenario.method not in table:
+        raise ValueError(f"method {scenario.method!r}: no controller (known: apf-cd, {', '.join(table)})")
+    return table[scenario.method](scenario, start_pos)
+
+
+def warm_up(scenario: Scenario) -> None:
+    """Compile, or load from numba's cache, every kernel scenario.method's controller calls, on a
+    throw-away controller: one step, a vehicle lost (the reconfiguration), another step. A kernel's
+    first call takes 0.5-3 s from the cache (a loaded 2-core host) and ~70 s on a fresh install;
+    inside the first coordinator cycle of a flight that stall made PX4 vehicles fail safe on the
+    ground (offboard lost) before they ever took off."""
+    ctl = make_controller(scenario, scenario.vehicles.spawn)
+    n = scenario.vehicles.count
+    healthy = np.ones(n, dtype=bool)
+    for k in range(2):
+        t = 0.1 * (k + 1)
+        ctl.step(t, FleetState(t=t, pos=ctl.ref_pos.copy(), vel=ctl.ref_vel.copy(), tilt=np.zeros(n), healthy=healthy))
+        if k == 0 and n >= 3:
+            ctl.remove_vehicle(n - 1)
+            healthy = healthy.copy()
+            healthy[n - 1] = False
+

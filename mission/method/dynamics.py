@@ -1,0 +1,166 @@
+"""Constraint dynamics of the reference formation (method.md), unit mass per drone (M = I).
+
+    rho_e = |q_i - q_j|^2 - d_e^2,   J = d rho / d q  (E, 3N), 6 nonzeros per row
+    lambda = Ks rho + Kd J qdot,     qdd = f - c qdot - J^T lambda
+
+The constraint modes are stiff (rate ~ d^2 Ks: ~1500 1/s for the paper's triangle at Ks = 10,
+Kd = 5), so explicit integrators blow up at dt = 0.01. We integrate linearly-implicitly
+(backward Euler on velocity, with rho linearised at the new velocity,
+rho(q+) ~ rho + dt J v+):
+
+    [(1 + dt c) I + (dt Kd + dt^2 Ks) J^T J] v+ = v + dt (f - Ks J^T rho),   q+ = q + dt v+
+
+The matrix is symmetric positive definite for any gains and dt, so the step is unconditionally
+stable; it damps the stiff modes (numerical dissipation), which keeps the Lyapunov candidate
+V = 0.5 |qdot|^2 + 0.5 Ks |rho|^2 non-increasing without external forces.
+
+Solve: Cholesky, as the matrix is symmetric positive definite: dense for small fleets; otherwise
+banded (LAPACK pbtrf), the vehicles numbered in reverse Cuthill-McKee order of the edge graph so
+that the band stays narrow (a formation's edges join neighbours). Both are direct: the step is
+exact to rounding, every step. The matrix and right-hand sides are assembled by a compiled kernel
+(mission.method.kernels.constraint_system, no scipy.sparse or numpy dispatch); the factorisation and
+solves are scipy's LAPACK wrappers, called directly.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.linalg.lapack import dpbtrf, dpbtrs, dpotrf, dpotrs
+from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+from mission.method import kernels
+
+DENSE_MAX_DOF = 150       # 3N up to this: dense Cholesky (the band would be most of the matrix)
+
+
+def _block_ids(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Row/column ids of the (E, 3, 3) blocks at (a, b), flattened in [edge, row, col] order."""
+    return np.repeat(a, 3, axis=1).ravel(), np.tile(b, (1, 3)).ravel()
+
+
+class ConstraintDynamics:
+    def __init__(self, n: int, edges: np.ndarray, desired: np.ndarray, ks: float, kd: float,
+                 drag: float = 0.0):
+        edges = np.asarray(edges, dtype=int).reshape(-1, 2)
+        desired = np.asarray(desired, dtype=float).reshape(-1)
+        if desired.shape[0] != edges.shape[0]:
+            raise ValueError(f"desired distances: need {edges.shape[0]}, got {desired.shape[0]}")
+        for name, val in (("ks", ks), ("kd", kd), ("drag", drag)):
+            if not np.isfinite(val) or val < 0:
+                raise ValueError(f"constraint dynamics {name} must be finite and >= 0, got {val!r}")
+        self.n, self.edges, self.desired = n, edges, desired
+        self.ks, self.kd, self.drag = float(ks), float(kd), float(drag)
+        e = edges.shape[0]
+        dof = 3 * n
+        i3 = 3 * edges[:, :1] + np.arange(3)                          # (E, 3) columns of vehicle i
+        j3 = 3 * edges[:, 1:] + np.arange(3)
+        # J with a fixed pattern; only .data changes
+        self._j_indices = np.concatenate([i3, j3], axis=1).ravel()
+        self._j_indptr = np.arange(0, 6 * e + 1, 6)
+        # A = a I + b J^T J: COO entries (diagonal, then per edge the 4 blocks of u u^T), summed in
+        # this order into the dense matrix or the band (kernels.constraint_system, entry k at
+        # flat index _target[k], skipped where < 0)
+        blocks = [_block_ids(i3, i3), _block_ids(j3, j3), _block_ids(i3, j3), _block_ids(j3, i3)]
+        rows = np.concatenate([np.arange(dof)] + [r for r, _ in blocks])
+        cols = np.concatenate([np.arange(dof)] + [c for _, c in blocks])
+        self._dense = dof <= DENSE_MAX_DOF
+        if self._dense:
+            self._target = rows * dof + cols
+            self._size = dof * dof
+            # incidence matrix (N, E) so that J^T x = D @ (u * x)
+            self._incidence = np.zeros((n, e))
+            self._incidence[edges[:, 0], np.arange(e)] = 1.0
+            self._incidence[edges[:, 1], np.arange(e)] = -1.0
+        else:
+            graph = sp.csr_matrix((np.ones(e), (edges[:, 0], edges[:, 1])), shape=(n, n))
+            order = reverse_cuthill_mckee((graph + graph.T).tocsr(), symmetric_mode=True)
+            rank = np.empty(n, dtype=int)
+            rank[order] = np.arange(n)
+            self._perm = (3 * order[:, None] + np.arange(3)).ravel()    # banded dof k is dof _perm[k]
+            renum = (3 * rank[:, None] + np.arange(3)).ravel()
+            r, c = renum[rows], renum[cols]
+            # LAPACK's upper band storage ab[bw + i - j, j] = A[i, j] (i <= j), built as its
+            # C-ordered transpose (dof, bw + 1), which is the Fortran array pbtrf takes, uncopied
+            upper = r <= c
+            bw = int((c - r)[upper].max()) if e else 0
+            self._target = np.where(upper, c * (bw + 1) + (bw + r - c), -1)
+            self._band_shape = (dof, bw + 1)
+            self._size = dof * (bw + 1)
+            self._incidence = np.zeros((0, e))       # (J^T x summed per edge in the kernel)
+        self._target = self._target.astype(np.int64)
+        self._edges64 = edges.astype(np.int64)
+
+    # ---- constraint quantities ---------------------------------------------------------------
+    def residual(self, q: np.ndarray) -> np.ndarray:
+        """(E,) rho_e = |q_i - q_j|^2 - d_e^2."""
+        return self._residual(q[self.edges[:, 0]] - q[self.edges[:, 1]])
+
+    def _residual(self, diff: np.ndarray) -> np.ndarray:
+        """residual from the edge vectors q_i - q_j (E, 3)."""
+        return (diff * diff).sum(axis=1) - self.desired ** 2
+
+    def jacobian(self, q: np.ndarray) -> sp.csr_matrix:
+        """Sparse (E, 3N) d rho / d q: 2 (q_i - q_j) at i, -2 (q_i - q_j) at j."""
+        u = 2.0 * (q[self.edges[:, 0]] - q[self.edges[:, 1]])
+        data = np.concatenate([u, -u], axis=1).ravel()
+        return sp.csr_matrix((data, self._j_indices, self._j_indptr), shape=(self.edges.shape[0], 3 * self.n))
+
+    def energy(self, q: np.ndarray, v: np.ndarray) -> float:
+        """Lyapunov candidate without the field: 0.5 |v|^2 + 0.5 Ks |rho|^2."""
+        rho = self.residual(q)
+        return float(0.5 * (v ** 2).sum() + 0.5 * self.ks * (rho ** 2).sum())
+
+    def constraint_force(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(N, 3) explicit constraint force -J^T (Ks rho + Kd J v) (for diagnostics and tests)."""
+        j = self.jacobian(q)
+        lam = self.ks * self.residual(q) + self.kd * (j @ v.ravel())
+        return -(j.T @ lam).reshape(-1, 3)
+
+    # ---- integration -------------------------------------------------------------------------
+    def _band_solve(self, band: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        chol, info = dpbtrf(band.reshape(self._band_shape).T, lower=0, overwrite_ab=1)
+        if info:
+            raise np.linalg.LinAlgError(f"constraint system not positive definite (pbtrf info {info})")
+        x, _ = dpbtrs(chol, rhs[self._perm], lower=0, overwrite_b=1)
+        sol = np.empty_like(x)
+        sol[self._perm] = x
+        return sol
+
+    def split_step(self, q: np.ndarray, v: np.ndarray, f_ext: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The step's acceleration (v+ - v) / dt in two parts, both (N, 3), by linearity:
+
+        a_corr = (A^-1 (v - dt Ks J^T rho) - v) / dt   constraint correction (spring + damping)
+        a_ext  = A^-1 f                                 the constraint-consistent response to f
+        so a caller can scale the response to external forces (limits) without weakening the
+        constraint correction. f_ext may be (N, 3) or a stack (K, N, 3) of separate forces (a_ext
+        then (K, N, 3)); one factorisation, 1 + K right-hand sides.
+        """
+        f_ext = np.asarray(f_ext, dtype=float)
+        if self.edges.shape[0] == 0:
+            a_ext = f_ext / (1.0 + dt * self.drag)
+            return -self.drag * v / (1.0 + dt * self.drag), a_ext
+        q = np.ascontiguousarray(q, dtype=float)
+        v = np.ascontiguousarray(v, dtype=float)
+        forces = np.ascontiguousarray(f_ext.reshape(-1, self.n, 3))
+        flat, rhs = kernels.constraint_system(q, v, forces, self._edges64, np.ascontiguousarray(self.desired, dtype=float),
+                                              self._incidence, self._target, self._size, self.ks, self.kd,
+                                              self.drag, float(dt))
+        rhs = rhs.T                                                   # (3N, 1 + K), Fortran-ordered
+        if self._dense:
+            # LAPACK directly (what scipy's cho_factor / cho_solve call, without their checks);
+            # the matrix is symmetric, so its transpose is the Fortran-ordered one without a copy
+            dof = 3 * self.n
+            chol, info = dpotrf(flat.reshape(dof, dof).T, lower=0, overwrite_a=1, clean=0)
+            if info:
+                raise np.linalg.LinAlgError(f"constraint system not positive definite (potrf info {info})")
+            sol, _ = dpotrs(chol, rhs, lower=0)
+        else:
+            sol = self._band_solve(flat, rhs)
+        a_ext = (sol[:, 1:].T / dt).reshape(f_ext.shape)
+        return (sol[:, 0].reshape(-1, 3) - v) / dt, a_ext
+
+    def step(self, q: np.ndarray, v: np.ndarray, f_ext: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """One linearly-implicit step (module docstring): returns (q+, v+), both (N, 3)."""
+        a_corr, a_ext = self.split_step(q, v, f_ext, dt)
+        v_new = v + dt * (a_corr + a_ext)
+        return q + dt * v_new, v_new
