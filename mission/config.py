@@ -7,6 +7,7 @@ Schema (required: vehicles.count, formation.shape, target; everything else has a
 
     name: triangle                 # default: the file name without .yaml
     method: apf-cd                 # apf-cd | leader-follower | virtual-structure | behavior
+                                   # (mission.method.registry.METHODS)
     param_set: tuned               # tuned | paper: defaults for field / constraints / limits / dt
     vehicles:
       count: 3                     # 1 .. 10000
@@ -227,7 +228,6 @@ class Scenario:
 # to FieldParams / ConstraintParams / LimitParams is therefore loadable with no loader change; it
 # is checked for type and finiteness, and for range if it has an entry in _RANGES.
 
-METHODS = ("apf-cd", "leader-follower", "virtual-structure", "behavior")
 PARAM_SETS = ("tuned", "paper")
 OBSTACLE_TYPES = ("ellipsoid", "cylinder", "hemisphere")
 PERSONAS = ("px4", "ardupilot")
@@ -636,6 +636,7 @@ def parse_scenario(raw, source: str = "<scenario>", overridden: frozenset[str] =
     name = raw.get("name", Path(source).stem)
     if not isinstance(name, str) or not name.strip() or not name.isprintable():
         ctx.fail("name", "must be a non-empty single-line string", name)
+    from mission.method.registry import METHODS   # not at import: the registry imports the controllers
     method = _choice(ctx, "method", raw.get("method", "apf-cd"), METHODS)
     param_set = _choice(ctx, "param_set", raw.get("param_set", "tuned"), PARAM_SETS)
     pset = _SETS[param_set]

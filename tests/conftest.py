@@ -35,12 +35,12 @@ def compile_simulator() -> None:
 
 def compile_coordinator() -> None:
     """Compile (or load from numba's cache) the coordinator's kernels (mission/method/kernels.py):
-    mission.method.coordinator.warm_up of every controller on a scenario with an obstacle reaches each
+    mission.method.registry.warm_up of every controller on a scenario with an obstacle reaches each
     kernel (the baselines call the per-function entry points, the coordinator the fused ones)."""
     import dataclasses
 
-    from mission.config import METHODS, ObstacleSpec, load_scenario
-    from mission.method.coordinator import warm_up
+    from mission.config import ObstacleSpec, load_scenario
+    from mission.method.registry import METHODS, warm_up
     configs = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
     sc = load_scenario(os.path.join(configs, "triangle.yaml"))
     sc = dataclasses.replace(sc, obstacles=(ObstacleSpec(kind="cylinder", center=(5.0, 0.0, 0.0), radii=(1.0, 1.0, 5.0)),))

@@ -13,8 +13,8 @@ from contracts.fleet import FleetState
 from mission.app.inproc import InProcessFleet
 from mission.app.runner import fly_mission
 from mission.config import load_scenario
-from mission.method.coordinator import make_controller
 from mission.method.metrics import compute_metrics
+from mission.method.registry import make_controller
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

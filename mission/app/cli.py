@@ -11,7 +11,8 @@ from bridge.link import LinkError
 from contracts.constants import PX4_BASE_PORT
 from mission.app.fast import run_fast
 from mission.app.progress import Progress
-from mission.config import METHODS, ConfigError, Scenario, load_scenario
+from mission.config import ConfigError, Scenario, load_scenario
+from mission.method.registry import METHODS
 
 
 def _overrides(args) -> dict:
@@ -155,7 +156,7 @@ def cmd_fly(args) -> int:
 def cmd_replay(args) -> int:
     from mission.app.outputs import write_outputs
     from mission.app.replay import FlightMeta, meta_from_log, meta_path_for, stream_log, trajectory_from_tlog
-    from mission.method.coordinator import make_controller
+    from mission.method.registry import make_controller
     import dataclasses
     import numpy as np
 

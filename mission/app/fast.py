@@ -13,7 +13,7 @@ def run_fast(scenario: Scenario, out_dir: Path | None, show_progress: bool = Tru
     from mission.app.inproc import InProcessFleet
     from mission.app.outputs import write_outputs
     from mission.app.runner import fly_mission
-    from mission.method.coordinator import make_controller
+    from mission.method.registry import make_controller
 
     fleet = InProcessFleet(scenario)
     controller = make_controller(scenario, fleet.state().pos)

@@ -45,8 +45,8 @@ from mission.app.report import write_json_atomic
 from mission.app.runner import fly_mission
 from mission.config import Scenario, beyond_bounds, fence_items
 from mission.method.assembly import assign_slots, plan_assembly
-from mission.method.coordinator import make_controller, warm_up
 from mission.method.geofence import Geofence, SetpointFence
+from mission.method.registry import make_controller, warm_up
 
 ASSEMBLY_TOLERANCE_M = 0.3
 # A vehicle with no fresh position for this long (vehicle seconds) is unhealthy;

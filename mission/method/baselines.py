@@ -179,10 +179,3 @@ class BehaviorBased(_Baseline):
                   - self.scenario.limits.drag_per_s * v + self._leash(q, v, meas, follow))
         q, v, acc, self._a_ext[idx] = self._integrate(q, v, f_goal, W_AVOID * av, self._a_ext[idx])
         return q, v, acc
-
-
-BASELINES = {
-    "leader-follower": LeaderFollower,
-    "virtual-structure": VirtualStructure,
-    "behavior": BehaviorBased,
-}

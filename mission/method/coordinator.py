@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from contracts.controller import Controller
 from contracts.fleet import FleetSetpoint, FleetState
 from mission.config import Scenario
 from mission.method import kernels
@@ -243,37 +242,3 @@ class Coordinator:
 def _leash_args(q, v, meas, follow):
     return (np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(v, dtype=float),
             np.ascontiguousarray(meas, dtype=float), np.ascontiguousarray(follow, dtype=np.bool_))
-
-
-def make_controller(scenario: Scenario, start_pos: np.ndarray) -> Controller:
-    """The controller for scenario.method: the Coordinator for "apf-cd", else a baseline.
-
-    Baselines live in mission.method.baselines as BASELINES: {method name: class with the same
-    interface (__init__(scenario, start_pos), the contracts.controller.Controller protocol, ref_pos)}.
-    """
-    if scenario.method == "apf-cd":
-        return Coordinator(scenario, start_pos)
-    from mission.method import baselines  # imported lazily: optional module, owned by the config engineer
-    table = getattr(baselines, "BASELINES", {})
-    if scenario.method not in table:
-        raise ValueError(f"method {scenario.method!r}: no controller (known: apf-cd, {', '.join(table)})")
-    return table[scenario.method](scenario, start_pos)
-
-
-def warm_up(scenario: Scenario) -> None:
-    """Compile, or load from numba's cache, every kernel scenario.method's controller calls, on a
-    throw-away controller: one step, a vehicle lost (the reconfiguration), another step. A kernel's
-    first call takes 0.5-3 s from the cache (a loaded 2-core host) and ~70 s on a fresh install;
-    inside the first coordinator cycle of a flight that stall made PX4 vehicles fail safe on the
-    ground (offboard lost) before they ever took off."""
-    ctl = make_controller(scenario, scenario.vehicles.spawn)
-    n = scenario.vehicles.count
-    healthy = np.ones(n, dtype=bool)
-    for k in range(2):
-        t = 0.1 * (k + 1)
-        ctl.step(t, FleetState(t=t, pos=ctl.ref_pos.copy(), vel=ctl.ref_vel.copy(), tilt=np.zeros(n), healthy=healthy))
-        if k == 0 and n >= 3:
-            ctl.remove_vehicle(n - 1)
-            healthy = healthy.copy()
-            healthy[n - 1] = False
-

@@ -10,8 +10,8 @@ import pytest
 
 from mission.app.runner import fly_mission
 from mission.config import load_scenario
-from mission.method.coordinator import make_controller
 from mission.method.formation import rigidity_rank
+from mission.method.registry import make_controller
 
 from fastflights import FaultyFleet, NoisyFleet
 

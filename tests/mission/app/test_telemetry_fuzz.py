@@ -6,7 +6,7 @@ from hypothesis import strategies as st
 from contracts.fleet import FleetState
 from mission.app.runner import sanitize
 from mission.config import load_scenario
-from mission.method.coordinator import make_controller
+from mission.method.registry import make_controller
 
 SCENARIO = load_scenario("configs/pentagon.yaml")
 N = SCENARIO.vehicles.count

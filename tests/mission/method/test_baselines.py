@@ -8,11 +8,12 @@ import pytest
 from contracts.fleet import FleetSetpoint, FleetState
 from mission.app.runner import fly_mission
 from mission.config import parse_scenario
-from mission.method.baselines import BASELINES, LeaderFollower, VirtualStructure
-from mission.method.coordinator import make_controller
+from mission.method.baselines import LeaderFollower, VirtualStructure
+from mission.method.registry import METHODS, make_controller
 
 TRACK_KP, TRACK_KD = 16.0, 8.0      # stand-in autopilot: critically damped position loop, 1/s^2, 1/s
 PHYS_DT = 0.005
+BASELINES = {name: cls for name, cls in METHODS.items() if name != "apf-cd"}   # every method but the coordinator
 
 
 class PointMassFleet:

@@ -10,8 +10,9 @@ import pytest
 from contracts.fleet import FleetState
 from mission.app.inproc import InProcessFleet
 from mission.app.runner import LOST_AFTER_S, fly_mission
-from mission.method.coordinator import Coordinator, make_controller
+from mission.method.coordinator import Coordinator
 from mission.method.formation import rigidity_report
+from mission.method.registry import make_controller
 
 from fastflights import SilentAfter, flight, fly, scenario
 
