@@ -1,10 +1,11 @@
 """The paper's baselines (its Table 3) as documented simple versions, selectable by `method`.
 
-Each is a `Coordinator` with a different formation-keeping law: it reuses the coordinator's
-obstacle shapes, 3D-APF (`mission.method.field.Field`, including the stall/vortex escape, split into a
-goal-seeking and an avoidance part), reference limits, speed governor, jerk limit and separation
-(`mission.method.reference`), leash to the measured vehicles, formation graph and reconfiguration on
-vehicle loss. Every baseline hands the same per-vehicle pipeline as the coordinator's uncoupled
+Each is a sibling of the `Coordinator` with a different formation-keeping law: both derive from
+`mission.method.reference_formation.ReferenceFormation` (obstacle shapes, 3D-APF
+`mission.method.field.Field` including the stall/vortex escape, split into a goal-seeking and an
+avoidance part, leash to the measured vehicles, formation graph and reconfiguration on vehicle
+loss), and a baseline uses the coordinator's reference limits, speed governor, jerk limit and
+separation (`mission.method.reference`). Every baseline hands the same per-vehicle pipeline as the coordinator's uncoupled
 case a goal-seeking force (capped to what a vehicle can fly) and an avoidance force (kept whole),
 so a comparison on the same scenario differs only in how the formation is kept. There are no
 constraint forces: `edges` / `desired` are the formation graph, kept for the metrics only
@@ -37,9 +38,9 @@ import numpy as np
 
 from contracts.fleet import FleetSetpoint, FleetState
 from mission.config import Scenario
-from mission.method.coordinator import Coordinator
 from mission.method.reference import (enforce_separation, feasible_scale, limit_acceleration, limit_speed,
                                rate_limit, separation_force, speed_governor)
+from mission.method.reference_formation import ReferenceFormation
 
 # Leader-follower tracking gains: critically damped (KD_F = 2 sqrt(KP_F)).
 KP_F = 4.0             # 1/s^2
@@ -52,11 +53,10 @@ K_FORM = 4.0           # 1/s^2
 D_FORM = 4.0           # 1/s
 
 
-class _Baseline(Coordinator):
+class _Baseline(ReferenceFormation):
     """Shared step loop: sub-steps of the reference at scenario.dt_s, limits, setpoints.
 
     A subclass defines `_substep(ts, q, v, a, meas, follow) -> (q, v, a)` for the active rows.
-    The Coordinator's constraint dynamics object is built but never used.
     """
 
     def _integrate(self, q, v, f_goal, f_avoid, a_prev, separate: bool = True):

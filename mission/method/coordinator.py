@@ -19,12 +19,8 @@ formation in sub-steps of scenario.dt_s:
 and sends every vehicle its reference position with velocity and acceleration feed-forward.
 Everything is in the scenario's common ENU frame.
 
-Leash: the metrics are on measured positions, so the reference must not run away from vehicles
-that cannot follow (wind, a weak motor). A reference drone farther than LEASH_DEADBAND_M from its
-measured vehicle gets a pull back, LEASH_GAIN * (|e| - deadband) along -e; inside the deadband
-the leash is off, so with good tracking the reference dynamics are exactly the method's. As a
-last resort the reference is clamped to LEASH_MAX_M of its vehicle (the paper parameter set
-commands far more than a quadrotor can fly; without the clamp its reference runs away).
+The reference's bookkeeping (goals, the graph, catch-up, the leash to the measured vehicles,
+reconfiguration on a loss) is the base every method shares, mission.method.reference_formation.
 
 With constraints disabled the reference drones fly the field independently (drag only); `edges`
 and `desired` still describe the formation graph, so formation error stays measurable.
@@ -37,23 +33,15 @@ from contracts.fleet import FleetSetpoint, FleetState
 from mission.config import Scenario
 from mission.method import kernels
 from mission.method.dynamics import ConstraintDynamics
-from mission.method.field import Field
-from mission.method.formation import build_edges, desired_distances, rigidity_report, reconfigure
-from mission.method.obstacles import Obstacles
 from mission.method.reference import SEPARATION_RANGE, kernel_limits
+from mission.method.reference_formation import (LEASH_DEADBAND_M, LEASH_GAIN, LEASH_MIN_SPEED_MPS,
+                                                ReferenceFormation)
 
-LEASH_DEADBAND_M = 1.0
-LEASH_GAIN = 4.0          # 1/s^2
-LEASH_MAX_M = 3.0         # hard limit: the reference is kept within this of its measured vehicle
-LEASH_MIN_SPEED_MPS = 0.1 # below this the reference has no direction of motion: the leash is symmetric
 # After a reconfiguration the constraint lengths move from the current distances to the new
 # desired ones on a trapezoidal profile (rate and its change limited), so the survivors close
 # ranks smoothly: the stiff constraints turn any step in a length into a jolt.
 RECONFIG_RATE_MPS = 0.5
 RECONFIG_ACCEL_MPS2 = 0.25
-# A ground station that falls behind its vehicles (load, a slow link) skips cycles; the reference
-# then catches up on vehicle time, at most this many periods at once so a long stall is not replayed.
-MAX_CATCHUP_PERIODS = 5
 # The Coordinator catches up with sub-steps up to this many times dt_s long instead of more of
 # them: a step that costs more the further behind it is falls further behind (on ArduCopter SITL
 # at speedup 3 a 10-sub-step catch-up cost 66 ms a cycle and the reference ran at half speed).
@@ -61,40 +49,13 @@ MAX_CATCHUP_PERIODS = 5
 CATCHUP_DT_FACTOR = 4
 
 
-class Coordinator:
+class Coordinator(ReferenceFormation):
     def __init__(self, scenario: Scenario, start_pos: np.ndarray):
-        start = np.asarray(start_pos, dtype=float)
-        n = scenario.vehicles.count
-        if start.shape != (n, 3) or not np.all(np.isfinite(start)):
-            raise ValueError(f"start_pos must be finite ({n}, 3) ENU, got shape {start.shape}")
-        if not scenario.rate_hz > 0 or not scenario.dt_s > 0:
-            raise ValueError(f"rate_hz and dt must be > 0, got rate_hz={scenario.rate_hz!r} dt={scenario.dt_s!r}")
-        self.scenario = scenario
-        self.n = n
-        self.obstacles = Obstacles.from_specs(scenario.obstacles)
-        self.field = Field(scenario.field, self.obstacles, n)
-        self.active = np.ones(n, dtype=bool)
-        self.offsets = np.array(scenario.formation.offsets, dtype=float)
-        self.goals = np.asarray(scenario.target, dtype=float) + self.offsets
-        self.ref_pos = start.copy()
-        self.ref_vel = np.zeros((n, 3))
-        self.ref_acc = np.zeros((n, 3))
-        self._a_ext = np.zeros((n, 3))    # last limited response to the external forces
-        self.n_sub = max(1, int(round(1.0 / (scenario.rate_hz * scenario.dt_s))))
-        self.dt = 1.0 / (scenario.rate_hz * self.n_sub)   # sub-steps tile the period exactly
-        self._t: float | None = None     # vehicle time the reference was last integrated to
+        super().__init__(scenario, start_pos)
         lim = scenario.limits
         self._kernel_limits = kernel_limits(lim)
         self._kernel_separation = (float(lim.min_separation_m), float(scenario.field.separation_gain), SEPARATION_RANGE)
         self._kernel_leash = (LEASH_MIN_SPEED_MPS, LEASH_DEADBAND_M, LEASH_GAIN)
-        self._rebuild(scenario.constraints.edges, scenario.constraints.explicit_edges)
-
-    def _substeps(self, t: float) -> int:
-        """Sub-steps that bring the reference to vehicle time t: one period per call at the
-        coordinator rate, more when cycles were skipped (the reference keeps vehicle time)."""
-        elapsed = 1.0 / self.scenario.rate_hz if self._t is None else t - self._t
-        self._t = t
-        return int(np.clip(round(elapsed / self.dt), 1, MAX_CATCHUP_PERIODS * self.n_sub))
 
     def _catchup(self, t: float) -> tuple[int, float]:
         """(sub-steps, their length) to vehicle time t: on time exactly the method's dt; behind,
@@ -105,15 +66,14 @@ class Coordinator:
         m = max(self.n_sub, int(np.ceil(n / CATCHUP_DT_FACTOR)))
         return m, n * self.dt / m
 
-    # ---- formation graph ---------------------------------------------------------------------
+    # ---- formation graph and its constraints -----------------------------------------------
     def _rebuild(self, mode: str, explicit=(), from_current: bool = False) -> None:
-        idx = np.flatnonzero(self.active)
+        """The formation graph (ReferenceFormation._rebuild; it exists for the metrics even when
+        its constraints are disabled) and the constraint dynamics on it, their lengths from the
+        current distances after a loss (RECONFIG_*)."""
+        local = super()._rebuild(mode, explicit, from_current)
+        idx = self._idx
         c = self.scenario.constraints
-        # The formation graph exists (for the metrics) even when its constraints are disabled.
-        local = build_edges(mode, self.offsets[idx], explicit) if idx.size >= 2 else np.zeros((0, 2), int)
-        self.edges = idx[local]
-        self.desired = desired_distances(self.offsets, self.edges)
-        self._idx = idx
         used = local if c.enabled else np.zeros((0, 2), int)
         # drag is applied (explicitly, it is not stiff) with the field force, before the caps
         start = self.desired[:used.shape[0]]
@@ -133,36 +93,6 @@ class Coordinator:
         self.dynamics.desired = np.where(np.abs(step) >= np.abs(gap), self.desired, self.dynamics.desired + step)
         if np.array_equal(self.dynamics.desired, self.desired):
             self._length_rate = None
-
-    def remove_vehicle(self, i: int) -> None:
-        """Reconfigure without vehicle i: new slots, a new rigid edge set, new desired distances
-        (`desired`; the constraints reach them at RECONFIG_RATE_MPS from the current distances)."""
-        if not (0 <= i < self.n):
-            raise ValueError(f"remove_vehicle: index {i} out of range for {self.n} vehicles")
-        if not self.active[i]:
-            return
-        self.active[i] = False
-        keep = np.flatnonzero(self.active)
-        self.field.keep(keep)
-        f = self.scenario.formation
-        if keep.size:
-            rel = self.ref_pos[keep] - self.ref_pos[keep].mean(axis=0)
-            self.offsets[keep] = reconfigure(f.shape, f.spacing_m, self.offsets, keep, rel)
-            self.goals[keep] = np.asarray(self.scenario.target, dtype=float) + self.offsets[keep]
-        mode = self.scenario.constraints.edges
-        explicit = ()
-        if mode == "explicit":
-            # keep the user's edges among survivors if still rigid, else fall back to auto-rigid
-            pos = {int(v): k for k, v in enumerate(keep)}
-            kept = [(pos[a], pos[b]) for a, b in self.scenario.constraints.explicit_edges
-                    if a in pos and b in pos]
-            if keep.size >= 3 and kept and rigidity_report(self.offsets[keep], np.array(kept))["rigid"]:
-                explicit = tuple(kept)
-            else:
-                mode = "auto-rigid" if keep.size >= 3 else "all-pairs"
-        elif mode == "auto-rigid" and keep.size < 3:
-            mode = "all-pairs"
-        self._rebuild(mode, explicit, from_current=True)
 
     # ---- one coordinator period --------------------------------------------------------------
     def step(self, t: float, state: FleetState) -> FleetSetpoint:
@@ -217,28 +147,3 @@ class Coordinator:
         acc_out = np.full((self.n, 3), np.nan)
         pos[idx], vel[idx], acc_out[idx] = q, v, acc
         return FleetSetpoint(pos=pos, vel=vel, acc=acc_out)
-
-    @staticmethod
-    def _lead(q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray) -> np.ndarray:
-        """How far each reference runs ahead of its vehicle: q - meas without the part where the
-        vehicle is *ahead* along the reference's motion. A vehicle overshooting its reference
-        (a real autopilot's own shaping, stale setpoints) is brought back by its own position
-        loop; dragging the reference along with it feeds the overshoot back into the setpoints
-        (seen on ArduCopter SITL: references dragged up to 75 m above a 30 m goal)."""
-        return kernels.lead(*_leash_args(q, v, meas, follow), LEASH_MIN_SPEED_MPS)
-
-    @classmethod
-    def _hard_leash(cls, q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray):
-        """Clamp the reference to LEASH_MAX_M ahead of its vehicle, dropping the velocity that
-        would take it farther (only reached when a vehicle cannot fly what it is sent)."""
-        return kernels.hard_leash(*_leash_args(q, v, meas, follow), LEASH_MIN_SPEED_MPS, LEASH_MAX_M)
-
-    @classmethod
-    def _leash(cls, q: np.ndarray, v: np.ndarray, meas: np.ndarray, follow: np.ndarray) -> np.ndarray:
-        """The pull back LEASH_GAIN * (|e| - deadband) along -e of the lead e (module docstring)."""
-        return kernels.leash(*_leash_args(q, v, meas, follow), LEASH_MIN_SPEED_MPS, LEASH_DEADBAND_M, LEASH_GAIN)
-
-
-def _leash_args(q, v, meas, follow):
-    return (np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(v, dtype=float),
-            np.ascontiguousarray(meas, dtype=float), np.ascontiguousarray(follow, dtype=np.bool_))
