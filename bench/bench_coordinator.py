@@ -18,7 +18,8 @@ import time
 import numpy as np
 
 from contracts.fleet import FleetState
-from mission.config import ConstraintParams, FieldParams, FormationSpec, LimitParams, ObstacleSpec, Scenario, VehicleSpec
+from mission.config.types import (ConstraintParams, FieldParams, FormationSpec, LimitParams, ObstacleSpec, Scenario,
+                                  VehicleSpec)
 from mission.method.coordinator import Coordinator
 from mission.method.formation import slot_offsets
 

@@ -39,7 +39,8 @@ def compile_coordinator() -> None:
     kernel (the baselines call the per-function entry points, the coordinator the fused ones)."""
     import dataclasses
 
-    from mission.config import ObstacleSpec, load_scenario
+    from mission.config.load import load_scenario
+    from mission.config.types import ObstacleSpec
     from mission.method.registry import METHODS, warm_up
     configs = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
     sc = load_scenario(os.path.join(configs, "triangle.yaml"))

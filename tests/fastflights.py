@@ -12,7 +12,7 @@ import numpy as np
 from contracts.fleet import FleetState
 from mission.app.inproc import InProcessFleet
 from mission.app.runner import fly_mission
-from mission.config import load_scenario
+from mission.config.load import load_scenario
 from mission.method.metrics import compute_metrics
 from mission.method.registry import make_controller
 

@@ -11,7 +11,8 @@ from bridge.link import LinkError
 from contracts.constants import PX4_BASE_PORT
 from mission.app.fast import run_fast
 from mission.app.progress import Progress
-from mission.config import ConfigError, Scenario, load_scenario
+from mission.config.load import load_scenario
+from mission.config.types import ConfigError, Scenario
 from mission.method.registry import METHODS
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from mission.app.progress import Progress
-from mission.config import Scenario
+from mission.config.types import Scenario
 
 
 def run_fast(scenario: Scenario, out_dir: Path | None, show_progress: bool = True, plots: bool = True) -> dict:

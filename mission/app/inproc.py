@@ -11,7 +11,7 @@ import numpy as np
 
 from contracts.fleet import FleetSetpoint, FleetState
 from contracts.frames import enu_to_ned, ned_to_enu
-from mission.config import Scenario
+from mission.config.types import Scenario
 from sim_vehicle.controller import CascadedController, FlightLimits, SetpointBatch
 from sim_vehicle.physics import QuadFleet, Wind
 

@@ -22,7 +22,7 @@ import tempfile
 from dataclasses import dataclass
 
 from contracts.constants import PX4_LISTEN_OFFSET
-from mission.config import Scenario
+from mission.config.types import Scenario
 
 
 @dataclass(frozen=True)

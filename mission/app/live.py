@@ -43,9 +43,9 @@ from mission.app.outputs import write_outputs
 from mission.app.replay import FlightMeta, meta_path_for, trajectory_from_tlog
 from mission.app.report import write_json_atomic
 from mission.app.runner import fly_mission
-from mission.config import Scenario, beyond_bounds, fence_items
+from mission.config.types import Scenario
 from mission.method.assembly import assign_slots, plan_assembly
-from mission.method.geofence import Geofence, SetpointFence
+from mission.method.geofence import Geofence, SetpointFence, beyond_bounds, fence_items
 from mission.method.registry import make_controller, warm_up
 
 ASSEMBLY_TOLERANCE_M = 0.3

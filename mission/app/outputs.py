@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from mission.app.report import write_json_atomic
-from mission.config import Scenario
+from mission.config.types import Scenario
 from mission.method.metrics import compute_metrics, time_series
 from mission.method.obstacles import Obstacles
 from mission.method.trajectory import Trajectory

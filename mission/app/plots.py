@@ -9,7 +9,7 @@ matplotlib.use("Agg")  # files only: runs headless in CI and on ground-station l
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mission.config import ObstacleSpec, Scenario  # noqa: E402
+from mission.config.types import ObstacleSpec, Scenario  # noqa: E402
 from mission.method.trajectory import Trajectory  # noqa: E402
 
 

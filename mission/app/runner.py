@@ -14,7 +14,7 @@ import numpy as np
 
 from contracts.controller import Controller
 from contracts.fleet import Fleet, FleetState
-from mission.config import Scenario
+from mission.config.types import Scenario
 from mission.method.geofence import SetpointFence
 from mission.method.guard import SeparationGuard
 from mission.method.trajectory import FormationSegment, Trajectory
@@ -59,7 +59,7 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller: Controller,
     (the link reports its own "lost" event on heartbeat loss). A vehicle that still talks but
     cannot stay in the formation - battery below failsafe.battery_low, or lost control (tilted
     past failure_tilt_rad or sinking faster than failure_descent_mps for failure_time_s: a motor
-    failure; see mission.config.FailsafeSpec) - is removed the same way and retired: the fleet
+    failure; see mission.config.types.FailsafeSpec) - is removed the same way and retired: the fleet
     lands it and never commands it again.
     """
     period = 1.0 / scenario.rate_hz

@@ -36,7 +36,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from mission.config import ConfigError, load_scenario
+from mission.config.load import load_scenario
+from mission.config.types import ConfigError
 
 # report fields kept per run, in this column order
 METRICS = ("reached", "settle_time_s", "formation_error_max_m", "formation_error_mean_m", "edge_error_max_m",

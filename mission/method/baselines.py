@@ -37,7 +37,7 @@ from __future__ import annotations
 import numpy as np
 
 from contracts.fleet import FleetSetpoint, FleetState
-from mission.config import Scenario
+from mission.config.types import Scenario
 from mission.method.reference import (enforce_separation, feasible_scale, limit_acceleration, limit_speed,
                                rate_limit, separation_force, speed_governor)
 from mission.method.reference_formation import ReferenceFormation

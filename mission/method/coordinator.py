@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from contracts.fleet import FleetSetpoint, FleetState
-from mission.config import Scenario
+from mission.config.types import Scenario
 from mission.method import kernels
 from mission.method.dynamics import ConstraintDynamics
 from mission.method.reference import SEPARATION_RANGE, kernel_limits

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mission.config import FieldParams
+from mission.config.types import FieldParams
 from mission.method import kernels
 from mission.method.obstacles import Obstacles
 

@@ -1,6 +1,6 @@
 """The geofence on the coordinator's side: setpoints are clamped into it before they are sent.
 
-A fence (mission.config.GeofenceSpec) is a ceiling (max altitude above home, ENU z), a disc (max
+A fence (mission.config.types.GeofenceSpec) is a ceiling (max altitude above home, ENU z), a disc (max
 horizontal distance from home, the ENU origin) and optionally an inclusion polygon in ENU (x, y).
 The coordinator keeps its setpoints ``margin_m`` inside all three, so a vehicle that lags or
 overshoots its setpoint a little still stays inside the fence the vehicle itself enforces.
@@ -19,11 +19,12 @@ the coordinator obeys the fence; the polygon is the coordinator's alone).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from mission.config import GeofenceSpec, Scenario
+from mission.config.types import GeofenceSpec, Scenario
 
 FENCE_MARGIN_M = 1.0       # setpoints stay this far inside the fence ...
 BRAKE_MPS2 = 2.0           # ... plus the stopping distance v * REACT_S + v^2 / (2 BRAKE_MPS2) of
@@ -65,6 +66,30 @@ def nearest_on_boundary(xy: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, n
     inward = np.stack([-ab[:, 1], ab[:, 0]], axis=1) * (1.0 if ccw else -1.0)
     inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), _EPS)
     return q[rows, k], d[rows, k], inward[k]
+
+
+def fence_items(scenario: Scenario, slot_alt_m: float = 0.0) -> list[tuple[str, np.ndarray]]:
+    """What a mission visits, as (name, ENU point): each start slot (raised by slot_alt_m: `fly`
+    assembles above them), each goal, each obstacle's centre and the points of its path."""
+    items = [(f"slot {i}", p + np.array([0.0, 0.0, slot_alt_m])) for i, p in enumerate(scenario.vehicles.spawn)]
+    items += [(f"goal {i}", p) for i, p in enumerate(scenario.goals)]
+    for k, ob in enumerate(scenario.obstacles):
+        items += [(f"obstacles[{k}]", np.asarray(c, dtype=float))
+                  for c in (ob.center, *(wp[1:] for wp in ob.waypoints))]
+    return items
+
+
+def beyond_bounds(fence: GeofenceSpec, point) -> str | None:
+    """Why an ENU point is outside the fence's bounds about the origin - farther than max_distance
+    horizontally or above max_altitude, enabled or not ("1200 m from the origin - beyond
+    geofence.max_distance 1000 m") - or None."""
+    x, y, z = (float(v) for v in point)
+    dist = math.hypot(x, y)
+    if not dist <= fence.max_distance_m:   # NaN too: a position never known is not inside
+        return f"{dist:.0f} m from the origin - beyond geofence.max_distance {fence.max_distance_m:g} m"
+    if not z <= fence.max_altitude_m:
+        return f"{z:.0f} m above the origin - beyond geofence.max_altitude {fence.max_altitude_m:g} m"
+    return None
 
 
 @dataclass(frozen=True)

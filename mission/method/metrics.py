@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mission.config import Scenario
+from mission.config.types import Scenario
 from mission.method.obstacles import Obstacles
 from mission.method.trajectory import FormationSegment, Trajectory
 

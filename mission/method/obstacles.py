@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mission.config import ObstacleSpec
+from mission.config.types import ObstacleSpec
 from mission.method import kernels
 
 KINDS = {"ellipsoid": 0, "hemisphere": 1, "cylinder": 2}
@@ -175,6 +175,19 @@ class Obstacles:
         outside = np.sqrt(np.maximum(dr, 0.0) ** 2 + np.maximum(dzc, 0.0) ** 2)
         cyl = outside + np.minimum(np.maximum(dr, dzc), 0.0)
         return np.where(kind == 0, ell, np.where(kind == 1, hemi, cyl))
+
+    def contains(self, points: np.ndarray, t: float) -> np.ndarray:
+        """(P, O) bool: each point strictly inside each obstacle at time t; a point on a hemisphere's
+        or cylinder's base plane within its rim counts as inside (a vehicle standing on the ground
+        there would start in the obstacle). The loader's check of spawn points and goals."""
+        p = np.asarray(points, dtype=float).reshape(-1, 3)
+        d = p[:, None, :] - self._centers(t)[None, :, :]               # (P, O, 3)
+        r = self.radii[None, :, :]
+        ell = np.sum((d / r) ** 2, axis=2) < 1.0
+        hemi = (np.linalg.norm(d, axis=2) < r[..., 0]) & (d[..., 2] >= 0.0)
+        cyl = (np.hypot(d[..., 0], d[..., 1]) < r[..., 0]) & (d[..., 2] >= 0.0) & (d[..., 2] <= r[..., 2])
+        kind = self.kind[None, :]
+        return np.where(kind == KINDS["ellipsoid"], ell, np.where(kind == KINDS["hemisphere"], hemi, cyl))
 
     def surface_distance(self, points: np.ndarray, t: float) -> np.ndarray:
         """(P,) min over obstacles of the signed 3D surface distance; +inf with no obstacles."""

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mission.config import LimitParams
+from mission.config.types import LimitParams
 from mission.method import kernels
 
 G = 9.80665

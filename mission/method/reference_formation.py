@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mission.config import Scenario
+from mission.config.types import Scenario
 from mission.method import kernels
 from mission.method.field import Field
 from mission.method.formation import build_edges, desired_distances, reconfigure, rigidity_report

@@ -7,7 +7,7 @@ import numpy as np
 
 from contracts.controller import Controller
 from contracts.fleet import FleetState
-from mission.config import Scenario
+from mission.config.types import Scenario
 from mission.method.baselines import BehaviorBased, LeaderFollower, VirtualStructure
 from mission.method.coordinator import Coordinator
 

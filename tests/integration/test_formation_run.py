@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 from pymavlink import mavutil
 
-from mission.config import load_scenario
+from mission.config.load import load_scenario
 from simproc import TRIANGLE, formation, free_base_port, start_sim
 
 pytestmark = pytest.mark.slow

@@ -22,7 +22,7 @@ from simproc import MavClient, free_base_port
 
 from bridge.tlog import direction_of, read_tlog
 from mission.app.replay import FlightMeta
-from mission.config import load_scenario
+from mission.config.load import load_scenario
 
 pytestmark = pytest.mark.slow
 M = mavutil.mavlink

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from mission.config import load_scenario
+from mission.config.load import load_scenario
 from simproc import CONFIGS, formation_popen, latest_mission_time, mission_setpoint_gaps, spawn_args, start_sim
 
 pytestmark = pytest.mark.slow

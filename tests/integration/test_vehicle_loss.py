@@ -17,7 +17,7 @@ import pytest
 
 from mission.app.live import STALE_S
 from mission.app.runner import LOST_AFTER_S
-from mission.config import load_scenario
+from mission.config.load import load_scenario
 from mission.method.formation import rigidity_rank
 from simproc import (CONFIGS, formation_popen, latest_mission_time, mission_setpoint_gaps, mission_time_of_last_word,
                      spawn_args, start_sim)

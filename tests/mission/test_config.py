@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 import yaml
 
-from mission.config import ConfigError, load_scenario, parse_scenario
+from mission.config.load import load_scenario
+from mission.config.types import ConfigError
+from mission.config.validate import parse_scenario
 from mission.method.formation import slot_offsets
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"

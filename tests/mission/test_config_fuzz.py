@@ -10,7 +10,9 @@ from pathlib import Path
 import yaml
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from mission.config import ConfigError, Scenario, load_scenario, parse_scenario
+from mission.config.load import load_scenario
+from mission.config.types import ConfigError, Scenario
+from mission.config.validate import parse_scenario
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 # swarm100 is left out only for speed (its rigidity rank check takes ~0.3 s per load)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mission.app.runner import fly_mission
-from mission.config import load_scenario
+from mission.config.load import load_scenario
 from mission.method.formation import rigidity_rank
 from mission.method.registry import make_controller
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from mission.config import load_scenario
+from mission.config.load import load_scenario
 
 from fastflights import flight
 
@@ -22,7 +22,7 @@ SLOW = {"swarm100.yaml": 60.0}     # wall-time budget, s: skipped beyond it
 _CHILD = """
 import json, sys
 from mission.app.fast import run_fast
-from mission.config import load_scenario
+from mission.config.load import load_scenario
 r = run_fast(load_scenario(sys.argv[1]), None, show_progress=False)
 print(json.dumps({"min_separation_m": r["min_separation_m"], "reached": r["reached"]}))
 """

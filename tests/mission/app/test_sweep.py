@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from mission.app.sweep import box_plots, load_sweep, run_key, run_one, run_sweep, summarize, variations
-from mission.config import ConfigError
+from mission.config.types import ConfigError
 
 REPO = Path(__file__).resolve().parents[3]
 

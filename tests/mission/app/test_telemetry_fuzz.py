@@ -5,7 +5,7 @@ from hypothesis import strategies as st
 
 from contracts.fleet import FleetState
 from mission.app.runner import sanitize
-from mission.config import load_scenario
+from mission.config.load import load_scenario
 from mission.method.registry import make_controller
 
 SCENARIO = load_scenario("configs/pentagon.yaml")

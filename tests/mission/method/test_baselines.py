@@ -7,7 +7,7 @@ import pytest
 
 from contracts.fleet import FleetSetpoint, FleetState
 from mission.app.runner import fly_mission
-from mission.config import parse_scenario
+from mission.config.validate import parse_scenario
 from mission.method.baselines import LeaderFollower, VirtualStructure
 from mission.method.registry import METHODS, make_controller
 

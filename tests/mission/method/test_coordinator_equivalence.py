@@ -39,7 +39,8 @@ import numpy as np
 import pytest
 
 from contracts.fleet import FleetState
-from mission.config import FieldParams, ObstacleSpec, load_scenario
+from mission.config.load import load_scenario
+from mission.config.types import FieldParams, ObstacleSpec
 from mission.method.coordinator import Coordinator
 from mission.method.field import Field
 from mission.method.obstacles import Obstacles

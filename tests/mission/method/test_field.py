@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mission.config import FieldParams, ObstacleSpec
+from mission.config.types import FieldParams, ObstacleSpec
 from mission.method.field import Field
 from mission.method.obstacles import Obstacles
 

@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from contracts.fleet import FleetSetpoint
-from mission.config import GeofenceSpec
+from mission.config.types import GeofenceSpec
 from mission.method.geofence import Geofence, SetpointFence, points_in_polygon
 
 SQUARE = ((-10.0, -10.0), (10.0, -10.0), (10.0, 10.0), (-10.0, 10.0))

@@ -4,7 +4,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mission.config import ObstacleSpec, load_scenario
+from mission.config.load import load_scenario
+from mission.config.types import ObstacleSpec
 from mission.method.metrics import compute_metrics, settle_time
 from mission.method.trajectory import FormationSegment, Trajectory
 

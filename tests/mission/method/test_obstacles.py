@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mission.config import ObstacleSpec
+from mission.config.types import ObstacleSpec
 from mission.method.obstacles import Obstacles
 
 PAPER_ELLIPSOID = ObstacleSpec("ellipsoid", (15.0, 15.0, 0.0), (5.0, 5.0, 30.0))
@@ -132,3 +132,16 @@ def test_surface_distance_shapes_and_empty():
 def test_bad_specs_name_the_field(spec, msg):
     with pytest.raises(ValueError, match=msg.replace("[", r"\[").replace("]", r"\]")):
         Obstacles.from_specs((spec,))
+
+
+def test_contains_strictly_inside_and_on_the_base_plane():
+    # the loader's spawn / goal check: a point on a dome's or cylinder's base inside its rim is in
+    obs = Obstacles.from_specs((ObstacleSpec("ellipsoid", (0.0, 0.0, 0.0), (2.0, 2.0, 4.0)),
+                                ObstacleSpec("hemisphere", (10.0, 0.0, 0.0), (3.0, 3.0, 3.0)),
+                                ObstacleSpec("cylinder", (20.0, 0.0, 0.0), (1.0, 1.0, 5.0), velocity=(1.0, 0.0, 0.0))))
+    p = np.array([[0, 0, 3.9], [0, 0, 4.0], [10, 0, 0], [10, 0, -0.1], [12.9, 0, 0], [13, 0, 0],
+                  [20, 0, 5.0], [20, 0, 5.1], [22, 0, 1.0]])
+    inside = obs.contains(p, 0.0)
+    assert inside.shape == (9, 3)
+    assert inside.any(axis=1).tolist() == [True, False, True, False, True, False, True, False, False]
+    assert obs.contains(p[8:], 2.0)[0].tolist() == [False, False, True]    # the cylinder moved there

@@ -1,228 +1,26 @@
-"""Scenario configuration: frozen dataclasses (the seam between the YAML files and the coordinator).
+"""Validating a scenario's YAML tree (already read: mission.config.load) into mission.config.types.
 
-ENU metres, seconds, radians everywhere. The loader (``load_scenario``) validates every field and
-raises ConfigError with one line "<file>: <field.path>: <problem> (got <value>)".
-
-Schema (required: vehicles.count, formation.shape, target; everything else has a default):
-
-    name: triangle                 # default: the file name without .yaml
-    method: apf-cd                 # apf-cd | leader-follower | virtual-structure | behavior
-                                   # (mission.method.registry.METHODS)
-    param_set: tuned               # tuned | paper: defaults for field / constraints / limits / dt
-    vehicles:
-      count: 3                     # 1 .. 10000
-      spawn: [[0, 4, 0], ...]      # (count, 3) start positions; or instead
-      anchor: [0, 0, 0]            # spawn = anchor + slot offsets (default anchor: origin)
-    formation:
-      shape: triangle              # triangle (3) | line | grid | polygon | circle | explicit
-      spacing: 4.0                 # m: side (triangle legs, polygon), pitch (line, grid)
-      offsets: [[x, y, z], ...]    # explicit only; re-centred on their centroid
-      edges: auto-rigid            # auto-rigid | all-pairs | explicit
-      explicit_edges: [[0, 1], ...]   # edges: explicit only
-    target: [30, 30, 30]           # the formation centroid's goal; goal_i = target + offset_i
-    obstacles:                     # ellipsoid {center, radii} | cylinder {center (base), radius,
-      - {type: ellipsoid, center: [15, 15, 0], radii: [5, 5, 30]}     # height} | hemisphere
-      - {type: hemisphere, center: [x, y, 0], radius: 6, velocity: [0.5, 0, 0]}  # {center, radius}
-      - {type: cylinder, radius: 2, height: 30, waypoints: [[t, x, y, z], ...]}  # replaces center
-    field: {eps, kp, m, k, eta, ko, d_l, k_s, inside_gain, vertical_gain, vertical_margin,
-            vortex_gain, stall_speed, stall_time, separation_gain}
-    constraints: {enabled, ks, kd}
-    limits: {max_speed, tilt_max, accel_z_min, accel_z_max, min_separation, drag, jerk_max}
-    rate_hz: 50, dt: 0.01, duration: 40, goal_tolerance: 0.5, seed: 0
-    sim: {persona: px4 | ardupilot, base_port, vehicles_per_process, wind, gust_std, gps_noise,
-          home: [lat deg, lon deg, alt m]}
-    origin: [lat deg, lon deg, alt m]   # the ENU frame's origin (default: sim.home if written,
-                                        # else `fly` takes the first vehicle's HOME_POSITION)
-    failsafe: {battery_low: 0.2, failure_tilt: 1.05, failure_descent: 4.5, failure_time: 0.3,
-               coordinator_lost: land | hold, separation_guard: 0.5}
-    geofence: {enabled: false, max_altitude: 120, max_distance: 1000, polygon: [[x, y], ...],
-               action: hold | land}
-    security: {signing_key: <64 hex chars>}  or  {key_file: path/to/key.hex}   # never printed
-
-Param-section keys are the dataclass field names without the unit suffix (see _yaml_name).
-Beyond types and ranges the loader checks the geometry: slots and spawn points at least
-limits.min_separation apart, no spawn point inside an obstacle, no goal inside a static one, and
-that the edge set can be built (auto-rigid passes the formation module's rigidity check), and
-that every start slot, goal and obstacle lies within geofence.max_distance (horizontally) and
-geofence.max_altitude of the origin, whether or not the fence is enabled.
+A generic checker (_Ctx and the value checks: _mapping, _float, _int, _vec, _rows, ... and
+_params, which checks a YAML section against a param dataclass's fields by their defaults' types)
+and the scenario's own checks (parse_scenario: shapes, edges, obstacles, the fence, security);
+the geometry questions go to mission.method.obstacles and mission.method.geofence.
 """
 from __future__ import annotations
 
-import copy
 import dataclasses
-import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 
-from contracts.constants import PX4_BASE_PORT, PX4_LISTEN_OFFSET, PX4_SITL_HOME
+from contracts.constants import PX4_LISTEN_OFFSET
+from mission.config.types import (ConfigError, ConstraintParams, FailsafeSpec, FieldParams, FormationSpec,
+                                  GeofenceSpec, LimitParams, ObstacleSpec, Scenario, SecuritySpec, SimSpec,
+                                  Vec3, VehicleSpec)
 from mission.method.formation import SHAPES, build_edges, slot_offsets
+from mission.method.geofence import Geofence, beyond_bounds, fence_items
 
-Vec3 = tuple[float, float, float]
-
-
-class ConfigError(ValueError):
-    """A bad scenario file: the message names the file, the field path and the value."""
-
-
-@dataclass(frozen=True)
-class ObstacleSpec:
-    kind: str                      # "hemisphere" | "ellipsoid" | "cylinder" (vertical axis)
-    center: Vec3                   # ENU m; hemisphere/ellipsoid: centre (usually on the ground); cylinder: base centre
-    radii: Vec3                    # ellipsoid semi-axes (a, b, c); hemisphere (r, r, r); cylinder (r, r, height)
-    velocity: Vec3 = (0.0, 0.0, 0.0)              # m/s, constant drift
-    waypoints: tuple[tuple[float, float, float, float], ...] = ()  # (t_s, x, y, z) centre path, linear between
-
-
-@dataclass(frozen=True)
-class FieldParams:
-    """3D-APF gains (method.md)."""
-    eps: float = 1.0               # attractive scale
-    kp: float = 0.5                # vertical attraction scale
-    m: float = 2.0                 # horizontal exponent
-    k: float = 2.0                 # vertical exponent
-    eta: float = 0.8               # repulsive scale
-    ko: float = 2.0                # repulsive constant
-    d_l: float = 10.0              # influence range to the obstacle surface, m
-    k_s: float = 5.0               # paper's inside-obstacle constant (kept for the paper set)
-    inside_gain: float = 50.0      # push-out acceleration gain inside an obstacle, m/s^2 per m
-    vertical_gain: float = 0.0     # vertical virtual field gain (0 = off, the paper set)
-    vertical_margin_m: float = 2.0 # vertical field vanishes this far above an obstacle's top
-    vortex_gain: float = 0.0       # tangential escape gain used when a stall is detected (0 = off)
-    stall_speed_mps: float = 0.3   # stall: speed below this ...
-    stall_time_s: float = 1.0      # ... for this long, far from the goal
-    separation_gain: float = 5.0   # inter-vehicle repulsion gain
-
-
-@dataclass(frozen=True)
-class ConstraintParams:
-    enabled: bool = True
-    ks: float = 10.0               # spring gain per constraint (rho in m^2)
-    kd: float = 5.0                # damper gain per constraint
-    edges: str = "auto-rigid"      # "auto-rigid" | "all-pairs" | "explicit"
-    explicit_edges: tuple[tuple[int, int], ...] = ()
-
-
-@dataclass(frozen=True)
-class LimitParams:
-    max_speed_mps: float = 5.0
-    tilt_max_rad: float = 0.2      # reference acceleration cap |a_xy| <= tan(tilt) * (g + a_z)
-    accel_z_min_mps2: float = -3.0
-    accel_z_max_mps2: float = 5.0
-    min_separation_m: float = 1.0
-    drag_per_s: float = 1.5        # linear drag of the reference model (f / m), 1/s
-    jerk_max_mps3: float = 8.0     # reference external-acceleration rate limit (vehicles lag a step)
-
-    def onboard_velocity_limits(self) -> tuple[float, float, float]:
-        """(horizontal, climb, descent) m/s for the vehicles' own controllers (PX4 MPC_XY_VEL_MAX,
-        MPC_Z_VEL_MAX_UP/DN): above the reference's cap so the onboard controller never clips a
-        feasible reference, within PX4's parameter ranges (20, 8, 4 m/s)."""
-        v = 1.5 * self.max_speed_mps + 1.0
-        return min(v, 20.0), min(v, 8.0), min(v, 4.0)
-
-
-@dataclass(frozen=True)
-class FormationSpec:
-    shape: str                     # "triangle" | "line" | "grid" | "polygon" | "explicit"
-    offsets: np.ndarray            # (N, 3) ENU offsets of each slot from the formation centroid
-    spacing_m: float = 4.0
-
-
-@dataclass(frozen=True)
-class VehicleSpec:
-    count: int
-    spawn: np.ndarray              # (N, 3) ENU start positions in the common frame (home = origin)
-
-
-@dataclass(frozen=True)
-class SimSpec:
-    """How `formation run` starts the built-in vehicles."""
-    persona: str = "px4"           # "px4" | "ardupilot"
-    base_port: int = PX4_BASE_PORT
-    vehicles_per_process: int = 10
-    wind_enu_mps: Vec3 = (0.0, 0.0, 0.0)
-    gust_std_mps: float = 0.0
-    gps_noise_m: float = 0.0       # std of the vehicles' reported position noise (sim-vehicle --gps-noise)
-    home: Vec3 = PX4_SITL_HOME     # lat deg, lon deg, alt m AMSL
-
-
-@dataclass(frozen=True)
-class GeofenceSpec:
-    """Where vehicles may fly: the coordinator clamps setpoints to it, sim-vehicle enforces it."""
-    enabled: bool = False
-    max_altitude_m: float = 120.0  # above home (ENU z)
-    max_distance_m: float = 1000.0 # horizontal, from home (the ENU origin)
-    polygon: tuple[tuple[float, float], ...] = ()   # optional ENU inclusion polygon (x, y), >= 3 vertices
-    action: str = "hold"           # breach action: "hold" | "land" (PX4 GF_ACTION)
-
-
-@dataclass(frozen=True)
-class FailsafeSpec:
-    """When the coordinator takes a vehicle out of the formation and lands it (the rest reconfigure).
-
-    The failure detector catches a vehicle that lost control (a motor failure) although its link
-    still talks - silence alone would never catch it: tilted past ``failure_tilt_rad`` (PX4's own
-    FD_FAIL_R / FD_FAIL_P, 60 deg) or descending faster than ``failure_descent_mps`` (above any
-    onboard descent limit: PX4's MPC_Z_VEL_MAX_DN tops out at 4 m/s; a quadrotor on three motors
-    often stays level and just sinks) for ``failure_time_s`` (FD_FAIL_R_TTRI 0.3 s)."""
-    battery_low: float = 0.2       # remaining charge fraction; below it the vehicle leaves and lands
-    failure_tilt_rad: float = 1.05
-    failure_descent_mps: float = 4.5
-    failure_time_s: float = 0.3
-    # What each vehicle does when the coordinator is lost, set on it at start (PX4 COM_OBL_RC_ACT,
-    # ArduPilot FS_GCS_ENABLE): "land", or "hold" for a flight `formation fly --resume` takes over.
-    coordinator_lost: str = "land"
-    # Two vehicles whose *measured* positions come closer than this are braked and pushed apart
-    # whatever the reference says (mission.method.guard): the last line when timing or tracking fails.
-    separation_guard_m: float = 0.5
-
-
-@dataclass(frozen=True)
-class SecuritySpec:
-    """MAVLink 2 signing. The key is never printed (repr=False) nor echoed in errors."""
-    signing_key: bytes | None = field(default=None, repr=False)   # 32 bytes
-    key_file: str = ""             # where the key came from, if from a file
-
-
-@dataclass(frozen=True)
-class Scenario:
-    name: str
-    source: str                    # file path it was loaded from
-    method: str                    # "apf-cd" | "leader-follower" | "virtual-structure" | "behavior"
-    param_set: str                 # "tuned" | "paper"
-    vehicles: VehicleSpec
-    formation: FormationSpec
-    target: Vec3                   # ENU m; the formation centroid goes here
-    obstacles: tuple[ObstacleSpec, ...]
-    field: FieldParams
-    constraints: ConstraintParams
-    limits: LimitParams
-    rate_hz: float = 50.0          # coordinator rate
-    dt_s: float = 0.01             # reference-dynamics integration step
-    duration_s: float = 40.0
-    goal_tolerance_m: float = 0.5
-    seed: int = 0
-    sim: SimSpec = field(default_factory=SimSpec)
-    geofence: GeofenceSpec = field(default_factory=GeofenceSpec)
-    security: SecuritySpec = field(default_factory=SecuritySpec)
-    failsafe: FailsafeSpec = field(default_factory=FailsafeSpec)
-    # lat deg, lon deg, alt m of the ENU origin: the `origin` key or an explicitly written
-    # sim.home; None: `formation fly` takes it from the vehicles (mission.app.live)
-    origin: Vec3 | None = None
-
-    @property
-    def goals(self) -> np.ndarray:
-        """(N, 3) ENU goal of each vehicle: target plus its formation offset."""
-        return np.asarray(self.target, dtype=float) + self.formation.offsets
-
-
-# ---------------------------------------------------------------------------------------------
-# Loader
-# ---------------------------------------------------------------------------------------------
-#
 # YAML key names are the dataclass field names without their unit suffix (``max_speed_mps`` ->
 # ``max_speed``, ``dt_s`` -> ``dt``), except where _YAML_NAME says otherwise. A param field added
 # to FieldParams / ConstraintParams / LimitParams is therefore loadable with no loader change; it
@@ -325,7 +123,7 @@ def _yaml_name(field_name: str) -> str:
     return field_name
 
 
-def _show(value) -> str:
+def show_value(value) -> str:
     try:
         text = repr(value)
     except RecursionError:
@@ -341,7 +139,7 @@ def _key_text(key) -> str:
     """A path element: a plain name as is, anything else quoted in brackets (keeps paths parseable)."""
     if isinstance(key, str) and _SIMPLE_KEY.fullmatch(key):
         return key
-    return f"[{_show(key)[:40]}]"
+    return f"[{show_value(key)[:40]}]"
 
 
 class _Ctx:
@@ -354,7 +152,7 @@ class _Ctx:
     def fail(self, path: str, problem: str, value=_MISSING):
         msg = f"{self.source}: {path}: {problem}"
         if value is not _MISSING:
-            msg += f" (got {_show(value)})"
+            msg += f" (got {show_value(value)})"
         if path in self.overridden:
             msg += " [from override]"
         raise ConfigError(msg)
@@ -522,17 +320,6 @@ def _parse_obstacle(ctx: _Ctx, path: str, raw) -> ObstacleSpec:
     return ObstacleSpec(kind=kind, center=center, radii=radii, velocity=velocity, waypoints=waypoints)
 
 
-def _inside(ob: ObstacleSpec, p: np.ndarray) -> np.ndarray:
-    """(N,) bool: points strictly inside the obstacle at its t = 0 pose (a spawn/goal sanity check)."""
-    d = p - np.asarray(ob.center)
-    r = np.asarray(ob.radii)
-    if ob.kind == "ellipsoid":
-        return np.sum((d / r) ** 2, axis=1) < 1.0
-    if ob.kind == "hemisphere":
-        return (np.linalg.norm(d, axis=1) < r[0]) & (d[:, 2] >= 0.0)
-    return (np.hypot(d[:, 0], d[:, 1]) < r[0]) & (d[:, 2] >= 0.0) & (d[:, 2] <= r[2])
-
-
 def _min_pair_distance(p: np.ndarray) -> tuple[float, int, int]:
     from scipy.spatial import cKDTree
     if len(p) < 2:
@@ -542,90 +329,9 @@ def _min_pair_distance(p: np.ndarray) -> tuple[float, int, int]:
     return float(dist[i, 1]), min(i, int(idx[i, 1])), max(i, int(idx[i, 1]))
 
 
-def _apply_overrides(ctx_source: str, raw, overrides) -> tuple[dict, frozenset[str]]:
-    """Set dotted paths (``a.b``, ``obstacles[1].radius``) in the raw YAML tree before validation."""
-    if overrides is None:
-        return raw, frozenset()
-    if not isinstance(overrides, dict):
-        raise ConfigError(f"{ctx_source}: overrides: must be a dict of dotted path -> value "
-                          f"(got {_show(overrides)})")
-    if not isinstance(raw, dict):
-        return raw, frozenset()      # the top-level error is reported by the normal validation
-    tree = copy.deepcopy(raw)
-    done = set()
-    for dotted, value in overrides.items():
-        if not isinstance(dotted, str) or not _OVERRIDE_PATH.fullmatch(dotted):
-            raise ConfigError(f"{ctx_source}: override {_show(dotted)}: must be a dotted path like "
-                              f"'constraints.enabled' or 'obstacles[0].radius' (got {_show(value)})")
-        tokens = _OVERRIDE_TOKEN.findall(dotted)
-        node = tree
-        for n_tok, (key, index) in enumerate(tokens):
-            last = n_tok == len(tokens) - 1
-            slot = key if key else int(index)
-            if isinstance(slot, str):
-                if not isinstance(node, dict):
-                    raise ConfigError(f"{ctx_source}: override {dotted!r}: {slot!r} is inside a "
-                                      f"non-mapping (got {_show(node)})")
-                if last:
-                    node[slot] = copy.deepcopy(value)
-                else:
-                    if node.get(slot) is None:
-                        node[slot] = {} if tokens[n_tok + 1][0] else []
-                    node = node[slot]
-            else:
-                if not isinstance(node, list) or not -len(node) <= slot < len(node):
-                    raise ConfigError(f"{ctx_source}: override {dotted!r}: index [{slot}] out of range "
-                                      f"(got {_show(node)})")
-                if last:
-                    node[slot] = copy.deepcopy(value)
-                else:
-                    node = node[slot]
-        done.add(dotted)
-    return tree, frozenset(done)
-
-
-_OVERRIDE_PATH = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\[\d+\])*(\.[A-Za-z_][A-Za-z0-9_]*(\[\d+\])*)*")
-_OVERRIDE_TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]")
-
 _TOP_KEYS = ("name", "method", "param_set", "vehicles", "formation", "target", "obstacles", "field",
              "constraints", "limits", "rate_hz", "dt", "duration", "goal_tolerance", "seed", "sim",
              "geofence", "security", "failsafe", "origin")
-
-
-def _read_yaml(source: str, path: Path):
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{source}: file not found") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{source}: not UTF-8 text (byte {exc.start})") from None
-    except OSError as exc:
-        raise ConfigError(f"{source}: cannot read file: {exc.strerror or exc}") from None
-    try:
-        return yaml.safe_load(text)
-    except yaml.MarkedYAMLError as exc:
-        mark = exc.problem_mark or exc.context_mark
-        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "somewhere"
-        what = " ".join(str(exc.problem or exc.context or "invalid YAML").split())
-        raise ConfigError(f"{source}: {where}: YAML syntax error: {what}") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{source}: YAML error: {' '.join(str(exc).split())}") from None
-    except RecursionError:
-        raise ConfigError(f"{source}: YAML nested too deeply") from None
-    except (ValueError, TypeError, OverflowError) as exc:
-        # safe_load itself raises these for e.g. an impossible date (2021-02-30)
-        raise ConfigError(f"{source}: YAML value error: {' '.join(str(exc).split())}") from None
-
-
-def load_scenario(path, overrides: dict[str, object] | None = None) -> Scenario:
-    """Load and validate a scenario YAML file; `overrides` sets dotted paths before validation.
-
-    Raises ConfigError with one line "<file>: <field.path>: <problem> (got <value>)".
-    """
-    source = str(path)
-    raw = _read_yaml(source, Path(path))
-    raw, overridden = _apply_overrides(source, raw, overrides)
-    return parse_scenario(raw, source=source, overridden=overridden)
 
 
 def parse_scenario(raw, source: str = "<scenario>", overridden: frozenset[str] = frozenset()) -> Scenario:
@@ -733,13 +439,17 @@ def parse_scenario(raw, source: str = "<scenario>", overridden: frozenset[str] =
     # and no goal may sit inside an obstacle that never moves
     goals = np.asarray(target) + offsets
     spawn_path = "vehicles.spawn" if "spawn" in veh else "vehicles.anchor"
+    if obstacles:
+        from mission.method.obstacles import Obstacles   # not at import: it loads the compiled kernels
+        shapes = Obstacles.from_specs(obstacles)
+        spawn_inside, goal_inside = shapes.contains(spawn, 0.0), shapes.contains(goals, 0.0)
     for k, ob in enumerate(obstacles):
-        bad = np.flatnonzero(_inside(ob, spawn))
+        bad = np.flatnonzero(spawn_inside[:, k])
         if bad.size:
             ctx.fail(spawn_path, f"vehicle {bad[0]} starts inside obstacles[{k}]",
                      [round(float(x), 3) for x in spawn[bad[0]]])
         static = ob.waypoints == () and ob.velocity == (0.0, 0.0, 0.0)
-        bad = np.flatnonzero(_inside(ob, goals)) if static else ()
+        bad = np.flatnonzero(goal_inside[:, k]) if static else ()
         if len(bad):
             ctx.fail("target", f"vehicle {bad[0]}'s goal is inside obstacles[{k}]", list(target))
     d_min, i, j = _min_pair_distance(spawn)
@@ -771,30 +481,6 @@ def parse_scenario(raw, source: str = "<scenario>", overridden: frozenset[str] =
             ctx.fail(paths.get(kind, label), f"{label if kind in paths else 'the obstacle'} is {beyond}",
                      [round(float(x), 3) for x in point])
     return scenario
-
-
-def fence_items(scenario: Scenario, slot_alt_m: float = 0.0) -> list[tuple[str, np.ndarray]]:
-    """What a mission visits, as (name, ENU point): each start slot (raised by slot_alt_m: `fly`
-    assembles above them), each goal, each obstacle's centre and the points of its path."""
-    items = [(f"slot {i}", p + np.array([0.0, 0.0, slot_alt_m])) for i, p in enumerate(scenario.vehicles.spawn)]
-    items += [(f"goal {i}", p) for i, p in enumerate(scenario.goals)]
-    for k, ob in enumerate(scenario.obstacles):
-        items += [(f"obstacles[{k}]", np.asarray(c, dtype=float))
-                  for c in (ob.center, *(wp[1:] for wp in ob.waypoints))]
-    return items
-
-
-def beyond_bounds(fence: GeofenceSpec, point) -> str | None:
-    """Why an ENU point is outside the fence's bounds about the origin - farther than max_distance
-    horizontally or above max_altitude, enabled or not ("1200 m from the origin - beyond
-    geofence.max_distance 1000 m") - or None."""
-    x, y, z = (float(v) for v in point)
-    dist = math.hypot(x, y)
-    if not dist <= fence.max_distance_m:   # NaN too: a position never known is not inside
-        return f"{dist:.0f} m from the origin - beyond geofence.max_distance {fence.max_distance_m:g} m"
-    if not z <= fence.max_altitude_m:
-        return f"{z:.0f} m above the origin - beyond geofence.max_altitude {fence.max_altitude_m:g} m"
-    return None
 
 
 def _parse_sim(ctx: _Ctx, raw, n: int) -> SimSpec:
@@ -840,13 +526,9 @@ def _parse_geofence(ctx: _Ctx, raw, spawn: np.ndarray, goals: np.ndarray) -> Geo
     if not fence.enabled:
         return fence
     # a mission that starts or ends outside its own fence is a config error, not a breach
+    shape = Geofence.from_spec(fence, margin_m=0.0)
     for what, pts in (("start", spawn), ("goal", goals)):
-        outside = ((pts[:, 2] > fence.max_altitude_m)
-                   | (np.hypot(pts[:, 0], pts[:, 1]) > fence.max_distance_m))
-        if polygon:
-            from matplotlib.path import Path as _PolyPath   # point-in-polygon; matplotlib is a dependency
-            outside |= ~_PolyPath(np.asarray(polygon)).contains_points(pts[:, :2])
-        bad = np.flatnonzero(outside)
+        bad = np.flatnonzero(~shape.contains(pts, tol=0.0))
         if bad.size:
             ctx.fail("geofence", f"the {what} of vehicle {bad[0]} is outside the fence",
                      [round(float(x), 3) for x in pts[bad[0]]])
