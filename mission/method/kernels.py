@@ -640,7 +640,7 @@ def enforce_separation(q, v, min_separation):
 # ---- leash (coordinator) ---------------------------------------------------------------------
 @njit(**_JIT)
 def lead(q, v, meas, follow, min_speed):
-    """Coordinator._lead."""
+    """ReferenceFormation._lead."""
     n = q.shape[0]
     e = np.empty((n, 3))
     for i in range(n):
@@ -661,7 +661,7 @@ def lead(q, v, meas, follow, min_speed):
 
 @njit(**_JIT)
 def leash(q, v, meas, follow, min_speed, deadband, gain):
-    """Coordinator._leash."""
+    """ReferenceFormation._leash."""
     e = lead(q, v, meas, follow, min_speed)
     for i in range(e.shape[0]):
         dist = _norm3(e[i, 0], e[i, 1], e[i, 2])
@@ -673,7 +673,7 @@ def leash(q, v, meas, follow, min_speed, deadband, gain):
 
 @njit(**_JIT)
 def hard_leash(q, v, meas, follow, min_speed, max_lead):
-    """Coordinator._hard_leash: (q, v) as new arrays."""
+    """ReferenceFormation._hard_leash: (q, v) as new arrays."""
     e = lead(q, v, meas, follow, min_speed)
     qo, vo = q.copy(), v.copy()
     for i in range(e.shape[0]):
