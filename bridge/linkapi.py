@@ -1,5 +1,5 @@
 """The vehicle-link contract: what the autopilot strategies (bridge.autopilots), the fleet
-(bridge.fleet) and mission.live call on a link, whichever transport carries it.
+(bridge.fleet) and mission.app.live call on a link, whichever transport carries it.
 
 Every link - bridge.link.VehicleLink over pymavlink, bridge.mavsdk_link.MavsdkLink over MAVSDK,
 both built on bridge.linkcore.LinkCore - has everything in ``VehicleLinkApi``. What only some

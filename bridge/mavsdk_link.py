@@ -2,7 +2,7 @@
 transport of the link core.
 
 The same contract as ``bridge.link.VehicleLink`` (bridge.linkapi.VehicleLinkApi; of its
-capabilities PARAMS, through MAVSDK's Param plugin), so ``bridge.fleet.LinkFleet``, mission.live
+capabilities PARAMS, through MAVSDK's Param plugin), so ``bridge.fleet.LinkFleet``, mission.app.live
 and the integration tests run over either backend; everything but the transport is
 bridge.linkcore.LinkCore's.
 

@@ -1,7 +1,7 @@
 """The controller seam: what the mission loop asks of a formation controller.
 
-Implemented by mission.coordinator.Coordinator (APF + constraint dynamics) and the baselines in
-mission.baselines (its subclasses); mission.coordinator.make_controller picks one per scenario.
+Implemented by mission.method.coordinator.Coordinator (APF + constraint dynamics) and the baselines in
+mission.method.baselines (siblings over mission.method.reference_formation); mission.method.registry.make_controller picks one per scenario.
 """
 from __future__ import annotations
 

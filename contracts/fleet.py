@@ -1,6 +1,6 @@
 """The fleet seam: what a backend (in-process physics, MAVLink over UDP, ...) reports and takes.
 
-A backend implements `Fleet`; the mission loop (mission.runner.fly_mission) reads `FleetState`
+A backend implements `Fleet`; the mission loop (mission.app.runner.fly_mission) reads `FleetState`
 and sends `FleetSetpoint`. Time is the vehicles' clock, never wall time.
 """
 from __future__ import annotations

@@ -145,7 +145,7 @@ def test_unsupported_command_and_param_round_trip(sim_vehicle, link_factory):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_parameters_over_either_backend(sim_vehicle, link_factory, backend, persona, int_param, float_param):
     """PARAMS on both transports (pymavlink: PARAM_SET in the dialect's encoding; MAVSDK: its Param
-    plugin): ints and floats round trip, and the strategy's onboard limits are set as mission.live sets them."""
+    plugin): ints and floats round trip, and the strategy's onboard limits are set as mission.app.live sets them."""
     sim = sim_vehicle(count=1, persona=persona, speedup=SPEEDUP)
     link = link_factory(backend, f"udpin:127.0.0.1:{sim.send_port(0)}")
     strategy = link.wait_heartbeat(5)

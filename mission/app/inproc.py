@@ -1,0 +1,68 @@
+"""In-process fleet (`formation run --fast`): sim_vehicle's physics and onboard controller, no network.
+
+Implements contracts.fleet.Fleet. Each vehicle's local NED frame has its origin at its spawn
+point on the ground (as a real autopilot's EKF origin); the common ENU frame is spawn + local.
+Vehicles start on the ground, armed, holding their spawn point. Physics steps at 250 Hz between
+coordinator cycles; time is the simulation clock.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from contracts.fleet import FleetSetpoint, FleetState
+from contracts.frames import enu_to_ned, ned_to_enu
+from mission.config.types import Scenario
+from sim_vehicle.controller import CascadedController, FlightLimits, SetpointBatch
+from sim_vehicle.physics import QuadFleet, Wind
+
+PHYSICS_DT = 1.0 / 250.0
+
+
+class InProcessFleet:
+    def __init__(self, scenario: Scenario):
+        self.n = scenario.vehicles.count
+        self.spawn = np.asarray(scenario.vehicles.spawn, dtype=float)
+        if self.spawn.shape != (self.n, 3):
+            raise ValueError(f"vehicles.spawn must be ({self.n}, 3), got {self.spawn.shape}")
+        wind = Wind(mean_ned_mps=tuple(enu_to_ned(np.asarray(scenario.sim.wind_enu_mps, dtype=float))),
+                    gust_std_mps=scenario.sim.gust_std_mps)
+        self.quads = QuadFleet(self.n, dt=PHYSICS_DT, wind=wind, seed=scenario.seed)
+        # the same onboard limits `formation run` sets on the vehicles by parameter
+        xy, up, dn = scenario.limits.onboard_velocity_limits()
+        lim = FlightLimits(xy_vel_max=np.full(self.n, xy), z_vel_max_up=np.full(self.n, up),
+                           z_vel_max_dn=np.full(self.n, dn), tilt_max=FlightLimits.default(self.n).tilt_max)
+        self.ctrl = CascadedController(self.n, limits=lim)
+        nan3 = np.full((self.n, 3), np.nan)
+        # hold the spawn point (local origin) until the first setpoint
+        self._sp = SetpointBatch(pos=np.zeros((self.n, 3)), vel=nan3, acc=nan3.copy(),
+                                 yaw=np.zeros(self.n), yaw_rate=np.full(self.n, np.nan))
+        self._retired = np.zeros(self.n, dtype=bool)
+
+    def state(self) -> FleetState:
+        q = self.quads
+        return FleetState(t=q.t, pos=self.spawn + ned_to_enu(q.pos), vel=ned_to_enu(q.vel),
+                          tilt=q.tilt(), healthy=np.all(np.isfinite(q.pos), axis=1))
+
+    def send(self, sp: FleetSetpoint) -> None:
+        """Setpoints in the common ENU frame; a NaN row keeps that vehicle's previous setpoint."""
+        given = np.all(np.isfinite(sp.pos), axis=1) & ~self._retired
+        pos = np.where(given[:, None], enu_to_ned(np.nan_to_num(sp.pos) - self.spawn), self._sp.pos)
+        vel = np.where(given[:, None], enu_to_ned(sp.vel), self._sp.vel)
+        acc = np.where(given[:, None], enu_to_ned(sp.acc), self._sp.acc)
+        stamp = np.where(given, self.quads.t, self._sp.stamp if self._sp.stamp is not None else np.nan)
+        # stamped like the MAVLink vehicles' setpoints (carried along the feed-forward between cycles)
+        self._sp = SetpointBatch(pos=pos, vel=vel, acc=acc, yaw=self._sp.yaw, yaw_rate=self._sp.yaw_rate,
+                                 stamp=stamp)
+
+    def retire(self, i: int, reason: str) -> None:
+        """Land vehicle i where it is (its ground level is its spawn point's, local z = 0)."""
+        self._retired[i] = True
+        self._sp.pos[i] = [self.quads.pos[i, 0], self.quads.pos[i, 1], 0.0]
+        self._sp.vel[i] = np.nan
+        self._sp.acc[i] = np.nan
+
+    def advance_to(self, t: float) -> FleetState:
+        q = self.quads
+        while q.t < t - 1e-9:
+            q.step(self.ctrl.update(q.t, q, self._sp))
+        return self.state()
