@@ -58,7 +58,10 @@ def pytest_sessionstart(session):
     if hasattr(session.config, "workerinput"):
         return      # a worker: the controller has done it
     here = os.path.dirname(os.path.abspath(__file__))
-    procs = [subprocess.Popen([sys.executable, "-c", f"import conftest; conftest.{name}()"], cwd=here)
+    # from the repository root, as pytest runs: from tests/ itself `mission` would be the
+    # namespace package tests/mission
+    procs = [subprocess.Popen([sys.executable, "-c", f"import sys; sys.path.insert(0, {here!r}); "
+                               f"import conftest; conftest.{name}()"], cwd=os.path.dirname(here))
              for name in ("compile_coordinator", "compile_simulator")]
     failed = [p.args[-1] for p in procs if p.wait() != 0]
     if failed:

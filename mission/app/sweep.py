@@ -28,6 +28,8 @@ import itertools
 import json
 import math
 import os
+import signal
+import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
@@ -38,6 +40,19 @@ import yaml
 
 from mission.config.load import load_scenario
 from mission.config.types import ConfigError
+
+def _die_with_the_sweep() -> None:
+    """Pool worker initializer: a worker outlives a killed sweep otherwise (kill -9, OOM), idle
+    forever on its task queue (four were found an hour later, left by the killed-sweep test).
+    Linux's PR_SET_PDEATHSIG sends it SIGTERM when the sweep dies."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    PR_SET_PDEATHSIG = 1
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() == 1:           # the sweep died before the signal was asked for
+        os._exit(1)
+
 
 # report fields kept per run, in this column order
 METRICS = ("reached", "settle_time_s", "formation_error_max_m", "formation_error_mean_m", "edge_error_max_m",
@@ -223,7 +238,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, jobs: int | None = None, progress=
     fresh = not results.exists() or results.stat().st_size == 0
     ran = failed = 0
     t0 = time.monotonic()
-    with results.open("a", newline="") as f, ProcessPoolExecutor(max_workers=jobs) as pool:
+    with results.open("a", newline="") as f, ProcessPoolExecutor(max_workers=jobs, initializer=_die_with_the_sweep) as pool:
         writer = csv.writer(f)
         if fresh:
             writer.writerow(columns)

@@ -103,6 +103,18 @@ def test_a_sweep_file_from_another_sweep_is_refused(tmp_path):
         run_sweep(load_sweep(_sweep_file(tmp_path, SMALL)), out, jobs=1)
 
 
+def _children(pid: int) -> list[int]:
+    return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+def _alive(pid: int) -> bool:
+    """Running (not a zombie waiting for its reaper)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
 @pytest.mark.slow
 def test_a_killed_sweep_loses_no_row_and_reruns_none(tmp_path):
     sweep = _sweep_file(tmp_path, SMALL.replace("samples: 2", "samples: 3"))
@@ -114,9 +126,15 @@ def test_a_killed_sweep_loses_no_row_and_reruns_none(tmp_path):
         while not ((out / "results.csv").exists() and len(_rows(out)) >= 2):
             assert proc.poll() is None and time.monotonic() < deadline, "the sweep wrote no rows"
             time.sleep(0.2)
+        workers = _children(proc.pid)
+        assert workers, "no pool worker under the sweep"
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
+    deadline = time.monotonic() + 30
+    while (alive := [p for p in workers if _alive(p)]) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not alive, f"pool workers {alive} outlived the killed sweep"
     kept = {r["key"]: r for r in _rows(out)}
     assert 2 <= len(kept) < 6
     res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
