@@ -1,10 +1,10 @@
 """Bad links between coordinator and vehicles: `formation run --link-faults` end to end.
 
-Real sim-vehicle processes (PX4 persona, speedup 4), the UDP fault proxy between them and the
+Real sim-vehicle processes (PX4 persona; speedup 2 for the lossy flight, 4 for the outage), the UDP fault proxy between them and the
 coordinator (bridge/fault_proxy.py, impairing both directions), real MAVLink over loopback.
 
 - lossy, slow link (20 % loss, 50 ms +/- 20 ms latency in vehicle time): triangle.yaml is still
-  reached, without collision, the formation kept within 0.2 m (clean: ~0.01 m; see the bounds);
+  reached, without collision, the formation kept (LOSSY_FORMATION_ERROR_M; clean: ~0.01 m);
 - a 3 s outage (100 % loss) mid-flight: the vehicles fail safe (PX4: COM_OF_LOSS_T = 1 s without
   setpoints -> AUTO.LOITER); when the link returns the coordinator does not take them back into
   OFFBOARD: it releases them and lands them (bridge/fleet.py, "Failsafe"); all land and disarm.
@@ -21,6 +21,10 @@ from simproc import TRIANGLE, formation, free_base_port
 pytestmark = pytest.mark.slow
 
 SPEEDUP = 4.0
+# The lossy flight runs at speedup 2: COM_OF_LOSS_T (1 s of vehicle time) is then 0.5 s of wall
+# time, which a ground station stalled by a loaded host (the suite with a SITL fleet and a busy
+# process beside it) must not reach; at speedup 4 one vehicle failed safe at 0.25 s.
+LOSSY_SPEEDUP = 2.0
 LOSSY = ("--link-faults", "--loss", "0.2", "--latency", "0.05", "--jitter", "0.02")
 # FaultProxy counts outage windows from its own start on the vehicles' clock (bridge/fault_proxy.py).
 # It starts with the vehicles; connecting, parameters and engaging take 5 s of vehicle time on an
@@ -30,8 +34,8 @@ OUTAGE_START_S, OUTAGE_S = 18.0, 3.0
 COM_OF_LOSS_T = 1.0    # the PX4 persona's default
 
 
-def run(out: Path, *faults: str):
-    return formation("run", TRIANGLE, "--speedup", SPEEDUP, "--base-port", free_base_port(3), "--out", out, *faults,
+def run(out: Path, *faults: str, speedup: float = SPEEDUP):
+    return formation("run", TRIANGLE, "--speedup", speedup, "--base-port", free_base_port(3), "--out", out, *faults,
                      timeout=150)
 
 
@@ -70,7 +74,7 @@ LOSSY_FORMATION_ERROR_M = 0.5
 @pytest.fixture(scope="module")
 def lossy(tmp_path_factory):
     out = tmp_path_factory.mktemp("linkfaults") / "lossy"
-    res = run(out, *LOSSY)
+    res = run(out, *LOSSY, speedup=LOSSY_SPEEDUP)
     assert res.returncode == 0, f"exit {res.returncode}\n{res.stderr[-3000:]}"
     return out, json.loads((out / "report.json").read_text())
 
