@@ -189,7 +189,7 @@ class LinkFleet:
         self._pool = ThreadPoolExecutor(max_workers=min(128, self.n), thread_name_prefix="fleet")
 
     # ------------------------------------------------------------------ setup
-    def _each(self, step: str, fn, only: Sequence[int] | None = None) -> None:
+    def each(self, step: str, fn, only: Sequence[int] | None = None) -> None:
         """Run fn(link) for every vehicle (or those in `only`) in parallel; FleetError listing every failure."""
         futures = {i: self._pool.submit(fn, self.links[i]) for i in (range(self.n) if only is None else only)}
         failures = {}
@@ -286,7 +286,7 @@ class LinkFleet:
         vehicle time) or left its offboard mode is engaged again, up to ``rounds`` times."""
         todo = list(range(self.n))
         for _ in range(rounds):
-            self._each("engage", lambda link: link.engage(takeoff_alt_m, timeout_s), only=todo)
+            self.each("engage", lambda link: link.engage(takeoff_alt_m, timeout_s), only=todo)
             todo = [i for i, link in enumerate(self.links) if not self._external(link)]
             if not todo:
                 return
@@ -313,7 +313,7 @@ class LinkFleet:
         def grab(link):
             link.hold_here()
             link.start_offboard(timeout_s)
-        self._each("landed state", landed_state)
+        self.each("landed state", landed_state)
         why = {i: self._why_not_taken(link) for i, link in enumerate(self.links)}
         ours = [i for i, w in why.items() if w is None]
         failures = {self.sysids[i]: LinkError(f"{self.links[i].name}: {w}") for i, w in why.items() if w}
@@ -322,7 +322,7 @@ class LinkFleet:
                 tel = link.telemetry()
                 link.note("take_over", f"from {tel.mode} at z_enu {tel.pos_enu[2]:.1f} m")
             try:
-                self._each("take over", grab)
+                self.each("take over", grab)
                 failures = {self.sysids[i]: LinkError(f"{link.name}: not armed in its offboard mode after "
                                                       "the switch") for i, link in enumerate(self.links)
                             if not self._external(link)}
@@ -332,7 +332,7 @@ class LinkFleet:
                 return
         landing_error = None
         try:
-            self._each("land", lambda link: link.land(), only=ours)
+            self.each("land", lambda link: link.land(), only=ours)
         except FleetError as e:
             landing_error = str(e)
         raise TakeOverRefused(failures, landed=[self.sysids[i] for i in ours], landing_error=landing_error)
@@ -366,12 +366,12 @@ class LinkFleet:
         return bool(tel.armed and tel.mode == strategy.offboard_mode)
 
     def arm_all(self) -> None:
-        self._each("arm", lambda link: link.arm())
+        self.each("arm", lambda link: link.arm())
 
     def hold_all(self) -> None:
         """Stream each vehicle's current position as its setpoint (released vehicles: skipped)."""
         self._watch = False
-        self._each("hold", lambda link: None if self._is_released(link) else link.hold_here())
+        self.each("hold", lambda link: None if self._is_released(link) else link.hold_here())
 
     def land_all(self) -> None:
         """LAND every vehicle, except those released by a failsafe (landed already, or in a mode
@@ -385,7 +385,7 @@ class LinkFleet:
             if not tel.armed and link.strategy is not None and tel.mode != "UNKNOWN":
                 return  # on the ground and disarmed: nothing to land (NAV_LAND would be denied)
             link.land()
-        self._each("land", land)
+        self.each("land", land)
 
     def _is_released(self, link) -> bool:
         return bool(self.released[self.links.index(link)])
@@ -439,7 +439,7 @@ class LinkFleet:
 
     def wait_disarmed(self, timeout_s: float = 60.0) -> None:
         """Wait until every vehicle still talking is disarmed (a silent one is reported, not awaited)."""
-        self._each("wait disarmed", lambda link: self._talking(link) and
+        self.each("wait disarmed", lambda link: self._talking(link) and
                    link.wait_until(lambda t: not t.armed, timeout_s, "disarmed"))
 
     def start_clock(self) -> None:

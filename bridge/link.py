@@ -240,6 +240,8 @@ class VehicleLink(LinkCore):
                     self._cv.wait(left)
                 if attempt == 0:   # the one copy sent answered it (Karn's rule)
                     self.round_trip.sample(time.monotonic() - sent)
+                else:
+                    self.round_trip.answered_resend(time.monotonic() - sent)
                 deadline = time.monotonic() + timeout_s
                 while pending.result is None:
                     if confirmed is not None and confirmed():
@@ -369,6 +371,8 @@ class VehicleLink(LinkCore):
                 self._cv.wait(left)
             if attempt == 0:
                 self.round_trip.sample(time.monotonic() - sent)
+            else:
+                self.round_trip.answered_resend(time.monotonic() - sent)
             return self._params.get(name)
 
     # ------------------------------------------------------------------ actions

@@ -185,6 +185,16 @@ class RoundTrip:
     def timed_out(self) -> None:
         self.backoff = min(2.0 * self.backoff, 64.0)
 
+    def answered_resend(self, rtt: float) -> None:
+        """An answer rtt s after a resend. Karn: no sample (it may answer an earlier copy). But
+        one within the measured round trip (srtt + 4 rttvar) says the copies before were most
+        likely lost, not slow: the back-off is halved. Without this a lossy link (20 % each way)
+        held it at MAX_ROUND_TRIP_S, 3 s lost per dropped command, and three vehicles needed
+        8-30+ s for their stream settings; an answer that was in fact late (a busy vehicle) still
+        leaves the back-off doubled by the timeout before it."""
+        if self.samples and math.isfinite(rtt) and 0 <= rtt <= self.srtt + 4.0 * self.rttvar:
+            self.backoff = max(1.0, 0.5 * self.backoff)
+
     def timeout(self, floor_s: float) -> float:
         """The wall time one attempt waits: at least floor_s (the vehicle-time rule), at least the
         measured round trip plus four deviations, times the back-off, at most MAX_ROUND_TRIP_S

@@ -97,46 +97,41 @@ def setpoint_timing(tlog: Path, sysids: list[int], t0_boot_s: list[float], t_end
     return out
 
 
-def _apply_onboard_limits(fleet: LinkFleet, scenario: Scenario) -> None:
-    """Raise the vehicles' own velocity limits above the reference's (as `--fast` does), so the
-    autopilot never clips a reference the coordinator already made feasible."""
+def _configure_onboard(fleet: LinkFleet, scenario: Scenario, *, coordinator_loss: bool) -> None:
+    """Set each vehicle's own parameters, the vehicles in parallel (over a lossy link a parameter
+    takes a few round trips, one vehicle after another it took 12 s for three):
+    - velocity limits above the reference's (as `--fast` does), so the autopilot never clips a
+      reference the coordinator already made feasible;
+    - the scenario's geofence as a backstop containing the fence the coordinator clamps to (see
+      Geofence.onboard_limits);
+    - with ``coordinator_loss``, what the vehicle does by itself once the coordinator is gone
+      (failsafe.coordinator_lost)."""
     xy, up, dn = scenario.limits.onboard_velocity_limits()
-    for link in fleet.links:
+    fence = Geofence.from_spec(scenario.geofence)
+    if fence is not None:
+        alt, dist = fence.onboard_limits(fleet.origins_enu)
+    action = scenario.failsafe.coordinator_lost
+
+    def configure(link) -> None:
         if PARAMS not in link.capabilities:
-            link.note("params_skipped", "onboard velocity limits left at the autopilot's values")
-            continue
+            link.note("params_skipped", "onboard velocity limits, geofence and coordinator-loss action left at "
+                      "the autopilot's values (the coordinator's clamp only)")
+            return
         for name, value in link.strategy.velocity_limit_params(xy, up, dn).items():
             link.set_param(name, value)
+        if fence is not None:
+            i = fleet.links.index(link)
+            params = link.strategy.fence_params(float(alt[i]), float(dist[i]), fence.action)
+            for name, value in params.items():
+                link.set_param(name, value)
+            link.note("geofence", ", ".join(f"{k}={v:g}" for k, v in params.items()))
+        if coordinator_loss:
+            params = link.strategy.coordinator_loss_params(action)
+            for name, value in params.items():
+                link.set_param(name, value)
+            link.note("coordinator_lost", f"{action}: " + ", ".join(f"{k}={v:g}" for k, v in params.items()))
 
-
-def _apply_fence(fleet: LinkFleet, scenario: Scenario) -> None:
-    """Set each vehicle's own geofence from the scenario (a backstop that contains the fence the
-    coordinator clamps to: see Geofence.onboard_limits)."""
-    fence = Geofence.from_spec(scenario.geofence)
-    if fence is None:
-        return
-    alt, dist = fence.onboard_limits(fleet.origins_enu)
-    for i, link in enumerate(fleet.links):
-        if PARAMS not in link.capabilities:
-            link.note("params_skipped", "onboard geofence not set: the coordinator's clamp only")
-            continue
-        params = link.strategy.fence_params(float(alt[i]), float(dist[i]), fence.action)
-        for name, value in params.items():
-            link.set_param(name, value)
-        link.note("geofence", ", ".join(f"{k}={v:g}" for k, v in params.items()))
-
-
-def _apply_coordinator_loss(fleet: LinkFleet, scenario: Scenario) -> None:
-    """Set what each vehicle does by itself once the coordinator is gone (failsafe.coordinator_lost)."""
-    action = scenario.failsafe.coordinator_lost
-    for link in fleet.links:
-        if PARAMS not in link.capabilities:
-            link.note("params_skipped", f"coordinator-loss action ({action}) left at the autopilot's")
-            continue
-        params = link.strategy.coordinator_loss_params(action)
-        for name, value in params.items():
-            link.set_param(name, value)
-        link.note("coordinator_lost", f"{action}: " + ", ".join(f"{k}={v:g}" for k, v in params.items()))
+    fleet.each("setting the onboard parameters", configure)
 
 
 def _origin(fleet: LinkFleet, scenario: Scenario, origin, spawned: bool) -> tuple[tuple, str]:
@@ -314,10 +309,9 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
             fleet.align()
             assembling = assemble_alt_m is not None and resume is None
             _check_bounds(fleet, scenario, origin, assemble_alt_m if assembling else 0.0)
-            _apply_onboard_limits(fleet, scenario)
-            _apply_fence(fleet, scenario)
-            if not spawned:   # `run`'s built-in vehicles keep the simulator's (hold; after an outage the coordinator lands them)
-                _apply_coordinator_loss(fleet, scenario)
+            # `run`'s built-in vehicles keep the simulator's coordinator-loss action (hold; after an
+            # outage the coordinator lands them)
+            _configure_onboard(fleet, scenario, coordinator_loss=not spawned)
             rescue = True
             if resume == "fly":
                 _say("vehicles ready; taking over (offboard/guided from their hold in the air, no arming)")

@@ -3,7 +3,7 @@ import random
 
 import pytest
 
-from bridge.stats import ClockRate, SeqLossCounter
+from bridge.stats import MAX_ROUND_TRIP_S, ClockRate, RoundTrip, SeqLossCounter
 
 
 def feed(clock: ClockRate, speedup: float, latencies, period_s: float = 0.005, t_wall0: float = 100.0):
@@ -51,3 +51,25 @@ def test_reordered_and_duplicated_frames_are_not_counted_lost():
     c.count(2, 77)                        # another component has its own sequence
     c.count(2, 79)
     assert c.lost == 4
+
+
+def test_round_trip_backs_off_on_silence_and_a_quick_answer_to_a_resend_undoes_it():
+    rt = RoundTrip()
+    for rtt in (0.05, 0.06, 0.05, 0.055):
+        rt.sample(rtt)
+    base = rt.timeout(0.1)
+    assert base == pytest.approx(max(0.1, rt.srtt + 4 * rt.rttvar))
+    rt.timed_out()
+    rt.timed_out()
+    assert rt.timeout(0.1) == pytest.approx(4 * base)
+    rt.answered_resend(5.0)                       # late: maybe the first copy, slow vehicle
+    assert rt.timeout(0.1) == pytest.approx(4 * base)
+    rt.answered_resend(0.05)                      # at the usual round trip: a lost copy
+    assert rt.timeout(0.1) == pytest.approx(2 * base)
+    rt.answered_resend(0.05)
+    rt.answered_resend(0.05)
+    assert rt.timeout(0.1) == pytest.approx(base)  # never below no back-off
+    for _ in range(10):
+        rt.timed_out()
+    assert rt.timeout(0.1) == MAX_ROUND_TRIP_S
+    assert rt.samples == 4                         # Karn: resends are never samples
