@@ -219,6 +219,7 @@ class LinkFleet:
             stages.append(("its pre-arm checks to pass", lambda t, s: not s.prearm_blocks(t)))
         start = time.monotonic()
         streams: dict[int, object] = {}
+        leaving: dict[int, object] = {}
         waiting: dict[int, str | None] = {i: "" for i in range(self.n)}
         last_said = dict.fromkeys(range(self.n), -math.inf)
 
@@ -235,6 +236,16 @@ class LinkFleet:
                 return "its telemetry streams (SET_MESSAGE_INTERVAL)"
             streams[i].result()   # a link error requesting them is raised here
             tel = link.telemetry()
+            if prearm and (i in leaving or strategy.leave_offboard_before_arming(tel, link.streaming)):
+                # as a ground station's user does: out of the offboard mode (left there disarmed
+                # by the last flight) into the hold mode, whose pre-arm verdict is the real one
+                if i not in leaving:
+                    leaving[i] = self._pool.submit(link.set_mode, strategy.hold_mode)
+                if not leaving[i].done():
+                    return (f"{strategy.hold_mode} (disarmed in {strategy.offboard_mode}, where it "
+                            f"cannot pass its pre-arm checks without setpoints)")
+                leaving.pop(i).result()   # a refused or unconfirmed mode change is raised here
+                tel = link.telemetry()
             return next((what for what, ok in stages if not ok(tel, strategy)), None)
 
         while True:

@@ -156,6 +156,16 @@ class AutopilotStrategy(ABC):
     # "not in this mode", which the engage sequence's own mode change resolves.
     arming_modes: ClassVar[frozenset[str]]
 
+    # Whether a vehicle left disarmed in the offboard mode (no setpoint stream) fails its pre-arm
+    # checks for that reason alone, so a ground station switches it to hold_mode before waiting.
+    disarmed_offboard_blocks_prearm: ClassVar[bool] = False
+
+    def leave_offboard_before_arming(self, tel: "Telemetry", streaming: bool) -> bool:
+        """True for a disarmed vehicle parked in the offboard mode without our setpoint stream,
+        whose pre-arm verdict is then only "offboard signal lost" (see disarmed_offboard_blocks_prearm)."""
+        return (self.disarmed_offboard_blocks_prearm and not tel.armed and not streaming
+                and tel.mode == self.offboard_mode)
+
     def prearm_blocks(self, tel: "Telemetry") -> bool:
         """True while the vehicle's own pre-arm checks say it cannot be armed yet."""
         return not tel.armed and tel.prearm_ok is False and tel.mode in self.arming_modes

@@ -64,6 +64,13 @@ class PX4Strategy(AutopilotStrategy):
         # COM_OF_LOSS_T: PX4's default 1 s without setpoints, whatever the vehicle had
         return {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": self._OBL_ACTIONS[action]}
 
+    # v1.15 goes back to the mode the user had before a commanded AUTO.LAND once it auto-disarms:
+    # OFFBOARD after our flights (measured on PX4 SITL: nav_state 18 -> 14 at "Disarmed by landing").
+    # Disarmed in OFFBOARD without setpoints its PREARM_CHECK stays unhealthy (the offboard signal
+    # is a mode requirement), so the next flight waited forever; its STATUSTEXTs meanwhile name
+    # transient EKF innovation checks ("Yaw estimate error", "horizontal velocity unstable").
+    disarmed_offboard_blocks_prearm = True
+
     def prearm_ok(self, present: bool, healthy: bool) -> bool | None:
         # PX4 (v1.14, v1.15 SITL) sets the PREARM_CHECK bit in health only, never in present
         return healthy
