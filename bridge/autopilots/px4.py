@@ -41,6 +41,12 @@ class PX4Strategy(AutopilotStrategy):
     land_params = (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan)  # NaN = current position
     setpoint_parts = frozenset({(True, False, False), (False, True, False), (False, False, True),
                                 (True, True, False), (True, True, True)})
+    # PositionControl adds the trajectory_setpoint acceleration straight onto its velocity PID
+    # output; the reference's feed-forward (up to 5.4 m/s^2 in the climb of configs/triangle.yaml)
+    # drove the vehicle past the reference when it decelerated. Measured on 3 PX4 SITL (SIH),
+    # triangle, speed factor 1: settle 32.3 -> 27.1 s, formation error max 0.60 -> 0.47 m with
+    # position + velocity only (tilt 0.53 -> 0.56 rad: SIH's drag, not the feed-forward).
+    acceleration_feedforward = False
     setpoint_loss = "after COM_OF_LOSS_T without setpoints: failsafe per COM_OBL_RC_ACT (hold, then land)"
 
     def velocity_limit_params(self, xy_mps: float, up_mps: float, down_mps: float) -> dict[str, float]:
@@ -63,6 +69,13 @@ class PX4Strategy(AutopilotStrategy):
     def coordinator_loss_params(self, action: str) -> dict[str, float]:
         # COM_OF_LOSS_T: PX4's default 1 s without setpoints, whatever the vehicle had
         return {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": self._OBL_ACTIONS[action]}
+
+    # v1.15 goes back to the mode the user had before a commanded AUTO.LAND once it auto-disarms:
+    # OFFBOARD after our flights (measured on PX4 SITL: nav_state 18 -> 14 at "Disarmed by landing").
+    # Disarmed in OFFBOARD without setpoints its PREARM_CHECK stays unhealthy (the offboard signal
+    # is a mode requirement), so the next flight waited forever; its STATUSTEXTs meanwhile name
+    # transient EKF innovation checks ("Yaw estimate error", "horizontal velocity unstable").
+    disarmed_offboard_blocks_prearm = True
 
     def prearm_ok(self, present: bool, healthy: bool) -> bool | None:
         # PX4 (v1.14, v1.15 SITL) sets the PREARM_CHECK bit in health only, never in present
