@@ -240,7 +240,7 @@ class LinkFleet:
                 # as a ground station's user does: out of the offboard mode (left there disarmed
                 # by the last flight) into the hold mode, whose pre-arm verdict is the real one
                 if i not in leaving:
-                    leaving[i] = self._pool.submit(link.set_mode, strategy.hold_mode)
+                    leaving[i] = self._pool.submit(link.hold)   # both transports (MAVSDK: its action plugin)
                 if not leaving[i].done():
                     return (f"{strategy.hold_mode} (disarmed in {strategy.offboard_mode}, where it "
                             f"cannot pass its pre-arm checks without setpoints)")
