@@ -41,12 +41,6 @@ class PX4Strategy(AutopilotStrategy):
     land_params = (0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan)  # NaN = current position
     setpoint_parts = frozenset({(True, False, False), (False, True, False), (False, False, True),
                                 (True, True, False), (True, True, True)})
-    # PositionControl adds the trajectory_setpoint acceleration straight onto its velocity PID
-    # output; the reference's feed-forward (up to 5.4 m/s^2 in the climb of configs/triangle.yaml)
-    # drove the vehicle past the reference when it decelerated. Measured on 3 PX4 SITL (SIH),
-    # triangle, speed factor 1: settle 32.3 -> 27.1 s, formation error max 0.60 -> 0.47 m with
-    # position + velocity only (tilt 0.53 -> 0.56 rad: SIH's drag, not the feed-forward).
-    acceleration_feedforward = False
     setpoint_loss = "after COM_OF_LOSS_T without setpoints: failsafe per COM_OBL_RC_ACT (hold, then land)"
 
     def velocity_limit_params(self, xy_mps: float, up_mps: float, down_mps: float) -> dict[str, float]:

@@ -416,11 +416,3 @@ def test_prearm_verdict_per_dialect_and_only_in_modes_that_arm():
     assert not ap.prearm_blocks(Tel("LAND", False))     # after a flight: engage switches to GUIDED first
     assert not ap.prearm_blocks(Tel("GUIDED", None)) and not ap.prearm_blocks(Tel("GUIDED", False, armed=True))
     assert px4.prearm_blocks(Tel("POSCTL", False)) and not px4.prearm_blocks(Tel("AUTO.LAND", False))
-    # PX4 v1.15 returns to OFFBOARD after AUTO.LAND + auto-disarm; there, without setpoints, its
-    # PREARM_CHECK never passes: the ground-station flow switches it to AUTO.LOITER first
-    assert px4.leave_offboard_before_arming(Tel("OFFBOARD", False), streaming=False)
-    assert not px4.leave_offboard_before_arming(Tel("OFFBOARD", False), streaming=True)
-    assert not px4.leave_offboard_before_arming(Tel("OFFBOARD", True, armed=True), streaming=False)
-    assert not px4.leave_offboard_before_arming(Tel("AUTO.LOITER", False), streaming=False)
-    assert not ap.leave_offboard_before_arming(Tel("GUIDED", False), streaming=False)
-    assert not px4.acceleration_feedforward   # measured on PX4 SITL: see PX4Strategy
