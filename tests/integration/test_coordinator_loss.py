@@ -147,7 +147,12 @@ def test_killed_coordinator_vehicles_fail_safe_and_land(tmp_path, persona):
         # vehicle clocks read by other processes (the tlog's latest telemetry, the watcher's), which
         # a loaded machine puts a few hundred ms apart (4.7 s for FS_GCS_TIMEOUT 5 measured with a
         # CPU-bound job beside the suite)
-        assert loss_t - 0.4 <= f["failsafe_after_s"] <= loss_t + 0.5, figures
+        # The GCS heartbeats of the three links are alike in the tlog: "the last one" is the
+        # last sent on any link, and a vehicle's own may be up to one heartbeat period earlier
+        # (11 from the 3 links in 3 s of vehicle time measured: < 1 s each): a vehicle failed safe
+        # 4.42 s after another link's last one, with a busy process beside the suite.
+        early = 1.0 if stream == "HEARTBEAT" else 0.0
+        assert loss_t - 0.4 - early <= f["failsafe_after_s"] <= loss_t + 0.5, figures
         assert f["mode"] == strategy.land_mode, figures
         assert any(text in x for x in t), t
         # it came down from where its climb took it (the final landing speed, plus braking the
