@@ -500,7 +500,8 @@ class LinkFleet:
             self._lost_marked[i] = True
             self.links[i].note("unhealthy", f"no fresh finite telemetry at mission t={t:.2f} s")
         self._lost_marked &= ~healthy  # noted again if it recovers and is lost once more
-        return FleetState(t=t, pos=pos, vel=vel, tilt=tilt, healthy=healthy, battery=battery)
+        faults = tuple(", ".join(link.sensors_failing) for link in self.links)
+        return FleetState(t=t, pos=pos, vel=vel, tilt=tilt, healthy=healthy, battery=battery, faults=faults)
 
     def send(self, sp: FleetSetpoint) -> None:
         pos = np.asarray(sp.pos, dtype=float)

@@ -121,7 +121,7 @@ class VehicleLink(LinkCore):
         v = m.voltage_battery * 1e-3 if m.voltage_battery != 65535 else math.nan
         pct = float(m.battery_remaining) if m.battery_remaining >= 0 else math.nan
         self._batt = (v, pct)
-        self._on_prearm(m)
+        self._on_sys_status_health(m)
 
     def _on_battery(self, m) -> None:
         volts = [c for c in m.voltages if c != 65535]

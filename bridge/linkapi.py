@@ -62,6 +62,8 @@ class VehicleLinkApi(Protocol):
     @property
     def battery_fraction(self) -> float: ...    # remaining charge 0..1, NaN if not reported
     @property
+    def sensors_failing(self) -> tuple[str, ...]: ...   # critical sensors reported unhealthy
+    @property
     def streaming(self) -> bool: ...            # a setpoint stream is kept alive
 
     # telemetry, time, events

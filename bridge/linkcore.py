@@ -95,6 +95,26 @@ def _tilt(roll: float, pitch: float) -> float:
     return math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch))))
 
 
+# Sensors without which a flying vehicle's position or attitude cannot be trusted (or it cannot
+# stay up): SYS_STATUS reporting one present and enabled but unhealthy means land it. (Real
+# PX4 SIH under CPU starvation: "No valid data from Baro 0", then its position ran away by km.)
+_CRITICAL_SENSORS = {
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO: "gyro",
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL: "accelerometer",
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG: "compass",
+    mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE: "barometer",
+    mavlink.MAV_SYS_STATUS_SENSOR_GPS: "GPS",
+    mavlink.MAV_SYS_STATUS_AHRS: "estimator (AHRS)",
+    mavlink.MAV_SYS_STATUS_SENSOR_BATTERY: "battery",
+}
+
+
+def failing_sensors(m) -> tuple[str, ...]:
+    """The critical sensors a SYS_STATUS reports present and enabled but not healthy."""
+    bad = m.onboard_control_sensors_present & m.onboard_control_sensors_enabled & ~m.onboard_control_sensors_health
+    return tuple(name for bit, name in _CRITICAL_SENSORS.items() if bad & bit)
+
+
 def prearm_from_sys_status(m, strategy: AutopilotStrategy | None) -> bool | None:
     """SYS_STATUS's pre-arm bit as the vehicle's dialect reports it (None: not reported)."""
     bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
@@ -166,6 +186,7 @@ class LinkCore(ABC):
         self._batt = (math.nan, math.nan)
         self._fix = 0
         self._prearm: bool | None = None
+        self._sensors_failing: tuple[str, ...] = ()
         self._global = np.full(3, np.nan)
         self._home = np.full(3, np.nan)
         self._home_local = np.full(3, np.nan)
@@ -264,9 +285,14 @@ class LinkCore(ABC):
     def _on_statustext(self, m) -> None:
         self.statustext.add(time.monotonic(), m.severity, m.text, getattr(m, "id", 0), getattr(m, "chunk_seq", 0))
 
-    def _on_prearm(self, m) -> None:
-        """SYS_STATUS: the autopilot's own pre-arm verdict."""
+    def _on_sys_status_health(self, m) -> None:
+        """SYS_STATUS: the autopilot's own pre-arm verdict and its critical sensors' health (a
+        change is an event)."""
         self._prearm = prearm_from_sys_status(m, self.strategy)
+        failing = failing_sensors(m)
+        if failing != self._sensors_failing:
+            self._sensors_failing = failing
+            self._event("sensors_failing" if failing else "sensors_healthy", ", ".join(failing))
 
     def _set_position(self, clock: float, pos_ned, vel_ned) -> None:
         """A local position and velocity (NED), kept in the history at its vehicle clock (when known)."""
@@ -317,7 +343,7 @@ class LinkCore(ABC):
                 global_lla=self._global.copy(), home_lla=self._home.copy(),
                 home_local_ned=self._home_local.copy(), clock_s=self._clock,
                 pos_clock_s=self._pos_clock, last_heard=self._last_heard, lost=self._lost,
-                prearm_ok=self._prearm)
+                prearm_ok=self._prearm, sensors_failing=self._sensors_failing)
 
     def sample_at(self, clock_s: float) -> tuple[np.ndarray, np.ndarray, float, float]:
         """(pos_enu, vel_enu, tilt, sample clock) of the latest samples at or before clock_s.
@@ -341,6 +367,11 @@ class LinkCore(ABC):
     def battery_fraction(self) -> float:
         """Remaining charge 0..1 from the latest SYS_STATUS / BATTERY_STATUS (NaN: not reported)."""
         return self._batt[1] / 100.0
+
+    @property
+    def sensors_failing(self) -> tuple[str, ...]:
+        """Critical sensors the latest SYS_STATUS reports unhealthy (see failing_sensors)."""
+        return self._sensors_failing
 
     @property
     def streaming(self) -> bool:

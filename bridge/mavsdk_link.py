@@ -239,7 +239,7 @@ class MavsdkLink(LinkCore):
         elif mtype == "STATUSTEXT":
             self._on_statustext(m)
         elif mtype == "SYS_STATUS":
-            self._on_prearm(m)
+            self._on_sys_status_health(m)
         elif mtype == "HOME_POSITION":
             self._home_local = np.array([m.x, m.y, m.z], dtype=float)
 

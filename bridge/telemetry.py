@@ -36,6 +36,8 @@ class Telemetry:
     # SYS_STATUS's MAV_SYS_STATUS_PREARM_CHECK: the autopilot's own pre-arm checks pass (what
     # QGroundControl shows as "Ready To Fly"); None while the vehicle does not report it
     prearm_ok: bool | None = None
+    # critical sensors SYS_STATUS reports present and enabled but unhealthy (linkcore.failing_sensors)
+    sensors_failing: tuple[str, ...] = ()
 
     @property
     def finite(self) -> bool:

@@ -19,6 +19,8 @@ class FleetState:
     tilt: np.ndarray         # (N,) rad
     healthy: np.ndarray      # (N,) bool; False = telemetry missing/non-finite, do not follow
     battery: np.ndarray | None = None   # (N,) remaining charge fraction, NaN unknown; None: no data
+    # (N,) what each vehicle itself reports failing ("barometer, compass"; "" = nothing); None: no data
+    faults: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True)

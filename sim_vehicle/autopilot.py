@@ -49,6 +49,14 @@ SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCE
            | mav.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | mav.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
            | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mav.MAV_SYS_STATUS_AHRS
            | mav.MAV_SYS_STATUS_SENSOR_BATTERY)
+# MAV_CMD_INJECT_FAILURE's sensor units -> the SYS_STATUS bit they clear
+_SENSOR_OF_FAILURE_UNIT = {
+    mav.FAILURE_UNIT_SENSOR_GYRO: (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO, "gyro"),
+    mav.FAILURE_UNIT_SENSOR_ACCEL: (mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL, "accel"),
+    mav.FAILURE_UNIT_SENSOR_MAG: (mav.MAV_SYS_STATUS_SENSOR_3D_MAG, "mag"),
+    mav.FAILURE_UNIT_SENSOR_BARO: (mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE, "baro"),
+    mav.FAILURE_UNIT_SENSOR_GPS: (mav.MAV_SYS_STATUS_SENSOR_GPS, "gps"),
+}
 
 # Streams a client can schedule, with default rates in Hz (close to PX4 SITL's onboard link).
 DEFAULT_RATES_HZ = {
@@ -145,6 +153,7 @@ class Autopilot:
         self.voltage = np.full(n, CELLS * 4.2)
         self.low_batt_warned = np.zeros(n, bool)
         self.fence_breached = np.zeros(n, bool)
+        self.sensors_failed = np.zeros(n, np.int64)   # SYS_STATUS sensor bits a failure injection turned off
         self.last_gcs_hb = np.full(n, -np.inf)
         self.gcs_lost = np.zeros(n, bool)
 
@@ -269,7 +278,7 @@ class Autopilot:
 
     def prearm_ok(self) -> np.ndarray:
         armable = np.isin(self.mode, [int(m) for m in self.persona.armable_modes])
-        return self.landed & armable & (self.remaining >= LOW_BATTERY)
+        return self.landed & armable & (self.remaining >= LOW_BATTERY) & (self.sensors_failed == 0)
 
     # ---------------------------------------------------------- failsafe ---
     def _do_action(self, i: int, action: Action, why: str):
@@ -688,19 +697,28 @@ class Autopilot:
 
     def _cmd_inject_failure(self, i: int, unit: float, kind: float, instance: float) -> int:
         """PX4's failure injection (the `failure` shell command, MAVSDK's Failure plugin): only
-        with SYS_FAILURE_EN = 1; here motors on or off (instance 1..4, 0 = all)."""
+        with SYS_FAILURE_EN = 1; here motors on or off (instance 1..4, 0 = all), and a sensor
+        (gyro, accel, mag, baro, GPS) off or ok: reported unhealthy in SYS_STATUS, as PX4's
+        commander does once a sensor stops ("No valid data from Baro 0")."""
         if self.persona.si_map.get("failure_injection") is None:
             return UNSUPPORTED
         if self._si("failure_injection")[i] != 1.0:
             raise CommandRejected("Failure injection disabled (SYS_FAILURE_EN = 0)")
-        if unit != mav.FAILURE_UNIT_SYSTEM_MOTOR or kind not in (mav.FAILURE_TYPE_OK, mav.FAILURE_TYPE_OFF):
+        if kind not in (mav.FAILURE_TYPE_OK, mav.FAILURE_TYPE_OFF) or (
+                unit != mav.FAILURE_UNIT_SYSTEM_MOTOR and unit not in _SENSOR_OF_FAILURE_UNIT):
             raise CommandRejected(f"Failure unit {unit:g} type {kind:g} not supported", UNSUPPORTED)
+        ok = kind == mav.FAILURE_TYPE_OK
+        if unit in _SENSOR_OF_FAILURE_UNIT:
+            bit, name = _SENSOR_OF_FAILURE_UNIT[unit]
+            self.sensors_failed[i] = self.sensors_failed[i] & ~bit if ok else self.sensors_failed[i] | bit
+            self.text(i, f"Failure injected: {name} {'ok' if ok else 'off'}")
+            return ACCEPTED
         if instance not in (0, 1, 2, 3, 4):
             raise CommandRejected(f"Motor instance {instance:g} not in 0..4")
         motors = slice(None) if instance == 0 else int(instance) - 1
-        self.fleet.motor_health[i, motors] = 1.0 if kind == mav.FAILURE_TYPE_OK else 0.0
+        self.fleet.motor_health[i, motors] = 1.0 if ok else 0.0
         self.text(i, f"Failure injected: motor {'all' if instance == 0 else int(instance)} "
-                     f"{'ok' if kind == mav.FAILURE_TYPE_OK else 'off'}")
+                     f"{'ok' if ok else 'off'}")
         return ACCEPTED
 
     def _cmd_takeoff(self, i: int, param7: float) -> int:
@@ -850,7 +868,7 @@ class Autopilot:
                                              self.persona.encode_mode(mode), status, 3)
 
     def _msg_sys_status(self, i):
-        health = SENSORS | (mav.MAV_SYS_STATUS_PREARM_CHECK if self.prearm_ok()[i] else 0)
+        health = (SENSORS & ~int(self.sensors_failed[i])) | (mav.MAV_SYS_STATUS_PREARM_CHECK if self.prearm_ok()[i] else 0)
         present = SENSORS | mav.MAV_SYS_STATUS_PREARM_CHECK
         if self.fence_breached[i]:
             health &= ~mav.MAV_SYS_STATUS_GEOFENCE

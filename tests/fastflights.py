@@ -56,11 +56,14 @@ class NoisyFleet(InProcessFleet):
 
 class FaultyFleet(InProcessFleet):
     """In-process vehicles whose telemetry says, from `t_fault` on: vehicle `low` has 15 % battery
-    left; vehicle `tumbling` is tilted 1.3 rad; vehicle `sinking` descends at 6 m/s."""
+    left; vehicle `tumbling` is tilted 1.3 rad; vehicle `sinking` descends at 6 m/s; vehicle
+    `no_baro` reports its barometer failing; vehicle `astray`'s position estimate runs off east at
+    1 km/s (real PX4 SIH starved of CPU)."""
 
-    def __init__(self, scenario, t_fault, low=None, tumbling=None, sinking=None):
+    def __init__(self, scenario, t_fault, low=None, tumbling=None, sinking=None, no_baro=None, astray=None):
         super().__init__(scenario)
         self.t_fault, self.low, self.tumbling, self.sinking = t_fault, low, tumbling, sinking
+        self.no_baro, self.astray = no_baro, astray
         self.retired = []
 
     def state(self):
@@ -74,7 +77,14 @@ class FaultyFleet(InProcessFleet):
                 tilt[self.tumbling] = 1.3
             if self.sinking is not None:
                 vel[self.sinking, 2] = -6.0
-        return dataclasses.replace(st, battery=battery, tilt=tilt, vel=vel)
+        faults = ["" for _ in range(self.n)]
+        pos = st.pos.copy()
+        if st.t >= self.t_fault:
+            if self.no_baro is not None:
+                faults[self.no_baro] = "barometer"
+            if self.astray is not None:
+                pos[self.astray, 0] += 1000.0 * (st.t - self.t_fault)
+        return dataclasses.replace(st, battery=battery, tilt=tilt, vel=vel, pos=pos, faults=tuple(faults))
 
     def retire(self, i, reason):
         self.retired.append((round(self.quads.t, 3), i, reason))

@@ -44,10 +44,11 @@ from mission.app.launcher import SimVehicles
 from mission.app.outputs import write_outputs
 from mission.app.replay import FlightMeta, meta_path_for, trajectory_from_tlog
 from mission.app.report import write_json_atomic
-from mission.app.runner import fly_mission
+from mission.app.runner import FleetWatch, fly_mission, sanitize
 from mission.config.types import Scenario
 from mission.method.assembly import assign_slots, plan_assembly
 from mission.method.geofence import Geofence, SetpointFence, beyond_bounds, fence_items
+from mission.method.guard import SeparationGuard
 from mission.method.registry import make_controller, warm_up
 
 ASSEMBLY_TOLERANCE_M = 0.3
@@ -205,26 +206,46 @@ def _land_after_error(fleet: LinkFleet, speedup: float, error: BaseException) ->
         _say(f"vehicle {link.sysid}: {done[link.sysid]}; " + (f"still armed in {tel.mode}" if tel.armed else "disarmed"))
 
 
+class AssemblyAborted(RuntimeError):
+    """A vehicle cannot be flown onto its start slot (it failed safe, went silent, reports a failing
+    sensor, ran off...): the assembly stops and every armed vehicle is landed."""
+
+
 def _assemble(fleet: LinkFleet, scenario: Scenario, altitude_m: float, layer_spacing_m: float,
               timeout_s: float) -> Scenario:
     """Fly the vehicles onto the scenario's start slots; returns the scenario with slots permuted so
-    vehicle i owns slot i."""
-    state = fleet.advance_to(fleet.state().t + 0.1)
+    vehicle i owns slot i. Watched like the mission (FleetWatch; a vehicle leaving GUIDED/OFFBOARD
+    on its own) - any trouble aborts it - and guarded like the mission (SeparationGuard on the
+    measured positions: the assembly plan keeps the slots' paths apart, not the vehicles)."""
+    state = sanitize(fleet.advance_to(fleet.state().t + 0.1))
     slots = scenario.vehicles.spawn + np.array([0.0, 0.0, altitude_m])
     plan = plan_assembly(state.pos, slots, layer_base_m=altitude_m + layer_spacing_m,
                          layer_spacing_m=layer_spacing_m)
     _say(f"assembly: vehicle -> slot {plan.slot_of_vehicle.tolist()}")
     zero = np.zeros((fleet.n, 3))
     fence = SetpointFence.from_scenario(scenario)
+    watch = FleetWatch(scenario, fleet.n)
+    guard = SeparationGuard(scenario.failsafe.separation_guard_m)
+    everyone = np.ones(fleet.n, dtype=bool)
     for k, waypoints in enumerate(plan.phases):
         if fence is not None:   # the assembly's waypoints obey the fence too
             waypoints = fence.apply(FleetSetpoint(pos=waypoints, vel=zero, acc=zero), 0.0, []).pos
         t_start = wall = time.monotonic()
         t = state.t
         while True:
-            fleet.send(FleetSetpoint(pos=waypoints, vel=zero, acc=zero))
+            trouble = [f"vehicle {fleet.sysids[i]}: {why}" for i, why, _ in watch.leaving(state, everyone, state.t)]
+            trouble += [f"vehicle {fleet.sysids[i]}: left {fleet.links[i].strategy.offboard_mode} on its own "
+                        f"({fleet.links[i].telemetry().mode})" for i in np.flatnonzero(fleet.released)]
+            if trouble:
+                raise AssemblyAborted(f"assembly phase {k + 1}/3 aborted: {'; '.join(trouble)}")
+            events: list[dict] = []
+            sp = guard.apply(state, FleetSetpoint(pos=waypoints, vel=zero, acc=zero), state.healthy, state.t, events)
+            for e in events:
+                fleet.links[e["vehicle"]].note(e["event"], e["detail"])
+                _say(f"assembly: {e['detail']}")
+            fleet.send(sp)
             t += 1.0 / scenario.rate_hz
-            state = fleet.advance_to(t)
+            state = sanitize(fleet.advance_to(t))
             if np.all(np.linalg.norm(state.pos - waypoints, axis=1) <= ASSEMBLY_TOLERANCE_M):
                 break
             if time.monotonic() - t_start > timeout_s:

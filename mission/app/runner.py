@@ -49,6 +49,50 @@ def _since(cond: np.ndarray, since: np.ndarray, t: float) -> np.ndarray:
     return np.where(cond, np.where(np.isnan(since), t, since), np.nan)
 
 
+class FleetWatch:
+    """Which vehicles must leave the formation, and why: no telemetry for LOST_AFTER_S; or, still
+    talking, for failsafe.failure_time_s: lost control (tilted past failure_tilt_rad or sinking
+    faster than failure_descent_mps: a motor failure), critical sensors reported failing
+    (Telemetry.sensors_failing); at once: battery below failsafe.battery_low, or a position beyond
+    the geofence's bounds (an estimate that ran off: real PX4 SIH starved of CPU ran km in
+    seconds). The mission loop and `fly`'s assembly ask it every cycle."""
+
+    def __init__(self, scenario: Scenario, n: int):
+        self.fs = scenario.failsafe
+        self.bounds = scenario.geofence
+        self._unhealthy = np.full(n, np.nan)
+        self._out_of_control = np.full(n, np.nan)
+        self._faulty = np.full(n, np.nan)
+
+    def leaving(self, state: FleetState, active: np.ndarray, t: float) -> list[tuple[int, str, bool]]:
+        """(vehicle, why, commandable) for each active vehicle that must leave now; a vehicle
+        not heard is not commandable (nothing would reach it)."""
+        fs = self.fs
+        bad = active & ~state.healthy
+        self._unhealthy = _since(bad, self._unhealthy, t)
+        lost = bad & (t - self._unhealthy >= LOST_AFTER_S - 1e-9)
+        flying = active & state.healthy
+        with np.errstate(invalid="ignore"):
+            tilted, sinking = state.tilt > fs.failure_tilt_rad, -state.vel[:, 2] > fs.failure_descent_mps
+            self._out_of_control = _since(flying & (tilted | sinking), self._out_of_control, t)
+            reported = np.array([bool(f) for f in state.faults]) if state.faults is not None else False
+            self._faulty = _since(flying & reported, self._faulty, t)
+            faulty = flying & (t - self._faulty >= fs.failure_time_s - 1e-9)
+            astray = flying & ~faulty & ((np.hypot(state.pos[:, 0], state.pos[:, 1]) > self.bounds.max_distance_m)
+                                         | (state.pos[:, 2] > self.bounds.max_altitude_m))
+            failed = flying & ~faulty & ~astray & (t - self._out_of_control >= fs.failure_time_s - 1e-9)
+            low = (flying & ~faulty & ~astray & ~failed
+                   & (state.battery < fs.battery_low if state.battery is not None else False))
+        reasons = [(lost, lambda i: "no telemetry"),
+                   (faulty, lambda i: f"sensors failing: {state.faults[i]}"),
+                   (astray, lambda i: f"position {np.hypot(*state.pos[i, :2]):.0f} m from the origin, "
+                                      f"{state.pos[i, 2]:.0f} m up: beyond the geofence bounds"),
+                   (failed, lambda i: (f"failure: tilt {state.tilt[i]:.2f} rad" if tilted[i] else
+                                       f"failure: sinking at {-state.vel[i, 2]:.1f} m/s")),
+                   (low, lambda i: f"battery low: {100 * state.battery[i]:.0f} %")]
+        return [(int(i), why(i), mask is not lost) for mask, why in reasons for i in np.flatnonzero(mask)]
+
+
 def fly_mission(scenario: Scenario, fleet: Fleet, controller: Controller,
                 progress: Callable[[float, str], None] | None = None) -> Trajectory:
     """Fly until duration_s, or SETTLE_HOLD_S after every active vehicle is within tolerance.
@@ -57,23 +101,20 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller: Controller,
     A vehicle whose telemetry is non-finite/unhealthy is not followed; after LOST_AFTER_S of that
     it is removed from the formation (controller.remove_vehicle), recorded as a "dropped" event
     (the link reports its own "lost" event on heartbeat loss). A vehicle that still talks but
-    cannot stay in the formation - battery below failsafe.battery_low, or lost control (tilted
-    past failure_tilt_rad or sinking faster than failure_descent_mps for failure_time_s: a motor
-    failure; see mission.config.types.FailsafeSpec) - is removed the same way and retired: the fleet
+    cannot stay in the formation (FleetWatch: lost control, sensors failing, astray, battery low;
+    see mission.config.types.FailsafeSpec) is removed the same way and retired: the fleet
     lands it and never commands it again.
     """
     period = 1.0 / scenario.rate_hz
     goals = np.asarray(scenario.goals, dtype=float)
     n = fleet.n
     active = np.ones(n, dtype=bool)
-    unhealthy_since = np.full(n, np.nan)
-    out_of_control_since = np.full(n, np.nan)
-    fs = scenario.failsafe
+    watch = FleetWatch(scenario, n)
     ts, pos, vel, tilt, act, ref, step_ms, events = [], [], [], [], [], [], [], []
     segments: list[FormationSegment] = []
     has_ref = hasattr(controller, "ref_pos")
     fence = SetpointFence.from_scenario(scenario)   # None without a geofence: nothing is clamped
-    guard = SeparationGuard(fs.separation_guard_m)
+    guard = SeparationGuard(scenario.failsafe.separation_guard_m)
     state = sanitize(fleet.state())
     t0 = state.t
     settled_since = None
@@ -81,26 +122,12 @@ def fly_mission(scenario: Scenario, fleet: Fleet, controller: Controller,
     k = 0
     while True:
         t = state.t - t0
-        bad = active & ~state.healthy
-        unhealthy_since = _since(bad, unhealthy_since, t)
-        lost = bad & (t - unhealthy_since >= LOST_AFTER_S - 1e-9)
-        flying = active & state.healthy
-        with np.errstate(invalid="ignore"):
-            tilted, sinking = state.tilt > fs.failure_tilt_rad, -state.vel[:, 2] > fs.failure_descent_mps
-            out_of_control_since = _since(flying & (tilted | sinking), out_of_control_since, t)
-            failed = flying & (t - out_of_control_since >= fs.failure_time_s - 1e-9)
-            low = flying & ~failed & (state.battery < fs.battery_low if state.battery is not None else False)
-        reasons = [(lost, lambda i: "no telemetry"),
-                   (failed, lambda i: (f"failure: tilt {state.tilt[i]:.2f} rad" if tilted[i] else
-                                       f"failure: sinking at {-state.vel[i, 2]:.1f} m/s")),
-                   (low, lambda i: f"battery low: {100 * state.battery[i]:.0f} %")]
-        for mask, why in reasons:
-            for i in np.flatnonzero(mask):
-                controller.remove_vehicle(int(i))
-                events.append({"t": float(t), "vehicle": int(i), "event": "dropped", "detail": why(i)})
-                if mask is not lost:
-                    fleet.retire(int(i), why(i))
-        active &= ~(lost | failed | low)
+        for i, why, commandable in watch.leaving(state, active, t):
+            controller.remove_vehicle(i)
+            events.append({"t": float(t), "vehicle": i, "event": "dropped", "detail": why})
+            if commandable:
+                fleet.retire(i, why)
+            active[i] = False
         if hasattr(controller, "goals"):
             goals = np.asarray(controller.goals, dtype=float)
         if not segments or not (np.array_equal(goals, segments[-1].goals)

@@ -58,7 +58,8 @@ class ScriptedLink(LinkCore):
         self._mav.seq = (self._mav.seq + 1) % 256
         with self._cv:
             self._frame(frame, self.now)
-            {"HEARTBEAT": self._on_heartbeat, "STATUSTEXT": self._on_statustext}.get(
+            {"HEARTBEAT": self._on_heartbeat, "STATUSTEXT": self._on_statustext,
+             "SYS_STATUS": self._on_sys_status_health}.get(
                 frame.get_type(), lambda m: None)(frame)
             self._cv.notify_all()
         return frame
@@ -115,6 +116,26 @@ def test_heartbeat_chooses_the_strategy_and_armed_and_mode_changes_are_events():
     assert [(e.name, e.detail) for e in link.events] == [
         ("heartbeat", "PX4"), ("mode", "POSCTL"), ("armed", ""), ("mode", "OFFBOARD")]
     assert link.stats.received == 3 and link.stats.lost == 0
+
+
+def test_critical_sensors_reported_unhealthy_are_failing_and_changes_are_events():
+    link = ScriptedLink()
+    link.heartbeat()
+    baro, mag, flow = (M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE, M.MAV_SYS_STATUS_SENSOR_3D_MAG,
+                       M.MAV_SYS_STATUS_SENSOR_OPTICAL_FLOW)
+    sensors = M.MAV_SYS_STATUS_SENSOR_3D_GYRO | baro | mag | flow
+
+    def status(present, enabled, health):
+        link.feed(M.MAVLink_sys_status_message(present, enabled, health, 0, 12000, 0, 90, 0, 0, 0, 0, 0, 0))
+
+    status(sensors, sensors, sensors)
+    assert link.sensors_failing == () and link.telemetry().sensors_failing == ()
+    status(sensors, sensors, sensors & ~baro & ~mag & ~flow)    # optical flow is not critical
+    assert link.sensors_failing == ("compass", "barometer")
+    status(sensors, sensors & ~mag, sensors & ~mag)              # a disabled sensor is not failing
+    status(sensors, sensors, sensors)
+    assert [(e.name, e.detail) for e in link.events if e.name.startswith("sensors")] == [
+        ("sensors_failing", "compass, barometer"), ("sensors_healthy", "")]
 
 
 def test_an_unsupported_autopilot_is_kept_for_the_waits():

@@ -132,6 +132,7 @@ class _ScriptedLink:
         self.sysid, self.name, self.events, self.stats = sysid, f"vehicle {sysid}", [], LinkStats()
         self.pos_clock_s, self.lost = float("nan"), False
         self.battery_fraction = float("nan")   # no battery reported
+        self.sensors_failing = ()
         self.silence_s = 0.0
         self._pos, self._att = SampleRing(6), SampleRing(1)
         self._p = np.asarray(origin_pos, dtype=float)

@@ -7,9 +7,10 @@ without a plan. Three sim-vehicles (speedup 5) per test, watched by a pymavlink 
   armed (no ARM command sent, every heartbeat disarmed);
 - origin from the vehicles: PX4-persona vehicles there and triangle.yaml (no home): the origin is
   vehicle 1's HOME_POSITION, said at start; the fleet assembles and flies (cut at 3 s, so exit 3);
-- an error after arming: the assembly times out (ArduPilot, --assemble-timeout 0.5 s) or Ctrl-C
-  mid-assembly (PX4): every vehicle that was in the air is landed and disarmed when `fly` exits
-  (1 and 130), and stderr says per vehicle what was done.
+- an error after arming: the assembly times out (ArduPilot, --assemble-timeout 0.1 s), Ctrl-C
+  mid-assembly (PX4), or one vehicle reports its barometer failing mid-assembly (PX4, failure
+  injection): every vehicle that was in the air is landed and disarmed when `fly` exits (1, 130,
+  1), and stderr says per vehicle what was done.
 """
 import json
 import signal
@@ -115,10 +116,12 @@ def test_origin_from_the_first_vehicles_home(tmp_path):
     assert not any(c.armed() for c in clients)
 
 
-@pytest.mark.parametrize("persona,how,code", [("ardupilot", "assembly timeout", 1), ("px4", "Ctrl-C", 130)])
+@pytest.mark.parametrize("persona,how,code", [("ardupilot", "assembly timeout", 1), ("px4", "Ctrl-C", 130),
+                                               ("px4", "a sensor failure", 1)])
 def test_an_error_after_arming_lands_every_vehicle(tmp_path, persona, how, code):
     spawn = [a for p in ("0,0,0", "3,0,0", "6,0,0") for a in ("--spawn", p)]   # in a row, off the slots
-    with start_sim(count=3, persona=persona, speedup=SPEEDUP, extra=spawn) as sim, \
+    extra = ("--param", "SYS_FAILURE_EN=1") if how == "a sensor failure" else ()
+    with start_sim(count=3, persona=persona, speedup=SPEEDUP, extra=(*spawn, *extra)) as sim, \
             watch_vehicles(sim, 3) as clients:
         watch = Watch(clients)
         if how == "assembly timeout":
@@ -129,7 +132,11 @@ def test_an_error_after_arming_lands_every_vehicle(tmp_path, persona, how, code)
             proc = fly(TRIANGLE, sim, out=tmp_path)
             # mid-assembly: every vehicle in the air, the first phase under way
             watch.until(lambda: min(watch.peak_alt) > 3.0 or proc.poll() is not None, "the climb", 60.0)
-            proc.send_signal(signal.SIGINT)
+            if how == "Ctrl-C":
+                proc.send_signal(signal.SIGINT)
+            else:   # vehicle 2's barometer stops (PX4's `failure baro off`), from our ground station
+                clients[1].mav.command_long_send(2, 1, mav.MAV_CMD_INJECT_FAILURE, 0, mav.FAILURE_UNIT_SENSOR_BARO,
+                                                 mav.FAILURE_TYPE_OFF, 0, 0, 0, 0, 0)
         _, err = watch.finish(proc)
     assert proc.returncode == code, err[-3000:]
     strategy = strategy_for(clients[0].latest["HEARTBEAT"].autopilot, 1)
@@ -139,8 +146,8 @@ def test_an_error_after_arming_lands_every_vehicle(tmp_path, persona, how, code)
                                                                       c.latest["HEARTBEAT"].custom_mode)
                                                  for c in clients]
     assert all(-c.latest["LOCAL_POSITION_NED"].z < 0.3 for c in clients)
-    assert ("interrupted; landing every armed vehicle" if how == "Ctrl-C"
-            else "not reached within 0.1 s") in err, err[-3000:]
+    assert {"Ctrl-C": "interrupted; landing every armed vehicle", "assembly timeout": "not reached within 0.1 s",
+            "a sensor failure": "aborted: vehicle 2: sensors failing: barometer"}[how] in err, err[-3000:]
     for sysid in (1, 2, 3):
         assert f"formation: vehicle {sysid}: LAND; disarmed" in err, err[-3000:]
     lands = {r.msg.target_system for r in read_tlog(tmp_path / "flight.tlog", types={"COMMAND_LONG"})

@@ -526,8 +526,8 @@ def test_failure_injection_needs_sys_failure_en_then_stops_a_motor():
     assert rig.cmd(*off) == mav.MAV_RESULT_DENIED
     assert rig.sim.fleet.motor_health[0].tolist() == [1.0] * 4
     rig.ap.params.set(0, "SYS_FAILURE_EN", 1)
-    gps = (mav.MAV_CMD_INJECT_FAILURE, mav.FAILURE_UNIT_SENSOR_GPS, mav.FAILURE_TYPE_OFF, 0)
-    assert rig.cmd(*gps) == mav.MAV_RESULT_UNSUPPORTED
+    flow = (mav.MAV_CMD_INJECT_FAILURE, mav.FAILURE_UNIT_SENSOR_OPTICAL_FLOW, mav.FAILURE_TYPE_OFF, 0)
+    assert rig.cmd(*flow) == mav.MAV_RESULT_UNSUPPORTED
     assert rig.cmd(*off) == mav.MAV_RESULT_ACCEPTED
     assert rig.sim.fleet.motor_health[0].tolist() == [1.0, 0.0, 1.0, 1.0]
     assert any("motor 2 off" in t for t in rig.texts())
@@ -538,6 +538,22 @@ def test_failure_injection_needs_sys_failure_en_then_stops_a_motor():
     # lost control: past PX4's failure-detector angle (60 deg) within 0.7 s (measured 0.67 s)
     assert max(tilts[:15]) > 1.05 and rig.pos[2] > -1.0
     assert Rig("ardupilot").cmd(*off) == mav.MAV_RESULT_UNSUPPORTED
+
+
+def test_an_injected_sensor_failure_is_reported_unhealthy_and_blocks_arming():
+    rig = Rig("px4")
+    rig.ap.params.set(0, "SYS_FAILURE_EN", 1)
+    baro = mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    inject = lambda kind: rig.cmd(mav.MAV_CMD_INJECT_FAILURE, mav.FAILURE_UNIT_SENSOR_BARO, kind, 0)
+    assert rig.ap._msg_sys_status(0).onboard_control_sensors_health & baro
+    assert inject(mav.FAILURE_TYPE_OFF) == mav.MAV_RESULT_ACCEPTED
+    status = rig.ap._msg_sys_status(0)
+    assert status.onboard_control_sensors_present & baro and not status.onboard_control_sensors_health & baro
+    assert not status.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK
+    assert any("baro off" in t for t in rig.texts())
+    assert inject(mav.FAILURE_TYPE_OK) == mav.MAV_RESULT_ACCEPTED
+    status = rig.ap._msg_sys_status(0)
+    assert status.onboard_control_sensors_health & baro and status.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK
 
 
 @pytest.mark.parametrize("persona, expect", [

@@ -1,6 +1,6 @@
 """The mission loop's failsafes on vehicles that still talk but cannot stay in the formation:
-low battery and lost control (the failure detector); and noisy positions, which must change
-nothing. In-process physics, pentagon scene."""
+low battery, lost control (the failure detector), a failing sensor, a position estimate that ran
+off; and noisy positions, which must change nothing. In-process physics, pentagon scene."""
 from itertools import combinations
 import dataclasses
 from pathlib import Path
@@ -95,3 +95,21 @@ def test_gusts_and_gps_noise_flown_in_process():
     assert m["reached"] and not [e for e in traj.events if e["event"] == "dropped"]
     assert m["min_separation_m"] >= 1.0 and m["min_clearance_m"] >= 0.5
     assert m["formation_error_max_m"] <= 4 * 0.1
+
+
+def test_a_failing_sensor_retires_the_vehicle_after_the_failure_time(scenario):
+    fleet, _, traj = _fly(scenario, duration_s=10.0, no_baro=1)
+    dropped = [e for e in traj.events if e["event"] == "dropped"]
+    assert [(e["vehicle"], e["detail"]) for e in dropped] == [(1, "sensors failing: barometer")]
+    assert dropped[0]["t"] - 8.0 == pytest.approx(scenario.failsafe.failure_time_s, abs=1.01 / scenario.rate_hz)
+    assert [i for _, i, _ in fleet.retired] == [1]
+
+
+def test_a_position_beyond_the_geofence_bounds_retires_the_vehicle_at_once(scenario):
+    fleet, _, traj = _fly(scenario, duration_s=10.0, astray=3)
+    dropped = [e for e in traj.events if e["event"] == "dropped"]
+    assert [e["vehicle"] for e in dropped] == [3]
+    assert dropped[0]["detail"].endswith("m up: beyond the geofence bounds")
+    # the first tick it is past max_distance (1000 m at 1 km/s: one second after the fault)
+    assert 9.0 <= dropped[0]["t"] <= 9.0 + 1.01 / scenario.rate_hz
+    assert [i for _, i, _ in fleet.retired] == [3]
