@@ -12,7 +12,10 @@ healthy vehicle has reported a position with clock >= t0_i + t, and the state it
 each vehicle at exactly that instant (latest sample at or before it, the tlog replay's rule).
 No sleep stands in for vehicle time: it blocks on telemetry arriving. A caller slower than the
 vehicles (they are already more than ``max_lag_s`` past t) gets their latest common instant
-instead, so it steers on fresh data; ``timing_stats()`` counts those jumps.
+instead, so it steers on fresh data; ``timing_stats()`` counts those jumps. A vehicle whose clock
+runs ahead of the others' (different rates: lockstep PX4 behind a requested speedup, ArduCopter
+not) is re-anchored onto its latest instant: mission time for it is then clock_i - t0_i - offset_i
+(``clocks[i]``, contracts.clockmap), kept for the replay.
 
 Health: a vehicle is healthy while its heartbeat is not lost, it is still talking (silent for at
 most ``stale_s`` of its own clock: simulators in several processes drift apart under speedup, so
@@ -61,6 +64,7 @@ from bridge.link import MavConnection
 from bridge.linkapi import VehicleLinkApi
 from bridge.linkcore import LinkConfig
 from bridge.tlog import TlogWriter
+from contracts.clockmap import ClockMap
 from contracts.feedforward import carry
 from contracts.fleet import FleetSetpoint, FleetState
 from contracts.frames import geodetic_to_ned_offset, ned_to_enu
@@ -69,6 +73,9 @@ from contracts.frames import geodetic_to_ned_offset, ned_to_enu
 # Longest a setpoint is moved forward to meet the vehicle's clock (latency compensation): the
 # coordinator's compute plus the link's delay; more is a stall, not latency.
 MAX_LEAD_S = 0.25
+# A vehicle ahead of the fleet's mission time for this long (mission s) runs a faster clock: from
+# then on it is re-anchored whenever it is ahead (see advance_to and contracts.clockmap)
+CLOCK_AHEAD_FOR_S = 0.25
 # take_over: above this over its local origin a vehicle without a landed state is in the air
 AIRBORNE_M = 0.5
 
@@ -176,6 +183,10 @@ class LinkFleet:
         self.max_lag_seen_s = 0.0
         self.origins_enu = np.zeros((self.n, 3)) if spawn_enu is None else spawn_enu.copy()
         self.t0_boot_s = np.full(self.n, np.nan)
+        self.clocks = [ClockMap(math.nan) for _ in range(self.n)]   # mission time <-> each vehicle's clock
+        self._offset_s = np.zeros(self.n)                            # each clock map's current offset
+        self._ahead_since = np.full(self.n, np.nan)
+        self._skewed = np.zeros(self.n, dtype=bool)
         self._t = 0.0
         self._lost_marked = np.zeros(self.n, dtype=bool)
         # failsafe watch (see the module doc): on between start_clock() and land_all()/hold_all()
@@ -464,6 +475,10 @@ class LinkFleet:
             lk.wait_until(lambda t, lk=lk: math.isfinite(t.pos_clock_s)
                           and math.isfinite(lk.sample_at(t.pos_clock_s)[2]), 5.0, "a local position and an attitude")
         self.t0_boot_s = np.array([lk.clock_aligned_now() for lk in self.links])
+        self.clocks = [ClockMap(float(t0)) for t0 in self.t0_boot_s]
+        self._offset_s = np.zeros(self.n)
+        self._ahead_since = np.full(self.n, np.nan)   # mission time each vehicle's lead began
+        self._skewed = np.zeros(self.n, dtype=bool)    # its clock runs faster: re-anchored whenever ahead
         self._t = 0.0
         for link in self.links:
             link.reset_setpoint_gap()  # measured from here: set-up pauses are not gaps
@@ -488,7 +503,7 @@ class LinkFleet:
         battery = np.full(self.n, np.nan)
         for i, link in enumerate(self.links):
             battery[i] = link.battery_fraction
-            target = self.t0_boot_s[i] + t
+            target = self.t0_boot_s[i] + self._offset_s[i] + t
             p, v, a, clock = link.sample_at(target)
             pos[i] = p + self.origins_enu[i]
             vel[i] = v
@@ -522,7 +537,7 @@ class LinkFleet:
                 # is already further on its clock (our compute + the link); move the position along
                 # its own feed-forward to the vehicle's estimated now. The velocity stays: moved by
                 # the acceleration too it could pass the coordinator's speed cap.
-                age = link.clock_now() - (self.t0_boot_s[i] + self._t)
+                age = link.clock_now() - (self.t0_boot_s[i] + self._offset_s[i] + self._t)
                 local[i], _ = carry(local[i], v, a if a is not None else np.zeros(3), age, MAX_LEAD_S)
             try:
                 link.send_setpoint(pos_enu=local[i], vel_enu=v, acc_enu=a)
@@ -547,7 +562,7 @@ class LinkFleet:
         with self._cv:
             while True:
                 # cheap reads, no snapshots: this runs on every position sample of every vehicle
-                mts = np.array([link.pos_clock_s for link in self.links]) - self.t0_boot_s
+                mts = np.array([link.pos_clock_s for link in self.links]) - self.t0_boot_s - self._offset_s
                 mts = np.where(np.isfinite(mts), mts, -np.inf)
                 # Waited for: every vehicle not yet at t that is still talking (silent for at most
                 # stale_s of its own clock). A slow vehicle - a sim process that fell behind the
@@ -577,28 +592,45 @@ class LinkFleet:
         # Every live vehicle is past t. If even the slowest is far past it, the coordinator is
         # not keeping up with the vehicles: sample their latest common instant instead of old
         # history, so it steers on fresh positions (the tlog and the replay are unaffected).
-        alive = [m for m, link in zip(mts, self.links) if not link.lost and self._talking(link)]
-        common = min(alive) if alive else t
+        alive = np.array([not link.lost and self._talking(link) for link in self.links])
+        common = mts[alive].min() if alive.any() else t
         if common - t > self.max_lag_s:
             self.lag_jumps += 1
             self.max_lag_seen_s = max(self.max_lag_seen_s, common - t)
             t = common
+        # A vehicle whose clock runs ahead of the others' is re-anchored (see contracts.clockmap) once
+        # its lead lasted CLOCK_AHEAD_FOR_S: a lead that comes and goes is the others' telemetry
+        # arriving late (jitter), and is waited out, not skipped.
+        ahead = alive & (mts - t > self.max_lag_s)
+        self._ahead_since = np.where(ahead, np.fmin(self._ahead_since, t), np.nan)
+        for i in np.flatnonzero(ahead & ((t - self._ahead_since >= CLOCK_AHEAD_FOR_S) | self._skewed)):
+            lead = float(mts[i] - t)
+            if not self._skewed[i]:
+                self._skewed[i] = True
+                self.links[i].note("clock_ahead", f"clock {lead:.3f} s ahead of the fleet's at mission t={t:.2f} s: "
+                                                  "re-anchored onto its latest position (and each time again)")
+            self.clocks[i].skip(t, lead)
+            self._offset_s[i] = self.clocks[i].offset_s
         self._t = t
         self._check_failsafe()
         return self._sample(t)
 
     def timing_stats(self) -> dict:
-        """How often advance_to found the vehicles ahead of the requested time by > max_lag_s."""
-        return {"lag_jumps": self.lag_jumps, "max_lag_s": self.max_lag_seen_s, "max_lag_allowed_s": self.max_lag_s}
+        """How often advance_to found the vehicles ahead of the requested time by > max_lag_s, and
+        each vehicle's clock re-anchoring (sysid -> skips, total offset s)."""
+        return {"lag_jumps": self.lag_jumps, "max_lag_s": self.max_lag_seen_s, "max_lag_allowed_s": self.max_lag_s,
+                "clock_skips": {str(lk.sysid): {"skips": len(c.steps), "offset_s": c.offset_s}
+                                for lk, c in zip(self.links, self.clocks) if c.steps}}
 
     # ------------------------------------------------------------------ reporting
     def events(self) -> list[dict]:
-        """Every link event with mission time (vehicle clock - t0), vehicle index and sysid."""
+        """Every link event with mission time (of its vehicle clock), vehicle index and sysid."""
         out = []
         for i, link in enumerate(self.links):
-            t0 = self.t0_boot_s[i]
+            clock = self.clocks[i]
             for ev in list(link.events):
-                t = ev.clock_s - t0 if math.isfinite(t0) and math.isfinite(ev.clock_s) else None
+                t = (float(clock.mission(ev.clock_s)) if math.isfinite(clock.t0_s) and math.isfinite(ev.clock_s)
+                     else None)
                 out.append({"t": t, "t_wall": ev.t_wall, "vehicle": i, "sysid": ev.sysid,
                             "event": ev.name, "detail": ev.detail})
         out.sort(key=lambda e: e["t_wall"])

@@ -24,6 +24,7 @@ import select
 import socket
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -51,6 +52,8 @@ BUSY_BACKOFF_S = 0.5
 BUSY_BACKOFF_MAX_S = 4.0
 # How long a refused command waits for the vehicle's STATUSTEXT saying why (wall s).
 REASON_WAIT_S = 0.3
+# A requested stream rate counts as set once this many frames came at it (set_message_interval)
+STREAM_CONFIRM_FRAMES = 4
 
 
 def _durations(waits: Sequence[float]) -> str:
@@ -88,6 +91,8 @@ class VehicleLink(LinkCore):
         self._params: dict[str, tuple[float, int]] = {}
         self._param_waits: set[str] = set()
         self._sp_last_wall = math.nan       # last time any setpoint frame went out
+        # msg id -> the vehicle clock at its latest arrivals, while a SET_MESSAGE_INTERVAL for it is pending
+        self._stream_watch: dict[int, deque] = {}
         self._t0 = time.monotonic()
 
     # ------------------------------------------------------------------ receive side
@@ -103,6 +108,10 @@ class VehicleLink(LinkCore):
             handler = _HANDLERS.get(mtype)
             if handler is not None:
                 handler(self, msg)
+            if self._stream_watch:
+                arrivals = self._stream_watch.get(msg.get_msgId())
+                if arrivals is not None:
+                    arrivals.append(self._clock)
             self._cv.notify_all()
         if mtype == "LOCAL_POSITION_NED":  # what fleet waiters wait for; not every frame
             self._notify_listeners()
@@ -287,8 +296,26 @@ class VehicleLink(LinkCore):
         return self.round_trip.timeout(max(MIN_ROUND_TRIP_S, self.cfg.command_timeout_s / self._rate.rate))
 
     def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
-        interval_us = -1.0 if rate_hz <= 0 else 1e6 / rate_hz
-        self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, interval_us])
+        """Ask for msg_id at rate_hz (<= 0: stop it). The stream itself confirms a rate: once the
+        message arrives at it (on the vehicle's clock) the request holds even if its ACK was lost
+        - on a 20 % lossy link, ACKs that never came cost 6-16 s of resends per vehicle."""
+        if rate_hz <= 0:
+            self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, -1.0])
+            return
+        interval_s = 1.0 / rate_hz
+        with self._cv:   # arrivals from the request on
+            arrivals = self._stream_watch[msg_id] = deque(maxlen=STREAM_CONFIRM_FRAMES)
+
+        def at_rate() -> bool:
+            if len(arrivals) < STREAM_CONFIRM_FRAMES:
+                return False
+            mean = (arrivals[-1] - arrivals[0]) / (len(arrivals) - 1)
+            return 0.75 * interval_s <= mean <= 1.33 * interval_s
+        try:
+            self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, 1e6 * interval_s], confirmed=at_rate)
+        finally:
+            with self._cv:
+                self._stream_watch.pop(msg_id, None)
 
     def request_streams(self, rate_hz: float | None = None) -> list[str]:
         """Ask for telemetry at rate_hz via the strategy; returns the refusals (not fatal)."""

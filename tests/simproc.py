@@ -33,6 +33,7 @@ from pymavlink import mavutil
 from bridge.tlog import read_tlog
 from contracts.constants import PX4_LISTEN_OFFSET
 from mission.app.live import setpoint_timing
+from mission.app.replay import FlightMeta
 
 READY_TIMEOUT_S = 15.0
 REPO = Path(__file__).resolve().parents[1]
@@ -329,7 +330,8 @@ _followed: dict[tuple[Path, int], tuple[int, float]] = {}   # (tlog, sysid) -> (
 
 def latest_mission_time(out, sysid: int = 1) -> float:
     """Latest mission time of vehicle `sysid` in a running flight's DIR/flight.tlog (flushed per
-    record; mission time from DIR/flight.json's clocks), or -inf before the mission started.
+    record; mission time from DIR/flight.json's clock at mission start: a clock re-anchored during
+    the flight is known only once it is over), or -inf before the mission started.
     Polled while the flight runs: each call reads only what was written since the last one."""
     out = Path(out)
     meta_path = out / "flight.json"
@@ -352,15 +354,15 @@ def mission_time_of_last_word(out, sysid: int) -> float:
     other vehicle's latest mission time when its last LOCAL_POSITION_NED arrived (the mission clock
     follows the slowest vehicle; a vehicle alone in its process may run seconds ahead of it)."""
     out = Path(out)
-    meta = json.loads((out / "flight.json").read_text())
-    t0 = dict(zip(meta["sysids"], meta["t0_boot_s"]))
+    meta = FlightMeta.load(out / "flight.json")
+    clocks = {s: meta.clock_map(i) for i, s in enumerate(meta.sysids)}
     latest: dict[int, float] = {}
     at_last = -math.inf
     for rec in read_tlog(out / "flight.tlog", types={"LOCAL_POSITION_NED"}):
         src = rec.msg.get_srcSystem()
-        if src not in t0:
+        if src not in clocks:
             continue
-        latest[src] = rec.msg.time_boot_ms * 1e-3 - t0[src]
+        latest[src] = float(clocks[src].mission(rec.msg.time_boot_ms * 1e-3))
         others = [t for s, t in latest.items() if s != sysid]
         if src == sysid and others:
             at_last = min(others)
@@ -372,6 +374,6 @@ def mission_setpoint_gaps(out) -> dict[int, float]:
     of the flight in DIR `out`, in the vehicle's own clock (mission.app.live.setpoint_timing, from the
     tlog and flight.json)."""
     out = Path(out)
-    meta = json.loads((out / "flight.json").read_text())
-    timing = setpoint_timing(out / "flight.tlog", meta["sysids"], meta["t0_boot_s"], meta.get("t_end_s"))
+    meta = FlightMeta.load(out / "flight.json")
+    timing = setpoint_timing(out / "flight.tlog", meta, meta.t_end_s)
     return {int(s): v["max_gap_s_vehicle"] for s, v in timing.items()}

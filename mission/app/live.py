@@ -65,31 +65,31 @@ class BeyondBounds(Exception):
     """A vehicle or a mission item is beyond the fence's bounds about the origin; nothing was armed."""
 
 
-def setpoint_timing(tlog: Path, sysids: list[int], t0_boot_s: list[float], t_end_s: float | None) -> dict:
-    """Per vehicle, over the mission (its own clock from t0_boot_s to t_end_s): setpoints sent, their
+def setpoint_timing(tlog: Path, meta: FlightMeta, t_end_s: float | None) -> dict:
+    """Per vehicle, over the mission (its own clock, mapped by meta.clock_map, to t_end_s): setpoints sent, their
     wall rate and the largest gap between two, in wall and in vehicle seconds. Each outgoing
     setpoint is put on the vehicle's clock by the latest time_boot_ms the tlog heard from it before:
     what the vehicle saw, whatever speedup the machine achieved (wall gap x requested speedup is not,
     on a loaded host)."""
-    t0 = dict(zip(sysids, t0_boot_s))
+    sysids = meta.sysids
     clock: dict[int, float] = {}
     wall: dict[int, list[float]] = {s: [] for s in sysids}
-    vehicle: dict[int, list[float]] = {s: [] for s in sysids}
+    vehicle: dict[int, list[float]] = {s: [] for s in sysids}   # the vehicle's own clock
     for rec in read_tlog(tlog, types={"LOCAL_POSITION_NED", "ATTITUDE", "SET_POSITION_TARGET_LOCAL_NED"}):
         m = rec.msg
         if direction_of(m) == "out":
             s = m.target_system
-            if m.get_type() != "SET_POSITION_TARGET_LOCAL_NED" or s not in clock:
-                continue
-            t = clock[s] - t0[s]
-            if 0.0 <= t and (t_end_s is None or t <= t_end_s):
+            if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and s in clock:
                 wall[s].append(rec.t)
-                vehicle[s].append(t)
-        elif m.get_srcSystem() in t0:
+                vehicle[s].append(clock[s])
+        elif m.get_srcSystem() in wall:
             clock[m.get_srcSystem()] = max(clock.get(m.get_srcSystem(), 0.0), m.time_boot_ms * 1e-3)
     out = {}
-    for s in sysids:
+    for i, s in enumerate(sysids):
         w, v = np.asarray(wall[s]), np.asarray(vehicle[s])
+        t = meta.clock_map(i).mission(v)
+        during = (t >= 0.0) & (t <= (t_end_s if t_end_s is not None else np.inf))
+        w, v = w[during], v[during]
         span = w[-1] - w[0] if w.size > 1 else 0.0
         out[str(s)] = {"setpoints_sent": int(w.size),
                        "rate_hz_wall": float(w.size / span) if span > 0 else None,
@@ -371,6 +371,7 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
             t_end = float(live.t[-1]) if live is not None else float(fleet.state().t)
             # the sidecar is complete before landing: a landing that goes wrong loses no flight
             meta = dataclasses.replace(meta, t_end_s=t_end, events=list(live.events if live else ()),
+                                       clock_steps=[c.as_list() for c in fleet.clocks],
                                        step_ms=(live.step_ms.tolist() if live is not None else []),
                                        segments=[seg.as_dict() for seg in (live.segments if live else ())])
             meta.save(meta_path_for(tlog_path))
@@ -394,7 +395,8 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
         "speedup": speedup,
         "interrupted": interrupted,
         "link_stats": link_stats,
-        "setpoints": setpoint_timing(tlog_path, fleet.sysids, meta.t0_boot_s, t_end),
+        "setpoints": setpoint_timing(tlog_path, meta, t_end),
+        "clock_skips": fleet.timing_stats()["clock_skips"],
         "realtime": {"mission_s_vehicle": mission_s, "mission_s_wall": wall,
                      "achieved_speedup": mission_s / wall if wall > 0 else None,
                      "requested_speedup": speedup,

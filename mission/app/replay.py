@@ -25,6 +25,7 @@ import numpy as np
 from bridge.fleet import origin_from_global
 from bridge.stats import INTERP_MAX_GAP_S
 from bridge.tlog import direction_of, read_tlog
+from contracts.clockmap import ClockMap
 from contracts.frames import ned_to_enu
 from mission.app.report import write_json_atomic
 from mission.method.trajectory import FormationSegment, Trajectory
@@ -47,6 +48,12 @@ class FlightMeta:
     events: list[dict] = field(default_factory=list)
     step_ms: list[float] = field(default_factory=list)
     segments: list[dict] = field(default_factory=list)   # FormationSegment.as_dict() per change
+    # per vehicle, its clock's re-anchorings [[mission t, total offset s], ...] (contracts.clockmap)
+    clock_steps: list[list[list[float]]] = field(default_factory=list)
+
+    def clock_map(self, i: int) -> ClockMap:
+        steps = self.clock_steps[i] if i < len(self.clock_steps) else []
+        return ClockMap(float(self.t0_boot_s[i]), [(float(t), float(off)) for t, off in steps])
 
     def save(self, path: str | Path) -> None:
         write_json_atomic(path, asdict(self))
@@ -138,7 +145,7 @@ def trajectory_from_telemetry(telemetry: dict, meta: FlightMeta) -> Trajectory:
     origins = np.asarray(meta.origins_enu, dtype=float).reshape(n, 3)
     t_end = meta.t_end_s
     if t_end is None:  # crashed mid-flight: as far as any vehicle's telemetry reaches
-        ends = [tl[-1] - t0 for (tl, _), t0 in zip(telemetry["local"], meta.t0_boot_s) if len(tl)]
+        ends = [float(meta.clock_map(i).mission(tl[-1])) for i, (tl, _) in enumerate(telemetry["local"]) if len(tl)]
         t_end = max(ends) if ends else 0.0
     ticks = np.arange(int(np.floor(t_end * meta.rate_hz + 1e-6)) + 1) / meta.rate_hz
     pos = np.full((len(ticks), n, 3), np.nan)
@@ -147,7 +154,7 @@ def trajectory_from_telemetry(telemetry: dict, meta: FlightMeta) -> Trajectory:
     active = np.zeros((len(ticks), n), dtype=bool)
     for i in range(n):  # per vehicle, but each is one vectorised pass over its whole log
         (tl, vl), (ta, va) = telemetry["local"][i], telemetry["attitude"][i]
-        q = meta.t0_boot_s[i] + ticks
+        q = meta.clock_map(i).clock(ticks)
         loc, age = _sample(tl, vl, q, 6)
         rp, _ = _sample(ta, va, q, 2)
         pos[:, i] = ned_to_enu(loc[:, :3]) + origins[i]

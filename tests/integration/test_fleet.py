@@ -80,10 +80,11 @@ def test_fleet_flight_clock_and_tlog(sim_vehicle, tmp_path, backend, persona):
             t = state.t
             assert state.healthy.all()
         assert np.allclose(state.pos, goal, atol=0.25), state.pos
-        # state is sampled at mission time t on every vehicle's own clock
+        # state is sampled at mission time t on every vehicle's own clock (re-anchored if it ran ahead)
         for i, link in enumerate(fleet.links):
-            p, _, _, clock = link.sample_at(fleet.t0_boot_s[i] + t)
-            assert clock <= fleet.t0_boot_s[i] + t + 1e-6
+            at = float(fleet.clocks[i].clock(t))
+            p, _, _, clock = link.sample_at(at)
+            assert clock <= at + 1e-6
             assert np.allclose(p + fleet.origins_enu[i], state.pos[i])
         # a NaN row leaves that vehicle alone
         sp = FleetSetpoint(pos=np.vstack([goal[0], [np.nan] * 3]), vel=np.zeros((2, 3)), acc=np.zeros((2, 3)))
@@ -225,3 +226,29 @@ def test_fleet_clock_lag_jump_and_stale_vehicle_without_network():
         fleet.send(FleetSetpoint(pos=np.zeros((3, 3)), vel=np.zeros((3, 3)), acc=np.zeros((3, 3))))
     fleet.close()
     assert all(lk.lost for lk in links)
+
+
+def test_a_vehicle_whose_clock_runs_ahead_is_re_anchored_onto_its_latest_position():
+    """Vehicle 2's clock runs at twice vehicle 1's (lockstep PX4 behind its speed factor beside an
+    ArduCopter that is not): mission time follows vehicle 1, and vehicle 2 is sampled where it is
+    now, not seconds in its past; the skips are kept so the replay maps its clock the same way."""
+    links = [_ScriptedLink(1, [0, 0, 0]), _ScriptedLink(2, [0, 0, 0])]
+    for lk in links:
+        lk.tick(100.0)
+    fleet = LinkFleet(links, spawn_enu=np.zeros((2, 3)), stale_s=5.0, max_lag_s=0.04, progress_timeout_s=5.0)
+    fleet.start_clock()
+    for k in range(1, 101):                         # 2 s of vehicle 1, 4 s of vehicle 2
+        links[0].tick(100.0 + 0.02 * k)
+        links[1].tick(100.0 + 0.04 * k, dz=0.04 * k)   # climbing 1 m/s on its own clock
+        state = fleet.advance_to(0.02 * k)
+    assert state.t == pytest.approx(2.0)
+    # where vehicle 2 is now (4 m up), not at its clock 102 s (2 m): within the allowed lag
+    assert state.pos[1, 2] == pytest.approx(4.0, abs=0.04 + 1e-9)
+    skips = fleet.timing_stats()["clock_skips"]
+    assert list(skips) == ["2"] and skips["2"]["offset_s"] == pytest.approx(2.0, abs=0.04 + 1e-9)
+    clock = fleet.clocks[1]
+    assert float(clock.mission(links[1].pos_clock_s)) == pytest.approx(2.0, abs=0.04 + 1e-9)
+    assert fleet.clocks[0].steps == []
+    ahead = [e for e in fleet.events() if e["event"] == "clock_ahead"]
+    assert [e["sysid"] for e in ahead] == [2]       # said once, however often it is re-anchored
+    fleet.close()

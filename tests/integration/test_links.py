@@ -140,6 +140,24 @@ def test_unsupported_command_and_param_round_trip(sim_vehicle, link_factory):
     assert link.set_param("MIS_TAKEOFF_ALT", 3.25) == pytest.approx(3.25)
 
 
+def test_a_stream_arriving_at_its_rate_confirms_set_message_interval_without_its_ack(sim_vehicle, link_factory):
+    """Every COMMAND_ACK lost (a lossy link at its worst): the stream's own frames at the asked
+    rate, on the vehicle's clock, confirm the request; no resend. A rate the vehicle does not
+    reach still needs the ACK: it times out after its retries."""
+    sim = sim_vehicle(count=1, persona="ardupilot", speedup=SPEEDUP)     # streams nothing until asked
+    link = link_factory("pymavlink", f"udpin:127.0.0.1:{sim.send_port(0)}")
+    link.wait_heartbeat(5)
+    handle = link._handle
+    link._handle = lambda m: None if m.get_type() == "COMMAND_ACK" else handle(m)
+    link.set_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, 10.0)
+    assert link.stats.command_retries == 0
+    assert math.isfinite(link.telemetry().roll)
+    # nothing else was asked for: a SYS_STATUS stream never comes at 1000 Hz, and without its ACK
+    # the request fails
+    with pytest.raises(CommandError, match="MAV_CMD_SET_MESSAGE_INTERVAL failed: TIMEOUT"):
+        link.set_message_interval(mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1000.0)
+
+
 @pytest.mark.parametrize("persona,int_param,float_param", [("px4", ("COM_OBL_RC_ACT", 4), ("MPC_XY_VEL_MAX", 3.5)),
                                                             ("ardupilot", ("FENCE_ACTION", 4), ("FENCE_ALT_MAX", 25.0))])
 @pytest.mark.parametrize("backend", BACKENDS)
