@@ -46,6 +46,19 @@ def test_common_frame_sampling_and_tilt(tmp_path):
     assert traj.active.all()
 
 
+def test_a_re_anchored_clock_is_sampled_where_the_flight_sampled_it(tmp_path):
+    """Vehicle 2's clock map skipped 0.4 s at mission t = 0.5 (it ran ahead): from then on the
+    replay samples it 0.4 s further on its own clock, as the live fleet did."""
+    path = tmp_path / "flight.tlog"
+    boot = _write_flight(path)
+    meta = FlightMeta(config="x.yaml", overrides={}, sysids=[1, 2], origins_enu=[[0, 0, 0], [0, 0, 0]],
+                      t0_boot_s=[boot[1], boot[2]], rate_hz=10.0, offsets=[[0, 0, 0], [0, 0, 0]], t_end_s=1.5,
+                      clock_steps=[[], [[0.5, 0.4]]])
+    traj = trajectory_from_tlog(path, meta)
+    np.testing.assert_allclose(traj.pos[:, 0, 0], traj.t, atol=1e-6)                     # untouched
+    np.testing.assert_allclose(traj.pos[:, 1, 0], traj.t + np.where(traj.t >= 0.5 - 1e-9, 0.4, 0.0), atol=1e-6)
+
+
 def test_truncated_log_replays_up_to_last_complete_message(tmp_path):
     path = tmp_path / "flight.tlog"
     boot = _write_flight(path)
