@@ -140,7 +140,7 @@ def test_an_error_after_arming_lands_every_vehicle(tmp_path, persona, how, code)
         _, err = watch.finish(proc)
     assert proc.returncode == code, err[-3000:]
     strategy = strategy_for(clients[0].latest["HEARTBEAT"].autopilot, 1)
-    assert all(watch.armed_ever) and min(watch.peak_alt) > 1.0, watch.peak_alt
+    assert all(watch.armed_ever) and min(watch.peak_alt) > 1.0, (watch.peak_alt, err[-3000:])
     # every vehicle down and disarmed when `fly` exits
     assert not any(c.armed() for c in clients), [strategy.decode_mode(c.latest["HEARTBEAT"].base_mode,
                                                                       c.latest["HEARTBEAT"].custom_mode)

@@ -17,6 +17,7 @@ import pytest
 
 from mission.app.live import STALE_S
 from mission.app.runner import LOST_AFTER_S
+from mission.app.replay import FlightMeta
 from mission.config.load import load_scenario
 from mission.method.formation import rigidity_rank
 from simproc import (CONFIGS, formation_popen, latest_mission_time, mission_setpoint_gaps, mission_time_of_last_word,
@@ -59,7 +60,11 @@ def test_killed_vehicle_is_dropped_and_the_rest_finish(tmp_path):
     # measured from when the tlog last heard the killed vehicle (on the mission clock), not from
     # when the test got round to sending the kill
     t_silent = mission_time_of_last_word(tmp_path, LOST_VEHICLE + 1)
-    assert t_silent >= KILL_AT_S - 0.5
+    # the kill came once vehicle 1's raw clock (latest_mission_time) passed KILL_AT_S; the mission
+    # clock is that less vehicle 1's re-anchoring offset, when its process ran ahead of the doomed one's
+    steps = FlightMeta.load(tmp_path / "flight.json").clock_map(0).steps
+    offset_1 = steps[-1][1] if steps else 0.0
+    assert t_silent + offset_1 >= KILL_AT_S - 0.5, (t_silent, offset_1)
     detection_s = lost[0]["t"] - t_silent
     # silent STALE_S of its own clock: unhealthy; LOST_AFTER_S later: dropped (1.25 s), judged at a
     # coordinator cycle; 1.5 s on an idle machine. The judging cycle comes late by however long the

@@ -3,6 +3,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridge.tlog import GCS_COMPID, GCS_SYSID, TlogWriter
 from mission.app.live import setpoint_timing
+from mission.app.replay import FlightMeta
 
 
 def _frame(msg, sysid: int, compid: int) -> bytes:
@@ -25,7 +26,9 @@ def test_setpoint_gaps_are_measured_on_the_vehicle_clock_not_wall_x_speedup(tmp_
             sp = mavlink.MAVLink_set_position_target_local_ned_message(boot_ms, 1, 1, 1, 0x0FF8, 0, 0, -5,
                                                                       0, 0, 0, 0, 0, 0, 0, 0)
             tlog.write(_frame(sp, GCS_SYSID, GCS_COMPID), t_wall=wall + 0.001)
-    timing = setpoint_timing(path, [1], [t0_boot], t_end_s=4.7)["1"]
+    meta = FlightMeta(config="x.yaml", overrides={}, sysids=[1], origins_enu=[[0, 0, 0]], t0_boot_s=[t0_boot],
+                      rate_hz=50.0, offsets=[[0, 0, 0]])
+    timing = setpoint_timing(path, meta, t_end_s=4.7)["1"]
     assert timing["setpoints_sent"] == 20     # the first (t = -0.2 s) and the last (t = 4.8 s) are out
     assert abs(timing["max_gap_s_vehicle"] - 1.0) < 1e-3
     assert abs(timing["max_gap_s_wall"] - 0.5) < 1e-6
