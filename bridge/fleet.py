@@ -73,9 +73,9 @@ from contracts.frames import geodetic_to_ned_offset, ned_to_enu
 # Longest a setpoint is moved forward to meet the vehicle's clock (latency compensation): the
 # coordinator's compute plus the link's delay; more is a stall, not latency.
 MAX_LEAD_S = 0.25
-# A vehicle ahead of the fleet's mission time for this long (mission s) runs a faster clock: from
+# A vehicle whose lead on the fleet's mission time grew by this much (s) runs a faster clock: from
 # then on it is re-anchored whenever it is ahead (see advance_to and contracts.clockmap)
-CLOCK_AHEAD_FOR_S = 0.25
+CLOCK_DRIFT_S = 0.25
 # take_over: above this over its local origin a vehicle without a landed state is in the air
 AIRBORNE_M = 0.5
 
@@ -185,7 +185,7 @@ class LinkFleet:
         self.t0_boot_s = np.full(self.n, np.nan)
         self.clocks = [ClockMap(math.nan) for _ in range(self.n)]   # mission time <-> each vehicle's clock
         self._offset_s = np.zeros(self.n)                            # each clock map's current offset
-        self._ahead_since = np.full(self.n, np.nan)
+        self._lead_min = np.full(self.n, np.nan)
         self._skewed = np.zeros(self.n, dtype=bool)
         self._t = 0.0
         self._lost_marked = np.zeros(self.n, dtype=bool)
@@ -477,7 +477,7 @@ class LinkFleet:
         self.t0_boot_s = np.array([lk.clock_aligned_now() for lk in self.links])
         self.clocks = [ClockMap(float(t0)) for t0 in self.t0_boot_s]
         self._offset_s = np.zeros(self.n)
-        self._ahead_since = np.full(self.n, np.nan)   # mission time each vehicle's lead began
+        self._lead_min = np.full(self.n, np.nan)      # each vehicle's least lead since it is ahead
         self._skewed = np.zeros(self.n, dtype=bool)    # its clock runs faster: re-anchored whenever ahead
         self._t = 0.0
         for link in self.links:
@@ -501,10 +501,12 @@ class LinkFleet:
         tilt = np.full(self.n, np.nan)
         healthy = np.zeros(self.n, dtype=bool)
         battery = np.full(self.n, np.nan)
+        clocks = np.full(self.n, np.nan)
         for i, link in enumerate(self.links):
             battery[i] = link.battery_fraction
             target = self.t0_boot_s[i] + self._offset_s[i] + t
             p, v, a, clock = link.sample_at(target)
+            clocks[i] = clock
             pos[i] = p + self.origins_enu[i]
             vel[i] = v
             tilt[i] = a
@@ -516,7 +518,8 @@ class LinkFleet:
             self.links[i].note("unhealthy", f"no fresh finite telemetry at mission t={t:.2f} s")
         self._lost_marked &= ~healthy  # noted again if it recovers and is lost once more
         faults = tuple(", ".join(link.sensors_failing) for link in self.links)
-        return FleetState(t=t, pos=pos, vel=vel, tilt=tilt, healthy=healthy, battery=battery, faults=faults)
+        return FleetState(t=t, pos=pos, vel=vel, tilt=tilt, healthy=healthy, battery=battery, faults=faults,
+                          clock=clocks)
 
     def send(self, sp: FleetSetpoint) -> None:
         pos = np.asarray(sp.pos, dtype=float)
@@ -598,12 +601,14 @@ class LinkFleet:
             self.lag_jumps += 1
             self.max_lag_seen_s = max(self.max_lag_seen_s, common - t)
             t = common
-        # A vehicle whose clock runs ahead of the others' is re-anchored (see contracts.clockmap) once
-        # its lead lasted CLOCK_AHEAD_FOR_S: a lead that comes and goes is the others' telemetry
-        # arriving late (jitter), and is waited out, not skipped.
-        ahead = alive & (mts - t > self.max_lag_s)
-        self._ahead_since = np.where(ahead, np.fmin(self._ahead_since, t), np.nan)
-        for i in np.flatnonzero(ahead & ((t - self._ahead_since >= CLOCK_AHEAD_FOR_S) | self._skewed)):
+        # A vehicle whose clock runs faster than the others' is re-anchored (see contracts.clockmap):
+        # one whose lead grew by CLOCK_DRIFT_S while it stayed ahead. A lead that comes and goes is
+        # the others' telemetry arriving late (jitter), one that stays put is a process that once
+        # stalled: both are waited out, not skipped, so no vehicle's history is jumped over.
+        lead = mts - t
+        ahead = alive & (lead > self.max_lag_s)
+        self._lead_min = np.where(ahead, np.fmin(self._lead_min, lead), np.nan)
+        for i in np.flatnonzero(ahead & ((lead - self._lead_min >= CLOCK_DRIFT_S) | self._skewed)):
             lead = float(mts[i] - t)
             if not self._skewed[i]:
                 self._skewed[i] = True

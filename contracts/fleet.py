@@ -21,6 +21,8 @@ class FleetState:
     battery: np.ndarray | None = None   # (N,) remaining charge fraction, NaN unknown; None: no data
     # (N,) what each vehicle itself reports failing ("barometer, compass"; "" = nothing); None: no data
     faults: tuple[str, ...] | None = None
+    # (N,) s, each vehicle's own clock at its sample (their rates may differ); None: all run on t
+    clock: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

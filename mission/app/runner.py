@@ -44,8 +44,8 @@ def sanitize(state: FleetState) -> FleetState:
     return dataclasses.replace(state, healthy=healthy)
 
 
-def _since(cond: np.ndarray, since: np.ndarray, t: float) -> np.ndarray:
-    """Per vehicle: when ``cond`` last became true (NaN while false)."""
+def _since(cond: np.ndarray, since: np.ndarray, t) -> np.ndarray:
+    """Per vehicle: when ``cond`` last became true, on clock ``t`` (scalar or per vehicle; NaN while false)."""
     return np.where(cond, np.where(np.isnan(since), t, since), np.nan)
 
 
@@ -69,18 +69,21 @@ class FleetWatch:
         not heard is not commandable (nothing would reach it)."""
         fs = self.fs
         bad = active & ~state.healthy
-        self._unhealthy = _since(bad, self._unhealthy, t)
+        self._unhealthy = _since(bad, self._unhealthy, t)   # silence: on mission time (its clock stopped)
         lost = bad & (t - self._unhealthy >= LOST_AFTER_S - 1e-9)
         flying = active & state.healthy
+        # how long a vehicle has been in trouble: on its own clock (one running faster than the
+        # fleet's is sampled where it is now, so mission time would stretch its trouble)
+        own = np.where(np.isfinite(state.clock), state.clock, t) if state.clock is not None else np.full(len(active), t)
         with np.errstate(invalid="ignore"):
             tilted, sinking = state.tilt > fs.failure_tilt_rad, -state.vel[:, 2] > fs.failure_descent_mps
-            self._out_of_control = _since(flying & (tilted | sinking), self._out_of_control, t)
+            self._out_of_control = _since(flying & (tilted | sinking), self._out_of_control, own)
             reported = np.array([bool(f) for f in state.faults]) if state.faults is not None else False
-            self._faulty = _since(flying & reported, self._faulty, t)
-            faulty = flying & (t - self._faulty >= fs.failure_time_s - 1e-9)
+            self._faulty = _since(flying & reported, self._faulty, own)
+            faulty = flying & (own - self._faulty >= fs.failure_time_s - 1e-9)
             astray = flying & ~faulty & ((np.hypot(state.pos[:, 0], state.pos[:, 1]) > self.bounds.max_distance_m)
                                          | (state.pos[:, 2] > self.bounds.max_altitude_m))
-            failed = flying & ~faulty & ~astray & (t - self._out_of_control >= fs.failure_time_s - 1e-9)
+            failed = flying & ~faulty & ~astray & (own - self._out_of_control >= fs.failure_time_s - 1e-9)
             low = (flying & ~faulty & ~astray & ~failed
                    & (state.battery < fs.battery_low if state.battery is not None else False))
         reasons = [(lost, lambda i: "no telemetry"),

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
+from mission.app.replay import FlightMeta
 from mission.config.load import load_scenario
 from simproc import CONFIGS, formation_popen, latest_mission_time, mission_setpoint_gaps, spawn_args, start_sim
 
@@ -72,7 +73,13 @@ def test_low_battery_and_motor_failure_leave_the_formation(tmp_path):
     dropped = {e["vehicle"]: e for e in report["events"] if e["event"] == "dropped"}
     assert sorted(dropped) == [LOW, BROKEN], report["events"]
     assert dropped[LOW]["detail"].startswith("battery low")
-    assert 4.0 <= dropped[LOW]["t"] <= 12.0                # 10.4 s armed; armed 1-4 s before t = 0
+    # on the vehicles' own clocks (a process that ran faster than the crew's was re-anchored:
+    # mission time is then behind its clock; the injection times above are on its clock)
+    meta = FlightMeta.load(tmp_path / "flight.json")
+    low_clock, broken_clock = meta.clock_map(LOW), meta.clock_map(BROKEN)
+    own_low_s = float(low_clock.clock(dropped[LOW]["t"])) - low_clock.t0_s
+    assert 4.0 <= own_low_s <= 12.0, own_low_s       # 10.4 s armed; armed 1-4 s before t = 0
+    t_dropped = float(broken_clock.clock(dropped[BROKEN]["t"])) - broken_clock.t0_s   # on its clock
     assert dropped[BROKEN]["detail"].startswith("failure: ")       # tumbling or sinking: both seen
     # ~0.7 s to tumble past 60 deg (the sim unit test) or ~1.1 s to sink at 4.5 m/s, then 0.3 s,
     # judged at a coordinator cycle: 1.5 s on an idle machine. t_fail_lo is the newest telemetry in
@@ -80,9 +87,9 @@ def test_low_battery_and_motor_failure_leave_the_formation(tmp_path):
     # long the ground station stalled: the bound adds the largest setpoint gap the crew saw in its
     # own clock (tests/simproc.py), as test_vehicle_loss does.
     stall_s = max(g for s, g in mission_setpoint_gaps(tmp_path).items() if s <= 3)
-    detection_s = dropped[BROKEN]["t"] - t_fail_lo
-    assert dropped[BROKEN]["t"] - t_fail_hi > 0.5 and detection_s <= 1.5 + stall_s, (
-        t_fail_lo, t_fail_hi, dropped[BROKEN], stall_s)
+    detection_s = t_dropped - t_fail_lo
+    assert t_dropped - t_fail_hi > 0.5 and detection_s <= 1.5 + stall_s, (
+        t_fail_lo, t_fail_hi, t_dropped, dropped[BROKEN], stall_s)
     # both were told to land (the retired event); the survivors flew on, never too close
     retired = {e["sysid"] for e in report["events"] if e["event"] == "retired"}
     assert retired == {LOW + 1, BROKEN + 1}
@@ -97,4 +104,4 @@ def test_low_battery_and_motor_failure_leave_the_formation(tmp_path):
     low_events = [e["event"] for e in report["events"] if e.get("sysid") == LOW + 1]
     assert "landed" in low_events[low_events.index("retired"):] and "disarmed" in low_events
     print(f"battery low at t={dropped[LOW]['t']:.2f} s; motor off at t={t_fail_lo:.2f}..{t_fail_hi:.2f} s, dropped at "
-          f"t={dropped[BROKEN]['t']:.2f} s (detection {detection_s:.2f} s)")
+          f"t={t_dropped:.2f} s of its clock (detection {detection_s:.2f} s)")
