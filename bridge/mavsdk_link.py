@@ -23,6 +23,7 @@ available on this backend.
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import os
 import select
@@ -50,9 +51,21 @@ from bridge.linkcore import LinkConfig, LinkCore, Setpoint  # noqa: E402
 from bridge.tlog import TlogWriter  # noqa: E402
 from bridge.wire import parse_datagram  # noqa: E402
 
-# MAVSDK logs every STATUSTEXT and discovery at debug/info level to stdout; keep warnings and errors
-# except its note that we subscribe to raw bytes before adding the raw connection (on purpose).
-log_subscribe(lambda level, message, file, line: level < LogLevel.WARN or "No raw connection" in (message or ""))
+# MAVSDK prints its log (every STATUSTEXT and discovery at debug/info level) to stdout. Its
+# warnings and errors go to the "mavsdk" logger instead (shown by Python's default handler, captured
+# by a test run), the rest nowhere, nor its note that we subscribe to raw bytes before adding the
+# raw connection (on purpose).
+_mavsdk_log = logging.getLogger("mavsdk")
+_LOG_LEVELS = {LogLevel.WARN: logging.WARNING, LogLevel.ERROR: logging.ERROR}
+
+
+def _mavsdk_to_logging(level, message, file, line) -> bool:
+    if level in _LOG_LEVELS and "No raw connection" not in (message or ""):
+        _mavsdk_log.log(_LOG_LEVELS[level], "%s (%s:%s)", message, file, line)
+    return True   # handled: MAVSDK prints nothing itself
+
+
+log_subscribe(_mavsdk_to_logging)
 
 # MAVSDK result names -> the MAV_RESULT-style names the pymavlink link reports
 _RESULTS = {"COMMAND_DENIED": "DENIED", "COMMAND_DENIED_NOT_LANDED": "DENIED",
