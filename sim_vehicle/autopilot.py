@@ -8,8 +8,9 @@ frame (origin at its spawn point on the ground, z = 0 is the ground). Time is si
 
 Internal modes fly through one "moving target" per vehicle: `tgt` moves towards `goal` at
 `speed`, and the controller tracks `tgt` with the motion as velocity feed-forward. Takeoff, land
-(goal below the ground), RTL legs and holds (goal = tgt) are all this one mechanism; external
-setpoints (OFFBOARD / GUIDED) bypass it.
+(goal below the ground), RTL legs, holds (goal = tgt) and mission items (mission_flight.py) are
+all this one mechanism; external setpoints (OFFBOARD / GUIDED) bypass it. The mission protocol is
+mission.py's.
 """
 from __future__ import annotations
 
@@ -21,6 +22,9 @@ from pymavlink.dialects.v20 import common as mav
 
 from contracts.frames import geodetic_to_ned_offset, ned_offset_to_geodetic
 from sim_vehicle.controller import FlightLimits, SetpointBatch
+from sim_vehicle.mission import MESSAGES as MISSION_MESSAGES
+from sim_vehicle.mission import Missions
+from sim_vehicle.mission_flight import MissionFlight
 from sim_vehicle.params import ParamStore, decode_value, encode_value
 from sim_vehicle.personas import Action, FrameRule, Mode, Persona, SetpointError, SetpointUse
 
@@ -54,7 +58,7 @@ SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCE
 DEFAULT_RATES_HZ = {
     "HEARTBEAT": 1.0, "SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 2.0, "LOCAL_POSITION_NED": 30.0,
     "ATTITUDE": 50.0, "ATTITUDE_QUATERNION": 10.0, "GLOBAL_POSITION_INT": 10.0, "GPS_RAW_INT": 2.0,
-    "BATTERY_STATUS": 1.0, "HOME_POSITION": 0.5, "VFR_HUD": 4.0,
+    "BATTERY_STATUS": 1.0, "HOME_POSITION": 0.5, "VFR_HUD": 4.0, "MISSION_CURRENT": 1.0,
 }
 STREAM_NAMES = tuple(DEFAULT_RATES_HZ)
 STREAM_IDS = {name: getattr(mav, "MAVLINK_MSG_ID_" + name) for name in STREAM_NAMES}
@@ -62,7 +66,7 @@ _ID_TO_STREAM = {v: k for k, v in STREAM_IDS.items()}
 _GLOBAL_RULE = FrameRule(False, False)   # a global target is converted to local NED, vectors are NED
 # ArduPilot's REQUEST_DATA_STREAM groups (GCS_Mavlink stream ids).
 AP_STREAM_GROUPS = {
-    mav.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE"),
+    mav.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE", "MISSION_CURRENT"),
     mav.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),
     mav.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
     mav.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
@@ -163,6 +167,9 @@ class Autopilot:
         self._builders = {name: getattr(self, "_msg_" + name.lower()) for name in STREAM_NAMES}
         self._on_demand = dict(self._builders, AUTOPILOT_VERSION=self._msg_autopilot_version)
         self._snap_t = -1.0
+        self.flight = MissionFlight(self)
+        self.missions = Missions(persona, n, send, self.text, self.vehicle_home_lla, self.flight.status,
+                                 self.flight.changed)
         for i in range(n):
             self._enter_mode(i, persona.default_mode)
 
@@ -175,7 +182,7 @@ class Autopilot:
         self.limits.z_vel_max_dn[:] = p.si(s, "z_vel_max_dn")
         self.limits.tilt_max[:] = p.si(s, "tilt_max")
 
-    def _si(self, key: str) -> np.ndarray:
+    def si(self, key: str) -> np.ndarray:
         return self.persona.si(self.params, key)
 
     # -------------------------------------------------------------- modes --
@@ -196,9 +203,9 @@ class Autopilot:
 
     def _land_speed(self, alt: np.ndarray) -> np.ndarray:
         """(n,) landing descent rate at height alt (m) over the local origin."""
-        low, high = self._si("land_speed"), self._si("land_speed_high")
-        high = np.where(high > 0, high, self._si("z_vel_max_dn"))
-        a_hi, a_lo = self._si("land_alt_high"), self._si("land_alt_low")
+        low, high = self.si("land_speed"), self.si("land_speed_high")
+        high = np.where(high > 0, high, self.si("z_vel_max_dn"))
+        a_hi, a_lo = self.si("land_alt_high"), self.si("land_alt_low")
         frac = np.clip((alt - a_lo) / np.maximum(a_hi - a_lo, 1e-9), 0.0, 1.0)
         return np.where(alt > a_hi, high, low + frac * (high - low))
 
@@ -208,25 +215,36 @@ class Autopilot:
         self.ext_active[i] = mode == Mode.OFFBOARD
         self._hold_here(i)
         if mode == Mode.LAND:
-            self.goal[i, 2] = 0.5      # below the ground: keeps pushing down until touchdown
-            self.speed[i] = self._land_speed(-self.fleet.pos[:, 2])[i]
+            self.start_descent(i)
         elif mode == Mode.RTL:
-            self.rtl_phase[i] = 0
-            self.goal[i, 2] = min(self.tgt[i, 2], -self._si("rtl_alt")[i])
-            self.speed[i] = self._si("z_vel_max_up")[i]
+            self.start_return(i)
         elif mode == Mode.TAKEOFF:
-            self._start_takeoff(i, self._si("takeoff_alt")[i])
+            self.start_takeoff(i, self.si("takeoff_alt")[i])
+        if mode == Mode.MISSION:
+            self.flight.enter(i)
+        else:
+            self.flight.leave(i)
 
-    def _start_takeoff(self, i: int, alt: float):
+    def start_descent(self, i: int):
+        self.goal[i, 2] = 0.5      # below the ground: keeps pushing down until touchdown
+        self.speed[i] = self._land_speed(-self.fleet.pos[:, 2])[i]
+
+    def start_return(self, i: int):
+        """The RTL legs (tick): climb to the return altitude, go over home, land."""
+        self.rtl_phase[i] = 0
+        self.goal[i, 2] = min(self.tgt[i, 2], -self.si("rtl_alt")[i])
+        self.speed[i] = self.si("z_vel_max_up")[i]
+
+    def start_takeoff(self, i: int, alt: float):
         self.taking_off[i] = True
         self.takeoff_started[i] = self.t
         self.goal[i, 2] = -alt
-        self.speed[i] = self._si("takeoff_speed")[i]
+        self.speed[i] = self.si("takeoff_speed")[i]
 
     def _offboard_signal_ok(self, i: int) -> bool:
         # PX4 offboardCheck.cpp: the offboard signal is there while the latest setpoint is younger
         # than COM_OF_LOSS_T; one setpoint is enough (MAVSDK sends one, then starts offboard)
-        return self.t - self.ext_t[i] < self._si("offboard_loss_t")[i]
+        return self.t - self.ext_t[i] < self.si("offboard_loss_t")[i]
 
     def set_mode(self, i: int, mode: Mode):
         """A mode change requested over MAVLink (raises CommandRejected)."""
@@ -234,6 +252,9 @@ class Autopilot:
             # PX4's commander answers every refused DO_SET_MODE with TEMPORARILY_REJECTED (the
             # offboard signal may come): a ground station retries rather than gives up
             raise CommandRejected("Offboard denied: no setpoint within COM_OF_LOSS_T", TEMPORARILY_REJECTED)
+        if mode == Mode.MISSION and (why := self.flight.refusal(i)):
+            # PX4 answers a refused mode TEMPORARILY_REJECTED (as above), ArduCopter FAILED
+            raise CommandRejected(why, FAILED if self.persona.mission.home_item else TEMPORARILY_REJECTED)
         if mode == Mode(self.mode[i]):
             return
         self._enter_mode(i, mode)
@@ -308,7 +329,9 @@ class Autopilot:
             self.text(i, "Landing detected", mav.MAV_SEVERITY_INFO)
 
         # Auto-disarm: after landing (flew) or when it never took off after arming.
-        land_delay, preflight_delay = self.persona.disarm_delays(self.params, self.mode)
+        # a mission's landing disarms as LAND does
+        land_delay, preflight_delay = self.persona.disarm_delays(
+            self.params, np.where(self.flight.landing, int(Mode.LAND), self.mode))
         since = np.where(self.flying, t - self.landed_since, t - np.maximum(self.armed_at, self.landed_since))
         due = self.armed & self.landed & ~self.taking_off & (since >= np.where(self.flying, land_delay, preflight_delay))
         for i in np.flatnonzero(due):
@@ -317,7 +340,7 @@ class Autopilot:
         # Landing descends fast high up and slows near the ground, as PX4 (MPC_Z_V_AUTO_DN above
         # MPC_LAND_ALT1, down to MPC_LAND_SPEED at MPC_LAND_ALT2) and ArduPilot (LAND_SPEED_HIGH
         # or WPNAV_SPEED_DN above LAND_ALT_LOW, then LAND_SPEED).
-        landing = self.mode == int(Mode.LAND)
+        landing = (self.mode == int(Mode.LAND)) | self.flight.landing
         if landing.any():
             self.speed = np.where(landing, self._land_speed(-pos[:, 2]), self.speed)
 
@@ -345,24 +368,36 @@ class Autopilot:
                 self.ext_active[i] = True   # GUIDED: a target sent during the climb takes over now
 
         # RTL legs: climb, return over home (the local origin), then land.
-        rtl = (self.mode == Mode.RTL) & self.armed & arrived & (np.linalg.norm(pos - self.goal, axis=1) < 0.5)
+        # (ArduCopter flies a mission's RTL item in AUTO, through the same legs)
+        rtl = (((self.mode == Mode.RTL) | self.flight.returning) & self.armed & arrived
+               & (np.linalg.norm(pos - self.goal, axis=1) < 0.5))
         for i in np.flatnonzero(rtl):
             if self.rtl_phase[i] == 0:
                 self.rtl_phase[i] = 1
                 self.goal[i, :2] = 0.0
                 self.speed[i] = min(5.0, self.limits.xy_vel_max[i])
             else:
-                self._enter_mode(i, Mode.LAND)
+                if self.mode[i] == Mode.RTL:
+                    self._enter_mode(i, Mode.LAND)
+                else:
+                    self.flight.land_after_return(i)
                 self.tgt[i, :2] = self.goal[i, :2] = 0.0     # land on home, not where the lag left it
+
+        # Mission items and open mission transfers (nothing to do for vehicles without them).
+        flying_missions = np.flatnonzero(self.mode == Mode.MISSION)
+        if flying_missions.size:
+            self.flight.tick(flying_missions, arrived, dt)
+        if self.missions.transfers:
+            self.missions.tick(t)
 
         # Offboard setpoint loss (PX4) and GUIDED velocity/acceleration timeout (ArduPilot).
         age = t - self.ext_t
-        lost = self.armed & (self.mode == Mode.OFFBOARD) & (age > self._si("offboard_loss_t"))
+        lost = self.armed & (self.mode == Mode.OFFBOARD) & (age > self.si("offboard_loss_t"))
         if lost.any():
             actions = self.persona.offboard_loss_actions(self.params)
             for i in np.flatnonzero(lost):
                 self._do_action(i, Action(actions[i]), "Failsafe: offboard setpoints lost")
-        stale = self.ext_active & (self.mode == Mode.GUIDED) & self.ext_no_pos & (age > self._si("guided_timeout"))
+        stale = self.ext_active & (self.mode == Mode.GUIDED) & self.ext_no_pos & (age > self.si("guided_timeout"))
         for i in np.flatnonzero(stale):
             self.ext_active[i] = False
             self._hold_here(i)
@@ -385,11 +420,11 @@ class Autopilot:
         # Battery drains with thrust.
         self.current_a = np.where(self.armed, CURRENT_IDLE_A + CURRENT_K_A * np.mean(f.motor ** 2, axis=1), 0.1)
         self.consumed_mah += self.current_a * dt / 3.6
-        drain_s = self._si("bat_drain_s")
+        drain_s = self.si("bat_drain_s")
         timed = np.isfinite(drain_s) & (drain_s > 0)
         self.timed_drain += np.where(timed & self.armed, dt / np.where(timed, drain_s, 1.0), 0.0)
-        self.remaining = np.where(timed, np.maximum(1.0 - self.timed_drain, np.minimum(self._si("bat_min"), 1.0)),
-                                  np.clip(1.0 - self.consumed_mah / self._si("battery_mah"), 0.0, 1.0))
+        self.remaining = np.where(timed, np.maximum(1.0 - self.timed_drain, np.minimum(self.si("bat_min"), 1.0)),
+                                  np.clip(1.0 - self.consumed_mah / self.si("battery_mah"), 0.0, 1.0))
         self.voltage = CELLS * (3.5 + 0.7 * self.remaining) - R_INTERNAL * self.current_a
         for i in np.flatnonzero((self.remaining < LOW_BATTERY) & ~self.low_batt_warned):
             self.low_batt_warned[i] = True
@@ -459,6 +494,10 @@ class Autopilot:
         elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM") and msg.current == 2 and self.persona.guided_mission_item:
             if self._for_me(i, msg.target_system):
                 self._on_guided_item(i, msg, kind == "MISSION_ITEM_INT")
+        elif kind in MISSION_MESSAGES:
+            if self._for_me(i, msg.target_system) and msg.target_component in (0, 1, mav.MAV_COMP_ID_MISSIONPLANNER):
+                self.missions.t = self.t
+                self.missions.handle(i, msg, self._from_controller(i, src))
         elif kind == "SET_MODE":
             if self._for_me(i, msg.target_system):
                 self._on_set_mode_msg(i, msg, src)
@@ -629,7 +668,29 @@ class Autopilot:
             return self._cmd_inject_failure(i, p[0], p[1], p[2]), None
         if cmd == mav.MAV_CMD_DO_REPOSITION:
             return self._cmd_reposition(i, p, frame), None
+        if cmd == mav.MAV_CMD_MISSION_START:
+            return self._cmd_mission_start(i, p[0]), None
+        if cmd == mav.MAV_CMD_DO_SET_MISSION_CURRENT and self.persona.mission.set_current_command:
+            if not self.missions.valid_current(i, p[0]):
+                raise CommandRejected(f"Mission item {p[0]:g} not in the mission")
+            self.missions.set_current(i, int(p[0]))
+            self.flight.changed(i, "current")
+            return ACCEPTED, None
         return UNSUPPORTED, None
+
+    def _cmd_mission_start(self, i: int, first: float) -> int:
+        """PX4 commander: AUTO.MISSION and arm; ArduCopter: AUTO and go (GCS_MAVLink_Copter.cpp,
+        its only way to start from the ground without a throttle)."""
+        if math.isfinite(first) and first > 0:
+            if not self.missions.valid_current(i, first):
+                raise CommandRejected(f"Mission start denied: item {first:g} not in the mission")
+            self.missions.set_current(i, int(first))
+        self.set_mode(i, Mode.MISSION)
+        if self.persona.mission.start_needs_command:
+            self.flight.start(i)
+        else:
+            self.arm(i)
+        return ACCEPTED
 
     def _cmd_reposition(self, i: int, p: list[float], frame: int | None) -> int:
         persona = self.persona
@@ -659,7 +720,7 @@ class Autopilot:
                 self.goal[i, :2] = self.local_of_global(i, lat, lon, 0.0, "amsl")[:2]
             if math.isfinite(alt):
                 self.goal[i, 2] = self.vehicle_home_lla[i, 2] - alt
-            self.speed[i] = p[0] if math.isfinite(p[0]) and p[0] > 0 else self._si("cruise_speed")[i]
+            self.speed[i] = p[0] if math.isfinite(p[0]) and p[0] > 0 else self.si("cruise_speed")[i]
             if math.isfinite(p[3]):
                 self.hold_yaw[i] = p[3]
         return ACCEPTED
@@ -691,7 +752,7 @@ class Autopilot:
         with SYS_FAILURE_EN = 1; here motors on or off (instance 1..4, 0 = all)."""
         if self.persona.si_map.get("failure_injection") is None:
             return UNSUPPORTED
-        if self._si("failure_injection")[i] != 1.0:
+        if self.si("failure_injection")[i] != 1.0:
             raise CommandRejected("Failure injection disabled (SYS_FAILURE_EN = 0)")
         if unit != mav.FAILURE_UNIT_SYSTEM_MOTOR or kind not in (mav.FAILURE_TYPE_OK, mav.FAILURE_TYPE_OFF):
             raise CommandRejected(f"Failure unit {unit:g} type {kind:g} not supported", UNSUPPORTED)
@@ -711,17 +772,17 @@ class Autopilot:
                 raise CommandRejected(f"Takeoff denied: not in {self.persona.mode_name(self.persona.external_mode)}")
             if not self.landed[i]:
                 raise CommandRejected("Takeoff denied: already flying", FAILED)
-        alt = self.persona.takeoff_altitude(param7, float(self.vehicle_home_lla[i, 2]), float(self._si("takeoff_alt")[i]))
+        alt = self.persona.takeoff_altitude(param7, float(self.vehicle_home_lla[i, 2]), float(self.si("takeoff_alt")[i]))
         if not (math.isfinite(alt) and 0.0 < alt <= MAX_TAKEOFF_M):
             raise CommandRejected(f"Takeoff denied: altitude {alt:g} m not in (0, {MAX_TAKEOFF_M:g}]")
         if self.persona.takeoff_in_external_mode:
             self._hold_here(i)
             self.ext_active[i] = False
-            self._start_takeoff(i, alt)
+            self.start_takeoff(i, alt)
         else:
             self._enter_mode(i, Mode.LOITER)   # reset targets, then climb in AUTO.TAKEOFF
             self.mode[i] = int(Mode.TAKEOFF)
-            self._start_takeoff(i, alt)
+            self.start_takeoff(i, alt)
             self.text(i, f"Takeoff to {alt:.1f} m", mav.MAV_SEVERITY_INFO)
         return ACCEPTED
 
@@ -870,7 +931,7 @@ class Autopilot:
             state = mav.MAV_LANDED_STATE_ON_GROUND
         elif self.taking_off[i]:
             state = mav.MAV_LANDED_STATE_TAKEOFF
-        elif self.mode[i] == Mode.LAND:
+        elif self.mode[i] == Mode.LAND or self.flight.landing[i]:
             state = mav.MAV_LANDED_STATE_LANDING
         else:
             state = mav.MAV_LANDED_STATE_IN_AIR
@@ -914,6 +975,9 @@ class Autopilot:
         s = self._s
         return mav.MAVLink_vfr_hud_message(s["gs"][i], s["gs"][i], s["hdg_cdeg"][i] // 100, s["thr"][i],
                                            s["alt_mm"][i] / 1000.0, -s["vel"][i][2])
+
+    def _msg_mission_current(self, i):
+        return self.missions.current_message(i)
 
     def _msg_autopilot_version(self, i):
         uid = 0x5155_0000_0000 + int(self.sysids[i])

@@ -4,7 +4,8 @@ The autopilot state machine (autopilot.py) works with persona-independent intern
 failsafe actions; a persona maps them to and from the wire (HEARTBEAT custom_mode, DO_SET_MODE
 params, SET_MODE), declares its parameter table (real names and units) with the mapping of each
 behaviour-relevant parameter to SI, decides which SET_POSITION_TARGET_LOCAL_NED type_masks and
-frames it accepts, and how NAV_TAKEOFF's altitude is given.
+frames it accepts, how NAV_TAKEOFF's altitude is given, and how its mission protocol answers
+(MissionRules, mission_item).
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ class Mode(IntEnum):
     OFFBOARD = 7
     GUIDED = 8
     BRAKE = 9
+    MISSION = 10    # PX4 AUTO.MISSION, ArduCopter AUTO
 
 
 class Action(IntEnum):
@@ -46,6 +48,39 @@ class Action(IntEnum):
 
 class SetpointError(ValueError):
     """A SET_POSITION_TARGET_* the persona does not take (message says why)."""
+
+
+class MissionItemError(ValueError):
+    """A mission item the persona does not store; `result` is the MAV_MISSION_RESULT it answers."""
+
+    def __init__(self, result: int, text: str):
+        super().__init__(text)
+        self.result = result
+
+
+@dataclass(frozen=True)
+class MissionRules:
+    """How the persona's mission protocol (upload, download, clear, current) answers. Measured on
+    PX4 SITL 1.15-alpha and ArduCopter SITL 4.7-dev (tests/sitl/test_mission_sitl.py)."""
+    home_item: bool            # ArduPilot: item 0 is home (what is uploaded there is not kept)
+    max_items: int
+    int_frames_down: bool      # PX4 answers a MISSION_REQUEST_INT with _INT frames; ArduPilot never
+    legacy_requests_up: bool   # ArduPilot requests uploaded items with MISSION_REQUEST
+    resend_s: float            # re-request an item the ground station has not sent within this
+    timeout_s: float           # give a transfer up after this long without a message from the partner
+    timeout_ack: bool          # ArduPilot ACKs OPERATION_CANCELLED on that timeout; PX4 only goes idle
+    wrong_seq_ack: bool        # ArduPilot ACKs INVALID_SEQUENCE to an unexpected item; PX4 ignores it
+    download_state: bool       # PX4 tracks a download (requests in order, ended by MISSION_ACK)
+    failed_upload_keeps_old: bool   # PX4 uploads into a second buffer; ArduPilot writes in place
+    other_types_answer: str    # mission types it does not store: "count0" (PX4) or "unsupported"
+    clear_running_refused: bool  # ArduPilot will not clear the mission it is flying
+    total_offset: int          # MISSION_CURRENT.total = count - offset (ArduPilot leaves out home)
+    reports_state: bool        # MISSION_CURRENT.mission_state filled in (ArduPilot)
+    reached_land: bool         # MISSION_ITEM_REACHED for a NAV_LAND (PX4, when the descent starts)
+    set_current_command: bool  # MAV_CMD_DO_SET_MISSION_CURRENT supported (ArduPilot; PX4 1.15: no)
+    end_mode: Mode | None      # mode at the end of a mission without a landing (None: stays)
+    start_needs_command: bool  # ArduCopter AUTO on the ground waits for MAV_CMD_MISSION_START
+    rtl_item_mode: bool        # PX4 flies a NAV_RETURN_TO_LAUNCH item in AUTO.RTL
 
 
 Axes = tuple[bool, bool, bool]
@@ -116,6 +151,13 @@ class Persona(ABC):
     reposition_mode: Mode          # where MAV_CMD_DO_REPOSITION flies
     guided_mission_item: bool      # a MISSION_ITEM(_INT) with current = 2 is a GUIDED destination (ArduPilot)
     sysid_param: str
+    mission: MissionRules
+
+    @abstractmethod
+    def mission_item(self, command: int, frame: int, params: tuple[float, float, float, float],
+                     x: int, y: int, z: float) -> tuple[int, tuple[float, float, float, float], int, int, float]:
+        """An uploaded MAV_MISSION_TYPE_MISSION item as the autopilot stores it: (frame, params, x,
+        y, z), frames without _INT (x, y: degE7 for global frames); raises MissionItemError."""
 
     def si(self, store: ParamStore, key: str) -> np.ndarray:
         entry = self.si_map[key]
@@ -206,15 +248,25 @@ def _lookup(table: tuple[Action, ...], values: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- PX4 ----
 PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "OFFBOARD": 6}
-PX4_SUB_AUTO = {"TAKEOFF": 2, "LOITER": 3, "RTL": 5, "LAND": 6}
+PX4_SUB_AUTO = {"TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6}
 _PX4_ENC = {
     Mode.MANUAL: (1, 0), Mode.ALTCTL: (2, 0), Mode.POSCTL: (3, 0), Mode.TAKEOFF: (4, 2),
-    Mode.LOITER: (4, 3), Mode.RTL: (4, 5), Mode.LAND: (4, 6), Mode.OFFBOARD: (6, 0),
+    Mode.LOITER: (4, 3), Mode.MISSION: (4, 4), Mode.RTL: (4, 5), Mode.LAND: (4, 6), Mode.OFFBOARD: (6, 0),
 }
 _PX4_DEC = {v: k for k, v in _PX4_ENC.items()}
 _PX4_NAMES = {Mode.MANUAL: "MANUAL", Mode.ALTCTL: "ALTCTL", Mode.POSCTL: "POSCTL",
               Mode.TAKEOFF: "AUTO.TAKEOFF", Mode.LOITER: "AUTO.LOITER", Mode.RTL: "AUTO.RTL",
-              Mode.LAND: "AUTO.LAND", Mode.OFFBOARD: "OFFBOARD"}
+              Mode.LAND: "AUTO.LAND", Mode.OFFBOARD: "OFFBOARD", Mode.MISSION: "AUTO.MISSION"}
+
+# frames a mission item may come in, and how each is stored (without _INT)
+_GLOBAL_FRAMES = {mav.MAV_FRAME_GLOBAL: mav.MAV_FRAME_GLOBAL, mav.MAV_FRAME_GLOBAL_INT: mav.MAV_FRAME_GLOBAL,
+                  mav.MAV_FRAME_GLOBAL_RELATIVE_ALT: mav.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                  mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: mav.MAV_FRAME_GLOBAL_RELATIVE_ALT}
+
+
+def _yaw_deg(p4: float) -> float:
+    # PX4 keeps a mission yaw as radians wrapped to [0, 2 pi) and answers it in degrees
+    return math.degrees(math.radians(p4) % (2.0 * math.pi)) if math.isfinite(p4) else p4
 
 
 class PX4(Persona):
@@ -228,6 +280,9 @@ class PX4(Persona):
     flight_sw_version = (1 << 24) | (14 << 16) | (0 << 8) | 255   # v1.14.0 official
     params = (
         _p("MIS_TAKEOFF_ALT", "f", 2.5, 0.0, 1000.0, "m", "takeoff altitude above home"),
+        _p("NAV_ACC_RAD", "f", 2.0, 0.05, 200.0, "m", "mission waypoint acceptance radius (item param2 <= 0)"),
+        _p("NAV_MC_ALT_RAD", "f", 0.8, 0.05, 5.0, "m", "mission waypoint altitude acceptance"),
+        _p("MPC_ACC_HOR", "f", 3.0, 2.0, 15.0, "m/s^2", "acceleration in auto modes (mission legs)"),
         _p("MPC_TKO_SPEED", "f", 1.5, 0.5, 5.0, "m/s", "takeoff climb rate"),
         _p("MPC_LAND_SPEED", "f", 0.7, 0.2, 3.0, "m/s", "landing descent rate below MPC_LAND_ALT2"),
         _p("MPC_Z_V_AUTO_DN", "f", 1.5, 0.5, 4.0, "m/s", "auto-mode descent rate (land above MPC_LAND_ALT1)"),
@@ -265,6 +320,7 @@ class PX4(Persona):
         "disarm_preflight": ("COM_DISARM_PRFLT", 1.0), "rtl_alt": ("RTL_RETURN_ALT", 1.0),
         "battery_mah": ("BAT1_CAPACITY", 1.0), "bat_drain_s": ("SIM_BAT_DRAIN", 1.0),
         "bat_min": ("SIM_BAT_MIN_PCT", 0.01), "failure_injection": ("SYS_FAILURE_EN", 1.0),
+        "wp_radius": ("NAV_ACC_RAD", 1.0), "wp_alt_radius": ("NAV_MC_ALT_RAD", 1.0), "wp_accel": ("MPC_ACC_HOR", 1.0),
     }
     external_mode = Mode.OFFBOARD
     default_mode = Mode.POSCTL
@@ -282,6 +338,30 @@ class PX4(Persona):
     global_frames = {mav.MAV_FRAME_GLOBAL_INT: "amsl", mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: "home"}
     reposition_mode = Mode.LOITER
     guided_mission_item = False
+    # mavlink_mission.cpp: re-request every ~0.27 s (measured), protocol timeout 5 s
+    mission = MissionRules(home_item=False, max_items=65535, int_frames_down=True, legacy_requests_up=False,
+                           resend_s=0.25, timeout_s=5.0, timeout_ack=False, wrong_seq_ack=False, download_state=True,
+                           failed_upload_keeps_old=True, other_types_answer="count0", clear_running_refused=False,
+                           total_offset=0, reports_state=False, reached_land=True, set_current_command=False,
+                           end_mode=Mode.LOITER, start_needs_command=False, rtl_item_mode=True)
+
+    def mission_item(self, command, frame, params, x, y, z):
+        # mavlink_mission.cpp parse_mavlink_mission_item / format_mavlink_mission_item: what each
+        # command keeps (the rest comes back as 0); RTL only in MAV_FRAME_MISSION
+        p1, p2, p3, p4 = params
+        if frame == mav.MAV_FRAME_MISSION:
+            if command not in (mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, mav.MAV_CMD_DO_CHANGE_SPEED):
+                raise MissionItemError(mav.MAV_MISSION_UNSUPPORTED, f"command {command} unsupported")
+            return frame, params, x, y, z
+        if frame not in _GLOBAL_FRAMES:
+            raise MissionItemError(mav.MAV_MISSION_UNSUPPORTED_FRAME, f"frame {frame} unsupported")
+        kept = {mav.MAV_CMD_NAV_WAYPOINT: (p1, p2, 0.0, _yaw_deg(p4)),
+                mav.MAV_CMD_NAV_LOITER_TIME: (p1, float(p2 > 0), p3, float(p4 > 0)),
+                mav.MAV_CMD_NAV_LAND: (0.0, p2, 0.0, _yaw_deg(p4)),
+                mav.MAV_CMD_NAV_TAKEOFF: (0.0, 0.0, 0.0, _yaw_deg(p4))}.get(command)
+        if kept is None:
+            raise MissionItemError(mav.MAV_MISSION_UNSUPPORTED, f"command {command} unsupported")
+        return _GLOBAL_FRAMES[frame], kept, x, y, z
 
     def reposition_refusal(self, flags, mode):
         # Commander.cpp VEHICLE_CMD_DO_REPOSITION: only "change mode" (bit 0) is supported
@@ -364,10 +444,17 @@ class PX4(Persona):
 
 
 # ---------------------------------------------------------- ArduPilot ----
-AP_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9,
+AP_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9,
             "POSHOLD": 16, "BRAKE": 17}
-_AP_ENC = {Mode.MANUAL: 0, Mode.ALTCTL: 2, Mode.GUIDED: 4, Mode.LOITER: 5, Mode.RTL: 6,
+_AP_ENC = {Mode.MANUAL: 0, Mode.ALTCTL: 2, Mode.MISSION: 3, Mode.GUIDED: 4, Mode.LOITER: 5, Mode.RTL: 6,
            Mode.LAND: 9, Mode.POSCTL: 16, Mode.BRAKE: 17}
+_AP_FRAMES = {**_GLOBAL_FRAMES, mav.MAV_FRAME_GLOBAL_TERRAIN_ALT: mav.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+              mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: mav.MAV_FRAME_GLOBAL_TERRAIN_ALT}
+
+
+def _u16(p: float) -> float:
+    # AP_Mission keeps times in whole seconds (uint16)
+    return float(min(max(int(p), 0), 65535)) if math.isfinite(p) else 0.0
 _AP_DEC = {v: k for k, v in _AP_ENC.items()}
 _AP_NAMES = {v: k for k, v in AP_MODES.items()}
 
@@ -384,6 +471,8 @@ class ArduPilot(Persona):
     params = (
         _p("PILOT_TKOFF_ALT", "f", 250.0, 0.0, 100000.0, "cm", "takeoff altitude when NAV_TAKEOFF gives none"),
         _p("WPNAV_SPEED", "f", 1000.0, 20.0, 2000.0, "cm/s", "max horizontal speed"),
+        _p("WPNAV_RADIUS", "f", 200.0, 5.0, 1000.0, "cm", "AUTO waypoint radius"),
+        _p("WPNAV_ACCEL", "f", 250.0, 50.0, 500.0, "cm/s^2", "AUTO horizontal acceleration"),
         _p("WPNAV_SPEED_UP", "f", 250.0, 10.0, 1000.0, "cm/s", "max climb rate"),
         _p("WPNAV_SPEED_DN", "f", 150.0, 10.0, 500.0, "cm/s", "max descent rate"),
         _p("LAND_SPEED", "f", 50.0, 30.0, 200.0, "cm/s", "final landing descent rate"),
@@ -413,7 +502,8 @@ class ArduPilot(Persona):
         "guided_timeout": ("GUID_TIMEOUT", 1.0), "disarm_land": ("DISARM_DELAY", 1.0),
         "disarm_preflight": ("DISARM_DELAY", 1.0), "rtl_alt": ("RTL_ALT", 0.01),
         "battery_mah": ("BATT_CAPACITY", 1.0), "bat_drain_s": None, "bat_min": None,
-        "failure_injection": None,
+        "failure_injection": None, "cruise_speed": ("WPNAV_SPEED", 0.01),
+        "wp_radius": ("WPNAV_RADIUS", 0.01), "wp_alt_radius": ("WPNAV_RADIUS", 0.01), "wp_accel": ("WPNAV_ACCEL", 0.01),
     }
     external_mode = Mode.GUIDED
     default_mode = Mode.MANUAL
@@ -433,6 +523,33 @@ class ArduPilot(Persona):
                      mav.MAV_FRAME_GLOBAL_TERRAIN_ALT: "terrain", mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: "terrain"}
     reposition_mode = Mode.GUIDED
     guided_mission_item = True
+    # MissionItemProtocol.cpp: re-request after 1 s, give up after 8 s; the mission holds what the
+    # SITL's storage does (NO_SPACE for more)
+    mission = MissionRules(home_item=True, max_items=700, int_frames_down=False, legacy_requests_up=True,
+                           resend_s=1.0, timeout_s=8.0, timeout_ack=True, wrong_seq_ack=True, download_state=False,
+                           failed_upload_keeps_old=False, other_types_answer="unsupported", clear_running_refused=True,
+                           total_offset=1, reports_state=True, reached_land=False, set_current_command=True,
+                           end_mode=None, start_needs_command=True, rtl_item_mode=False)
+
+    def mission_item(self, command, frame, params, x, y, z):
+        # AP_Mission mavlink_int_to_mission_cmd / mission_cmd_to_mavlink_int, as measured: hold and
+        # loiter times in whole seconds, a return to launch stored without a position
+        p1, p2, p3, p4 = params
+        if command == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH and frame in (mav.MAV_FRAME_MISSION, *_AP_FRAMES):
+            return mav.MAV_FRAME_GLOBAL, (0.0, 0.0, 0.0, 0.0), 0, 0, 0.0
+        if command == mav.MAV_CMD_DO_CHANGE_SPEED:
+            return mav.MAV_FRAME_MISSION, params, 0, 0, 0.0
+        if command == mav.MAV_CMD_NAV_LOITER_TIME and math.isnan(p4):
+            raise MissionItemError(mav.MAV_MISSION_INVALID_PARAM4, "loiter param4 NaN")
+        kept = {mav.MAV_CMD_NAV_WAYPOINT: (_u16(p1), 0.0, 0.0, 0.0),
+                mav.MAV_CMD_NAV_LOITER_TIME: (_u16(p1), 0.0, -1.0 if p3 < 0 else 1.0, float(p4 > 0)),
+                mav.MAV_CMD_NAV_LAND: (0.0, 0.0, 0.0, 1.0),
+                mav.MAV_CMD_NAV_TAKEOFF: (p1, 0.0, 0.0, 0.0)}.get(command)
+        if kept is None:
+            raise MissionItemError(mav.MAV_MISSION_UNSUPPORTED, f"command {command} unsupported")
+        if frame not in _AP_FRAMES:
+            raise MissionItemError(mav.MAV_MISSION_UNSUPPORTED_FRAME, f"frame {frame} unsupported")
+        return _AP_FRAMES[frame], kept, x, y, z
 
     def reposition_refusal(self, flags, mode):
         # GCS_MAVLink_Copter.cpp handle_command_int_do_reposition
@@ -474,7 +591,7 @@ class ArduPilot(Persona):
         flags = mav.MAV_MODE_FLAG_STABILIZE_ENABLED
         if mode in (Mode.GUIDED, Mode.TAKEOFF):
             flags |= mav.MAV_MODE_FLAG_GUIDED_ENABLED
-        if mode in (Mode.RTL, Mode.LAND):
+        if mode in (Mode.RTL, Mode.LAND, Mode.MISSION):
             flags |= mav.MAV_MODE_FLAG_AUTO_ENABLED
         return flags
 

@@ -92,11 +92,12 @@ def test_px4_custom_mode_encoding_round_trip():
 
 def test_ardupilot_mode_numbers():
     ap = ArduPilot()
-    for name, number in (("STABILIZE", 0), ("GUIDED", 4), ("LOITER", 5), ("RTL", 6), ("LAND", 9), ("BRAKE", 17)):
+    for name, number in (("STABILIZE", 0), ("AUTO", 3), ("GUIDED", 4), ("LOITER", 5), ("RTL", 6), ("LAND", 9),
+                         ("BRAKE", 17)):
         mode = ap.decode_custom_mode(number)
         assert ap.mode_name(mode) == name and ap.encode_mode(mode) == number
     assert ap.decode_set_mode_command(1.0, 4, 0) == Mode.GUIDED
-    assert ap.decode_custom_mode(3) is None    # AUTO is not emulated
+    assert ap.decode_custom_mode(1) is None    # ACRO is not emulated
     with pytest.raises(ValueError, match="persona"):
         make_persona("inav")
 
