@@ -4,8 +4,8 @@ machinery: takeoff, the moving target, the landing descent and the RTL legs (aut
 Per vehicle and event-driven: `tick` runs only for the vehicles in Mode.MISSION; the two arrays
 the autopilot's vectorised step reads (`landing`, `returning`) are all it costs the others.
 Items: NAV_TAKEOFF, NAV_WAYPOINT (param1 hold, acceptance radius param2 on PX4 or the
-NAV_ACC_RAD / WPNAV_RADIUS parameter), NAV_LOITER_TIME, NAV_LAND, NAV_RETURN_TO_LAUNCH and
-DO_CHANGE_SPEED. A vehicle on the ground climbs to a first waypoint's altitude before it goes.
+NAV_ACC_RAD / WPNAV_RADIUS parameter), NAV_LOITER_TIME, NAV_LAND, NAV_RETURN_TO_LAUNCH,
+NAV_DELAY (param1 seconds; MAVSDK's hold) and DO_CHANGE_SPEED. A vehicle on the ground climbs to a first waypoint's altitude before it goes.
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from sim_vehicle.personas import Mode, SetpointError
 # ArduCopter's "Mission: N NAME" texts (AP_Mission command names)
 _AP_NAMES = {mav.MAV_CMD_NAV_WAYPOINT: "WP", mav.MAV_CMD_NAV_TAKEOFF: "Takeoff", mav.MAV_CMD_NAV_LAND: "Land",
              mav.MAV_CMD_NAV_LOITER_TIME: "LoitTime", mav.MAV_CMD_NAV_RETURN_TO_LAUNCH: "RTL",
-             mav.MAV_CMD_DO_CHANGE_SPEED: "ChangeSpeed"}
+             mav.MAV_CMD_DO_CHANGE_SPEED: "ChangeSpeed", mav.MAV_CMD_NAV_DELAY: "Delay"}
 _ALT_REF = {mav.MAV_FRAME_GLOBAL: "amsl", mav.MAV_FRAME_GLOBAL_RELATIVE_ALT: "home",
             mav.MAV_FRAME_GLOBAL_TERRAIN_ALT: "terrain"}
 
@@ -128,6 +128,10 @@ class MissionFlight:
             if item.params[1] > 0:
                 self.speed[i] = item.params[1]
             self._advance(i)
+            return
+        if cmd == mav.MAV_CMD_NAV_DELAY:
+            self.phase[i] = Phase.HOLD       # where it is, for param1 seconds
+            self.hold_until[i] = ap.t + max(item.params[0], 0.0)
             return
         if cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             if missions.rules.rtl_item_mode:

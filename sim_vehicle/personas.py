@@ -274,6 +274,8 @@ class PX4(Persona):
     autopilot = mav.MAV_AUTOPILOT_PX4
     bytewise = True
     capabilities = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                    | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+                    | mav.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
                     | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
                     | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                     | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
@@ -350,7 +352,7 @@ class PX4(Persona):
         # command keeps (the rest comes back as 0); RTL only in MAV_FRAME_MISSION
         p1, p2, p3, p4 = params
         if frame == mav.MAV_FRAME_MISSION:
-            if command not in (mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, mav.MAV_CMD_DO_CHANGE_SPEED):
+            if command not in (mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, mav.MAV_CMD_DO_CHANGE_SPEED, mav.MAV_CMD_NAV_DELAY):
                 raise MissionItemError(mav.MAV_MISSION_UNSUPPORTED, f"command {command} unsupported")
             return frame, params, x, y, z
         if frame not in _GLOBAL_FRAMES:
@@ -464,6 +466,8 @@ class ArduPilot(Persona):
     autopilot = mav.MAV_AUTOPILOT_ARDUPILOTMEGA
     bytewise = False
     capabilities = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                    | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+                    | mav.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
                     | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
                     | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                     | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
@@ -537,7 +541,7 @@ class ArduPilot(Persona):
         p1, p2, p3, p4 = params
         if command == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH and frame in (mav.MAV_FRAME_MISSION, *_AP_FRAMES):
             return mav.MAV_FRAME_GLOBAL, (0.0, 0.0, 0.0, 0.0), 0, 0, 0.0
-        if command == mav.MAV_CMD_DO_CHANGE_SPEED:
+        if command in (mav.MAV_CMD_DO_CHANGE_SPEED, mav.MAV_CMD_NAV_DELAY):
             return mav.MAV_FRAME_MISSION, params, 0, 0, 0.0
         if command == mav.MAV_CMD_NAV_LOITER_TIME and math.isnan(p4):
             raise MissionItemError(mav.MAV_MISSION_INVALID_PARAM4, "loiter param4 NaN")
