@@ -74,7 +74,8 @@ class Missions:
         self.lists = [{MISSION: [] if h is None else [h], FENCE: [], RALLY: []} for h in home]
         self.current = np.zeros(n, int)
         self.transfers: dict[int, Transfer] = {}
-        self.int_mode = np.ones(n, bool)          # PX4 answers in the flavour the ground station last used
+        # PX4 requests in the flavour the ground station last used, MISSION_REQUEST after a boot
+        self.int_mode = np.zeros(n, bool)
         self.last_upload: dict[int, tuple[tuple[int, int], int]] = {}   # PX4: partner, count of the last upload
         self.refused = np.zeros(n, int)
         self.t = 0.0
@@ -160,9 +161,15 @@ class Missions:
         elif kind in ("MISSION_REQUEST", "MISSION_REQUEST_INT"):
             self._on_request(i, m, partner, tr, kind == "MISSION_REQUEST_INT")
         elif kind == "MISSION_ACK":
-            # PX4 ends a download on the ground station's ACK, and an upload it cancels
-            if tr is not None and tr.partner == partner and (not tr.upload or m.type == mav.MAV_MISSION_OPERATION_CANCELLED):
-                del self.transfers[i]
+            if tr is None or tr.partner != partner or not self.rules.download_state:
+                return
+            if tr.upload and m.type == mav.MAV_MISSION_UNSUPPORTED:
+                # PX4: the ground station wants the other request flavour (MAVSDK NACKs
+                # MISSION_REQUEST, which PX4 sends after a boot)
+                self.int_mode[i] = not self.int_mode[i]
+                self._request(i, tr)
+            elif not tr.upload or m.type == mav.MAV_MISSION_OPERATION_CANCELLED:
+                del self.transfers[i]    # PX4 ends a download on the ACK, an upload it cancels
         elif kind == "MISSION_CLEAR_ALL":
             self._on_clear(i, m.mission_type, partner, tr)
         else:

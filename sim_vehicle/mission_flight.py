@@ -33,6 +33,7 @@ class Phase(IntEnum):
     HOLD = 3      # waiting there (param1)
     LAND = 4      # the landing descent (a NAV_LAND, or the end of an RTL)
     RTL = 5       # ArduCopter's RTL legs inside AUTO
+    LANDED = 6    # touched down, waiting for the auto-disarm
 
 
 class MissionFlight:
@@ -149,7 +150,6 @@ class MissionFlight:
             return
         if cmd == mav.MAV_CMD_NAV_TAKEOFF or ap.landed[i]:
             if cmd == mav.MAV_CMD_NAV_LAND:
-                self._reached(i, seq)
                 self._land(i)
                 return
             ap.tgt[i, :2] = ap.goal[i, :2] = ap.fleet.pos[i, :2]
@@ -252,12 +252,14 @@ class MissionFlight:
                 if math.hypot(off[0], off[1]) > r or abs(off[2]) > alt_radius[i]:
                     continue
                 if item.command == mav.MAV_CMD_NAV_LAND:
-                    if missions.rules.reached_land:
-                        self._reached(i, seq)
                     self._land(i)
                     continue
                 self.phase[i] = Phase.HOLD
                 self.hold_until[i] = ap.t + max(item.params[0], 0.0)
+            elif phase == Phase.LAND and ap.landed[i]:
+                self.phase[i] = Phase.LANDED
+                if missions.rules.reached_land and self.item[i].command == mav.MAV_CMD_NAV_LAND:
+                    self._reached(i, seq)      # PX4 reports a land item at touchdown
             if self.phase[i] == Phase.HOLD and ap.t >= self.hold_until[i]:
                 self._reached(i, seq)
                 self._advance(i)

@@ -76,7 +76,7 @@ class MissionRules:
     clear_running_refused: bool  # ArduPilot will not clear the mission it is flying
     total_offset: int          # MISSION_CURRENT.total = count - offset (ArduPilot leaves out home)
     reports_state: bool        # MISSION_CURRENT.mission_state filled in (ArduPilot)
-    reached_land: bool         # MISSION_ITEM_REACHED for a NAV_LAND (PX4, when the descent starts)
+    reached_land: bool         # MISSION_ITEM_REACHED for a NAV_LAND (PX4, at touchdown)
     set_current_command: bool  # MAV_CMD_DO_SET_MISSION_CURRENT supported (ArduPilot; PX4 1.15: no)
     end_mode: Mode | None      # mode at the end of a mission without a landing (None: stays)
     start_needs_command: bool  # ArduCopter AUTO on the ground waits for MAV_CMD_MISSION_START

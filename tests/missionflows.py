@@ -149,7 +149,8 @@ def round_trip(gcs: MavClient, kind: str) -> None:
     assert result == M.MAV_MISSION_ACCEPTED, (result, gcs.texts[-3:])
     # requested in order (a slow answer may be asked for twice); ArduPilot with the legacy MISSION_REQUEST
     assert list(dict.fromkeys(seq for _, _, seq in log)) == list(range(len(wps)))
-    assert {kind_ for _, kind_, _ in log} == {"MISSION_REQUEST" if kind == "ardupilot" else "MISSION_REQUEST_INT"}
+    # PX4 asks in the flavour it last heard (MISSION_REQUEST after a boot), then as the items come
+    assert {kind_ for _, kind_, _ in log[1:]} == {"MISSION_REQUEST" if kind == "ardupilot" else "MISSION_REQUEST_INT"}
     gcs.wait(lambda: (mc := gcs.latest.get("MISSION_CURRENT")) and mc.total == len(wps) - (kind == "ardupilot"),
              "MISSION_CURRENT.total of the new mission")
     for legacy in (False, True):
@@ -313,11 +314,11 @@ def fly(gcs: MavClient, kind: str, flight_s: float = 90.0) -> dict:
         if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and not gcs.armed() and gcs.t - t0 > 3.0:
             landed_at = gcs.t - t0
             break
-    assert landed_at is not None, f"not landed and disarmed within {flight_s} s; reached {reached}"
+    assert landed_at is not None, f"not landed and disarmed within {flight_s} s; reached {reached}; {gcs.texts[-8:]}"
     first = 1 if kind == "ardupilot" else 0
-    # PX4 reports the land item when its descent starts; ArduCopter does not report it
+    # PX4 reports the land item at touchdown; ArduCopter does not report it
     expect = list(range(first, len(wps) if kind == "px4" else len(wps) - 1))
-    assert [r[0] for r in reached] == expect, reached
+    assert [r[0] for r in reached] == expect, (reached, gcs.texts[-8:])
     for seq, _, off, dalt in reached:
         cmd = wps[seq].command
         if cmd != M.MAV_CMD_NAV_LAND:
