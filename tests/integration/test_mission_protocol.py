@@ -6,7 +6,6 @@ import asyncio
 import math
 
 import pytest
-from pymavlink import mavutil
 
 import missionflows
 
