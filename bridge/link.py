@@ -54,6 +54,7 @@ BUSY_BACKOFF_MAX_S = 4.0
 REASON_WAIT_S = 0.3
 # A requested stream rate counts as set once this many frames came at it (set_message_interval)
 STREAM_CONFIRM_FRAMES = 4
+_FIELDS_OF = {msg_id: cls.fieldnames for msg_id, cls in mavlink.mavlink_map.items()}
 
 
 def _durations(waits: Sequence[float]) -> str:
@@ -111,7 +112,7 @@ class VehicleLink(LinkCore):
             if self._stream_watch:
                 arrivals = self._stream_watch.get(msg.get_msgId())
                 if arrivals is not None:
-                    arrivals.append(self._clock)
+                    arrivals.append(msg.time_boot_ms * 1e-3)
             self._cv.notify_all()
         if mtype == "LOCAL_POSITION_NED":  # what fleet waiters wait for; not every frame
             self._notify_listeners()
@@ -296,11 +297,12 @@ class VehicleLink(LinkCore):
         return self.round_trip.timeout(max(MIN_ROUND_TRIP_S, self.cfg.command_timeout_s / self._rate.rate))
 
     def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
-        """Ask for msg_id at rate_hz (<= 0: stop it). The stream itself confirms a rate: once the
-        message arrives at it (on the vehicle's clock) the request holds even if its ACK was lost
-        - on a 20 % lossy link, ACKs that never came cost 6-16 s of resends per vehicle."""
-        if rate_hz <= 0:
-            self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, -1.0])
+        """Ask for msg_id at rate_hz (<= 0: stop it). A stream stamped with the vehicle's clock
+        (time_boot_ms) confirms its own rate: once it arrives at it the request holds even if its
+        ACK was lost - on a 20 % lossy link, ACKs that never came cost 6-16 s of resends per
+        vehicle. Unstamped messages need the ACK (arrivals bunch up on a loaded host)."""
+        if rate_hz <= 0 or "time_boot_ms" not in _FIELDS_OF.get(msg_id, ()):
+            self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, -1.0 if rate_hz <= 0 else 1e6 / rate_hz])
             return
         interval_s = 1.0 / rate_hz
         with self._cv:   # arrivals from the request on

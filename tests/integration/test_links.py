@@ -143,7 +143,8 @@ def test_unsupported_command_and_param_round_trip(sim_vehicle, link_factory):
 def test_a_stream_arriving_at_its_rate_confirms_set_message_interval_without_its_ack(sim_vehicle, link_factory):
     """Every COMMAND_ACK lost (a lossy link at its worst): the stream's own frames at the asked
     rate, on the vehicle's clock, confirm the request; no resend. A rate the vehicle does not
-    reach still needs the ACK: it times out after its retries."""
+    reach (its physics runs at 250 Hz), or a stream without a clock stamp, still needs the ACK:
+    each times out after its retries."""
     sim = sim_vehicle(count=1, persona="ardupilot", speedup=SPEEDUP)     # streams nothing until asked
     link = link_factory("pymavlink", f"udpin:127.0.0.1:{sim.send_port(0)}")
     link.wait_heartbeat(5)
@@ -152,10 +153,10 @@ def test_a_stream_arriving_at_its_rate_confirms_set_message_interval_without_its
     link.set_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, 10.0)
     assert link.stats.command_retries == 0
     assert math.isfinite(link.telemetry().roll)
-    # nothing else was asked for: a SYS_STATUS stream never comes at 1000 Hz, and without its ACK
-    # the request fails
     with pytest.raises(CommandError, match="MAV_CMD_SET_MESSAGE_INTERVAL failed: TIMEOUT"):
-        link.set_message_interval(mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1000.0)
+        link.set_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1000.0)
+    with pytest.raises(CommandError, match="MAV_CMD_SET_MESSAGE_INTERVAL failed: TIMEOUT"):
+        link.set_message_interval(mavlink.MAVLINK_MSG_ID_SYS_STATUS, 2.0)
 
 
 @pytest.mark.parametrize("persona,int_param,float_param", [("px4", ("COM_OBL_RC_ACT", 4), ("MPC_XY_VEL_MAX", 3.5)),
