@@ -23,6 +23,7 @@ from contracts.frames import geodetic_to_ned_offset, ned_offset_to_geodetic
 from sim_vehicle.controller import FlightLimits, SetpointBatch
 from sim_vehicle.params import ParamStore, decode_value, encode_value
 from sim_vehicle.personas import Action, FrameRule, Mode, Persona, SetpointError, SetpointUse
+from sim_vehicle.streams import ONBOARD_RATES_HZ, STREAM_IDS, STREAM_NAMES, StreamSet, StreamTable
 
 FORCE_MAGIC = 21196          # COMPONENT_ARM_DISARM param2: force (skip checks)
 IDLE_THROTTLE = 0.05         # motor command of an armed vehicle waiting on the ground
@@ -58,14 +59,6 @@ _SENSOR_OF_FAILURE_UNIT = {
     mav.FAILURE_UNIT_SENSOR_GPS: (mav.MAV_SYS_STATUS_SENSOR_GPS, "gps"),
 }
 
-# Streams a client can schedule, with default rates in Hz (close to PX4 SITL's onboard link).
-DEFAULT_RATES_HZ = {
-    "HEARTBEAT": 1.0, "SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 2.0, "LOCAL_POSITION_NED": 30.0,
-    "ATTITUDE": 50.0, "ATTITUDE_QUATERNION": 10.0, "GLOBAL_POSITION_INT": 10.0, "GPS_RAW_INT": 2.0,
-    "BATTERY_STATUS": 1.0, "HOME_POSITION": 0.5, "VFR_HUD": 4.0,
-}
-STREAM_NAMES = tuple(DEFAULT_RATES_HZ)
-STREAM_IDS = {name: getattr(mav, "MAVLINK_MSG_ID_" + name) for name in STREAM_NAMES}
 _ID_TO_STREAM = {v: k for k, v in STREAM_IDS.items()}
 _GLOBAL_RULE = FrameRule(False, False)   # a global target is converted to local NED, vectors are NED
 # ArduPilot's REQUEST_DATA_STREAM groups (GCS_Mavlink stream ids).
@@ -81,7 +74,7 @@ AP_STREAM_GROUPS[mav.MAV_DATA_STREAM_ALL] = tuple(s for g in AP_STREAM_GROUPS.va
 TEMPORARILY_REJECTED = mav.MAV_RESULT_TEMPORARILY_REJECTED
 ACCEPTED, DENIED, UNSUPPORTED, FAILED = (mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED,
                                          mav.MAV_RESULT_UNSUPPORTED, mav.MAV_RESULT_FAILED)
-Sender = Callable[[int, object], None]   # (vehicle index, pymavlink message) -> sent on its link
+Sender = Callable[[int, object], None]   # (vehicle index, pymavlink message) -> sent on one link kind
 
 
 class CommandRejected(Exception):
@@ -99,14 +92,15 @@ def _yaw_rotate(vec: np.ndarray, yaw: float) -> np.ndarray:
 
 
 class Autopilot:
-    """Autopilot logic for a fleet; `send(i, msg)` puts a message on vehicle i's link."""
+    """Autopilot logic for a fleet; `send(i, msg)` puts a message on vehicle i's API link (link 0),
+    `add_link` adds a link kind (its own sender and stream table)."""
 
     def __init__(self, persona: Persona, fleet, limits: FlightLimits, sysids: np.ndarray,
                  home_lla: tuple[float, float, float], spawn_ned: np.ndarray, send: Sender,
                  gcs_sysid: int | None = None, rates_hz: dict[str, float] | None = None,
                  gps_noise_m: float = 0.0, seed: int = 0):
         n = fleet.n
-        self.n, self.persona, self.fleet, self.limits, self.send = n, persona, fleet, limits, send
+        self.n, self.persona, self.fleet, self.limits = n, persona, fleet, limits
         self.sysids = np.asarray(sysids, dtype=int)
         self.gcs_sysid = gcs_sysid
         self.home_lla = tuple(float(v) for v in home_lla)
@@ -163,12 +157,13 @@ class Autopilot:
         self.commands_rejected = np.zeros(n, int)
         self._text_t: dict[tuple[int, str], float] = {}
 
-        base = dict(DEFAULT_RATES_HZ, **(rates_hz or {}))
-        self._default_interval = np.array([1.0 / base[s] if base[s] > 0 else np.inf for s in STREAM_NAMES])
-        self.interval = np.tile(self._default_interval, (n, 1))
         # stagger vehicles so a big fleet does not burst all its streams in the same step
-        self.next_due = self._rng.uniform(0.0, 0.02, (n, 1)) + np.zeros((n, len(STREAM_NAMES)))
-        self._earliest_due = self.next_due.min()
+        self._stagger = self._rng.uniform(0.0, 0.02, n)
+        # per link kind: its stream table and sender; link is the one the message being handled
+        # came in on (handle_on), where its replies and its stream-rate requests go
+        self.streams = [StreamTable(n, StreamSet.of("api", dict(ONBOARD_RATES_HZ, **(rates_hz or {}))), self._stagger)]
+        self._senders: list[Sender] = [send]
+        self.link = 0
         self._builders = {name: getattr(self, "_msg_" + name.lower()) for name in STREAM_NAMES}
         self._on_demand = dict(self._builders, AUTOPILOT_VERSION=self._msg_autopilot_version)
         self._snap_t = -1.0
@@ -432,15 +427,37 @@ class Autopilot:
         stamp = np.where(ext, self.ext_t, np.nan)
         return SetpointBatch(pos=pos, vel=vel, acc=acc, yaw=yaw, yaw_rate=yaw_rate, stamp=stamp), spin
 
+    # ------------------------------------------------------------ links ----
+    def add_link(self, defaults: StreamSet, send: Sender, streaming: bool = True) -> int:
+        """A link kind every vehicle may have; its rows stream from the start if `streaming`, else
+        from `streams[k].open(i, t)` (a TCP client came). Returns its index k."""
+        self.streams.append(StreamTable(self.n, defaults, self._stagger, open_rows=streaming))
+        self._senders.append(send)
+        return len(self._senders) - 1
+
+    def send(self, i: int, msg) -> None:
+        """A reply: on the link the request came in on (link 0 outside handle_on)."""
+        self._senders[self.link](i, msg)
+
+    def handle_on(self, link: int, i: int, msg) -> None:
+        """handle() for a message that came in on link kind `link`."""
+        self.link = link
+        try:
+            self.handle(i, msg)
+        finally:
+            self.link = 0
+
     # ------------------------------------------------------------ input ----
     def text(self, i: int, text: str, severity: int = mav.MAV_SEVERITY_WARNING, key: str | None = None):
-        """STATUSTEXT on vehicle i's link; with a key, at most one per STATUSTEXT_MIN_GAP_S."""
+        """STATUSTEXT on all of vehicle i's links; with a key, at most one per STATUSTEXT_MIN_GAP_S."""
         if key is not None:
             last = self._text_t.get((i, key), -np.inf)
             if self.t - last < STATUSTEXT_MIN_GAP_S:
                 return
             self._text_t[(i, key)] = self.t
-        self.send(i, mav.MAVLink_statustext_message(severity, text[:50].encode()))
+        msg = mav.MAVLink_statustext_message(severity, text[:50].encode())
+        for send in self._senders:   # to every link, as both autopilots do
+            send(i, msg)
 
     def _from_controller(self, i: int, src_sys: int) -> bool:
         return self.gcs_sysid is None or src_sys == self.gcs_sysid
@@ -755,11 +772,8 @@ class Autopilot:
         return ACCEPTED
 
     def set_rate(self, i: int, name: str, hz: float | None):
-        """Stream rate in Hz of sim time (None: default, 0: off)."""
-        k = STREAM_NAMES.index(name)
-        self.interval[i, k] = self._default_interval[k] if hz is None else (1.0 / hz if hz > 0 else np.inf)
-        self.next_due[i, k] = self.t + (0.0 if np.isfinite(self.interval[i, k]) else np.inf)
-        self._earliest_due = min(self._earliest_due, self.next_due[i, k])
+        """Stream rate in Hz of sim time (None: the link's default, 0: off) on the current link."""
+        self.streams[self.link].set_rate(i, name, hz, self.t)
 
     def _on_request_data_stream(self, i: int, m):
         names = AP_STREAM_GROUPS.get(m.req_stream_id)
@@ -811,15 +825,9 @@ class Autopilot:
 
     # -------------------------------------------------------- telemetry ----
     def pump_streams(self, t: float):
-        """Send every stream that is due at sim time t."""
-        if t < self._earliest_due:
-            return
-        rows, cols = np.nonzero(self.next_due <= t)
-        nxt = self.next_due[rows, cols] + self.interval[rows, cols]
-        self.next_due[rows, cols] = np.where(nxt > t, nxt, t + self.interval[rows, cols])   # no catch-up bursts
-        self._earliest_due = self.next_due.min()
-        for i, k in zip(rows.tolist(), cols.tolist()):
-            self.send(i, self._build(i, STREAM_NAMES[k]))
+        """Send every stream that is due at sim time t, on every link."""
+        for table, send in zip(self.streams, self._senders):
+            table.pump(t, self._build, send)
 
     def _build(self, i: int, name: str):
         if self._snap_t != self.t:
