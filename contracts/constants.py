@@ -9,6 +9,13 @@ from __future__ import annotations
 
 PX4_BASE_PORT = 14540
 PX4_LISTEN_OFFSET = 40
+# Ground-station links: PX4 SITL instance i also sends its GCS stream set to GCS_PORT from local
+# port PX4_GCS_LOCAL_BASE + i; ArduPilot SITL instance I serves SERIAL0 on TCP
+# AP_TCP_BASE + AP_TCP_STEP * I (MAVProxy --master tcp:127.0.0.1:5760).
+GCS_PORT = 14550
+PX4_GCS_LOCAL_BASE = 18570
+AP_TCP_BASE = 5760
+AP_TCP_STEP = 10
 
 PX4_SITL_HOME = (47.397742, 8.545594, 488.0)   # PX4 SITL's default home (lat, lon deg, alt m AMSL)
 

@@ -1,7 +1,8 @@
 """`sim-vehicle`: run N simulated PX4/ArduPilot quadrotors on MAVLink 2 over UDP.
 
 Example: sim-vehicle --count 3 --speedup 5
-  vehicle i: sysid i+1, sends to 127.0.0.1:14540+i, listens on 127.0.0.1:14580+i
+  vehicle i: sysid i+1, sends to 127.0.0.1:14540+i, listens on 127.0.0.1:14580+i (API link);
+  GCS link: PX4 UDP from 127.0.0.1:18570+i to 127.0.0.1:14550, ArduPilot TCP on 127.0.0.1:5760+10i
 """
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ import signal
 import stat
 import sys
 
-from contracts.constants import PX4_BASE_PORT, PX4_LISTEN_OFFSET, PX4_SITL_HOME
+from contracts.constants import AP_TCP_BASE, GCS_PORT, PX4_BASE_PORT, PX4_GCS_LOCAL_BASE, PX4_LISTEN_OFFSET, PX4_SITL_HOME
+from sim_vehicle.endpoint import TcpLink
 from sim_vehicle.personas import PERSONAS
 from sim_vehicle.server import SimConfig, SimServer
 
@@ -121,7 +123,8 @@ _OPTION_OF_FIELD = {"count": "--count", "persona": "--persona", "base_port": "--
                     "gcs_sysid": "--gcs-sysid", "listen_base": "--listen-port", "target_base": "--target-port",
                     "listen_addr": "--listen-addr", "target_addr": "--target-addr",
                     "wind_enu": "--wind", "gust_std": "--gust", "gps_noise": "--gps-noise", "rates_hz": "--rate",
-                    "motor_faults": "--motor-fail", "params": "--param", "seed": "--seed"}
+                    "motor_faults": "--motor-fail", "params": "--param", "seed": "--seed",
+                    "gcs_port": "--gcs-port", "gcs_local_base": "--gcs-local-port", "tcp_base": "--tcp-port"}
 
 
 def _motor_fault(text: str) -> tuple[int, int, float, float]:
@@ -170,6 +173,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=_rate, action="append", default=[], metavar="NAME=HZ",
                    help="stream rate in sim-time Hz, e.g. ATTITUDE=50 (0 = off); repeatable")
     p.add_argument("--seed", type=_int_range(0, 2**31 - 1), default=0, help="random seed (gusts, noise)")
+    gcs = p.add_argument_group("ground-station link (besides the API link), as the real SITLs have")
+    gcs.add_argument("--no-gcs-link", action="store_true", help="API link only")
+    gcs.add_argument("--gcs-port", type=_int_range(1, 65535), default=GCS_PORT,
+                     help=f"PX4: the GCS link sends to TARGET-ADDR:PORT (default {GCS_PORT}, QGroundControl's)")
+    gcs.add_argument("--gcs-local-port", type=_int_range(1, 65535), default=PX4_GCS_LOCAL_BASE,
+                     help=f"PX4: vehicle K+i's GCS link sends from and listens on PORT+K+i (default {PX4_GCS_LOCAL_BASE})")
+    gcs.add_argument("--tcp-port", type=_int_range(1, 65535), default=AP_TCP_BASE,
+                     help=f"ArduPilot: vehicle K+i serves MAVLink on TCP PORT+10(K+i), like SITL's SERIAL0 "
+                          f"(default {AP_TCP_BASE}; e.g. mavproxy.py --master tcp:127.0.0.1:{AP_TCP_BASE})")
     return p
 
 
@@ -197,7 +209,8 @@ def config_from_args(argv=None) -> SimConfig:
                          gcs_sysid=a.gcs_sysid, listen_addr=a.listen_addr, target_addr=a.target_addr,
                          listen_base=a.listen_port, target_base=a.target_port, wind_enu=a.wind, gust_std=a.gust,
                          gps_noise=a.gps_noise, rates_hz=tuple(a.rate), motor_faults=tuple(a.motor_fail),
-                         params=tuple(a.param), seed=a.seed)
+                         params=tuple(a.param), seed=a.seed, gcs_link=not a.no_gcs_link, gcs_port=a.gcs_port,
+                         gcs_local_base=a.gcs_local_port, tcp_base=a.tcp_port)
     except ValueError as e:
         field, _, why = str(e).partition(": ")
         p.error(f"argument {_OPTION_OF_FIELD.get(field, field)}: {why}")
@@ -217,6 +230,13 @@ def main(argv=None) -> int:
         ta, tp = config.target(i)
         print(f"vehicle {config.instance + i}: sysid {config.sysid(i)} {config.persona} "
               f"sends to {ta}:{tp} listens on {la}:{lp}")
+        link = server.gcs_links[i] if server.gcs_links else None
+        if link is not None:
+            addr, port = link.listener.getsockname() if isinstance(link, TcpLink) else link.sock.getsockname()
+            print(f"vehicle {config.instance + i}: GCS link " + (f"tcp {addr}:{port}" if isinstance(link, TcpLink) else
+                  f"udp {addr}:{port} -> {link.target[0]}:{link.target[1]}"))
+    for warning in server.warnings:
+        print(f"sim-vehicle: warning: {warning}", file=sys.stderr, flush=True)
     print(f"sim-vehicle ready: {config.count} vehicle(s), speedup {config.speedup:g}", flush=True)
     try:
         server.run()

@@ -18,6 +18,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from contracts.constants import px4_custom_mode, px4_split_custom_mode
 from sim_vehicle.params import ParamDef, ParamStore
+from sim_vehicle.streams import HEARTBEAT_ONLY_HZ, PX4_NORMAL_RATES_HZ, StreamSet
 
 
 class Mode(IntEnum):
@@ -116,6 +117,8 @@ class Persona(ABC):
     reposition_mode: Mode          # where MAV_CMD_DO_REPOSITION flies
     guided_mission_item: bool      # a MISSION_ITEM(_INT) with current = 2 is a GUIDED destination (ArduPilot)
     sysid_param: str
+    gcs_streams: StreamSet         # its ground-station link's default streams
+    gcs_over_tcp: bool             # that link: a TCP listener (ArduPilot SERIAL0), else UDP to the GCS port (PX4)
 
     def si(self, store: ParamStore, key: str) -> np.ndarray:
         entry = self.si_map[key]
@@ -282,6 +285,9 @@ class PX4(Persona):
     global_frames = {mav.MAV_FRAME_GLOBAL_INT: "amsl", mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: "home"}
     reposition_mode = Mode.LOITER
     guided_mission_item = False
+    # PX4 SITL's GCS mavlink instance (px4-rc.mavlink: -u 18570+i, normal mode, to 14550)
+    gcs_streams = StreamSet.of("px4 normal", PX4_NORMAL_RATES_HZ)
+    gcs_over_tcp = False
 
     def reposition_refusal(self, flags, mode):
         # Commander.cpp VEHICLE_CMD_DO_REPOSITION: only "change mode" (bit 0) is supported
@@ -433,6 +439,9 @@ class ArduPilot(Persona):
                      mav.MAV_FRAME_GLOBAL_TERRAIN_ALT: "terrain", mav.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: "terrain"}
     reposition_mode = Mode.GUIDED
     guided_mission_item = True
+    # SITL's SERIAL0 (tcp:5760+10*I): SR0_* are 0 until a ground station asks, HEARTBEAT always
+    gcs_streams = StreamSet.of("ardupilot serial0", HEARTBEAT_ONLY_HZ)
+    gcs_over_tcp = True
 
     def reposition_refusal(self, flags, mode):
         # GCS_MAVLink_Copter.cpp handle_command_int_do_reposition

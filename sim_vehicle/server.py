@@ -19,14 +19,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from contracts.constants import PX4_BASE_PORT, PX4_LISTEN_OFFSET, PX4_SITL_HOME
+from contracts.constants import (AP_TCP_BASE, AP_TCP_STEP, GCS_PORT, PX4_BASE_PORT, PX4_GCS_LOCAL_BASE,
+                                 PX4_LISTEN_OFFSET, PX4_SITL_HOME)
 from contracts.frames import enu_to_ned
 from sim_vehicle.airframe import DEFAULT_AIRFRAME, Airframe
-from sim_vehicle.autopilot import STREAM_NAMES, Autopilot
+from sim_vehicle.autopilot import Autopilot
 from sim_vehicle.controller import CascadedController, ControllerGains, FlightLimits
-from sim_vehicle.endpoint import Endpoint
+from sim_vehicle.endpoint import Endpoint, Link, TcpLink
 from sim_vehicle.personas import PERSONAS, make_persona
 from sim_vehicle.physics import QuadFleet, Wind
+from sim_vehicle.streams import STREAM_NAMES
 
 MAX_LAG_S = 0.25          # wall seconds behind schedule before the clock is re-based
 
@@ -54,7 +56,14 @@ class SimConfig:
     wind_enu: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gust_std: float = 0.0
     gps_noise: float = 0.0
-    rates_hz: tuple[tuple[str, float], ...] = ()
+    rates_hz: tuple[tuple[str, float], ...] = ()       # the API link's streams
+    # The persona's ground-station link beside the API link (off here; `sim-vehicle` turns it on):
+    # PX4 sends UDP to gcs_port from gcs_local_base + K + i, ArduPilot serves TCP on
+    # tcp_base + 10 (K + i). Addresses: listen_addr / target_addr.
+    gcs_link: bool = False
+    gcs_port: int = GCS_PORT
+    gcs_local_base: int = PX4_GCS_LOCAL_BASE
+    tcp_base: int = AP_TCP_BASE
     # (vehicle index in this process, motor 1..4, sim time s, remaining thrust fraction 0..1)
     motor_faults: tuple[tuple[int, int, float, float], ...] = ()
     params: tuple[tuple[str, float], ...] = ()   # (NAME, value) set on every vehicle at start
@@ -81,6 +90,14 @@ class SimConfig:
         for name, port in (("base_port", self.base_port), ("listen_base", lb), ("target_base", tb)):
             if not isinstance(port, int) or not (_port_ok(port + self.instance) and _port_ok(port + self.instance + self.count - 1)):
                 bad(name, port, f"gives ports outside 1..65535 for instance {self.instance}, count {self.count}")
+        if self.gcs_link:
+            first, last = self.instance, self.instance + self.count - 1
+            for name, lo, hi in (("gcs_port", self.gcs_port, self.gcs_port),
+                                 ("gcs_local_base", self.gcs_local_base + first, self.gcs_local_base + last),
+                                 ("tcp_base", self.tcp_base + AP_TCP_STEP * first, self.tcp_base + AP_TCP_STEP * last)):
+                if not (isinstance(lo, int) and _port_ok(lo) and _port_ok(hi)):
+                    bad(name, getattr(self, name), f"gives ports outside 1..65535 for instance {self.instance}, "
+                                                   f"count {self.count}")
         if lb + self.instance < tb + self.instance + self.count and tb + self.instance < lb + self.instance + self.count \
                 and self.listen_addr == self.target_addr:
             bad("listen_base", lb, f"overlaps the send ports {tb + self.instance}..{tb + self.instance + self.count - 1}"
@@ -143,6 +160,17 @@ class SimConfig:
         base = self.target_base if self.target_base is not None else self.base_port
         return self.target_addr, base + self.instance + i
 
+    def gcs_local(self, i: int) -> tuple[str, int]:
+        """PX4: vehicle i's GCS link binds here (PX4 SITL's 18570 + instance)."""
+        return self.listen_addr, self.gcs_local_base + self.instance + i
+
+    def gcs_target(self) -> tuple[str, int]:
+        return self.target_addr, self.gcs_port
+
+    def tcp_listen(self, i: int) -> tuple[str, int]:
+        """ArduPilot: vehicle i's SERIAL0 TCP port (SITL's 5760 + 10 * instance)."""
+        return self.listen_addr, self.tcp_base + AP_TCP_STEP * (self.instance + i)
+
     def spawn_enu_array(self) -> np.ndarray:
         if self.spawns_enu:
             return np.asarray(self.spawns_enu, dtype=float)
@@ -164,7 +192,8 @@ class LoopStats:
 
 
 class SimServer:
-    """N vehicles: physics + controller + autopilot + one UDP endpoint each."""
+    """N vehicles: physics + controller + autopilot + their MAVLink links: the API link (UDP, PX4's
+    offboard port layout) and, with config.gcs_link, the persona's ground-station link."""
 
     def __init__(self, config: SimConfig, airframe: Airframe = DEFAULT_AIRFRAME,
                  send: Callable[[int, object], None] | None = None):
@@ -177,7 +206,10 @@ class SimServer:
         self.fleet = QuadFleet(n, airframe, dt=1.0 / c.physics_hz, wind=wind, seed=c.seed)
         self.limits = FlightLimits.default(n)
         self.controller = CascadedController(n, airframe, ControllerGains(), self.limits)
-        self.endpoints: list[Endpoint] = []
+        self.endpoints: list[Endpoint] = []            # each vehicle's API link (link kind 0)
+        self.gcs_links: list[Link | None] = []          # its GCS link (kind 1; None: off, or its port was taken)
+        self.links: list[list] = [self.endpoints, self.gcs_links]
+        self.warnings: list[str] = []                   # links that could not be opened
         self._selector = selectors.DefaultSelector()
         if send is None:
             try:
@@ -188,7 +220,7 @@ class SimServer:
                 raise
             send = self._send
             for i, ep in enumerate(self.endpoints):
-                self._selector.register(ep.sock, selectors.EVENT_READ, i)
+                self._selector.register(ep.sock, selectors.EVENT_READ, (0, i))
         self.autopilot = Autopilot(make_persona(c.persona), self.fleet, self.limits,
                                    np.array([c.sysid(i) for i in range(n)]), c.home, spawn_ned,
                                    send, gcs_sysid=c.gcs_sysid, rates_hz=dict(c.rates_hz),
@@ -199,21 +231,51 @@ class SimServer:
         self.autopilot._apply_limits()
         if self.endpoints:
             self.autopilot.link_counters = [ep.counters for ep in self.endpoints]
+            if c.gcs_link:
+                self._open_gcs_links()
         self._ap_every = max(1, round(c.physics_hz / c.autopilot_hz))
         self._sp, self._spin = self.autopilot.setpoints()
         self._faults = sorted(c.motor_faults, key=lambda f: f[2])   # pending, earliest first
         self._stop = threading.Event()
         self.stats = LoopStats()
 
+    def _open_gcs_links(self) -> None:
+        """The persona's GCS link per vehicle. A port another process holds costs that vehicle its
+        GCS link (a warning), not the flight: several fleets may run on one machine."""
+        c, ap = self.config, self.autopilot
+        tcp = ap.persona.gcs_over_tcp
+        for i in range(c.count):
+            try:
+                link = (TcpLink(c.sysid(i), c.tcp_listen(i), c.signing_key, link_id=1) if tcp
+                        else Endpoint(c.sysid(i), c.gcs_local(i), c.gcs_target(), c.signing_key, link_id=1))
+            except OSError as e:
+                link = None
+                self.warnings.append(f"vehicle {c.instance + i}: no GCS link: {e}")
+            self.gcs_links.append(link)
+        # PX4 streams to the GCS port unasked; a TCP row streams once a client is connected
+        k = ap.add_link(ap.persona.gcs_streams, self._send_gcs, streaming=not tcp)
+        for i, link in enumerate(self.gcs_links):
+            if link is None:
+                ap.streams[k].close(i)
+            else:
+                self._selector.register(link.sock, selectors.EVENT_READ, (k, i))
+
     # -------------------------------------------------------------------
     def _send(self, i: int, msg) -> None:
         self.endpoints[i].send(msg)
 
+    def _send_gcs(self, i: int, msg) -> None:
+        link = self.gcs_links[i]
+        if link is not None and link.connected:
+            link.send(msg)
+
     def counters(self, i: int) -> dict[str, int]:
-        """Link and rejection counters of vehicle i."""
+        """Link and rejection counters of vehicle i (its GCS link's prefixed gcs_)."""
         d = vars(self.endpoints[i].counters).copy() if self.endpoints else {}
         d["setpoints_rejected"] = int(self.autopilot.setpoints_rejected[i])
         d["commands_rejected"] = int(self.autopilot.commands_rejected[i])
+        if self.gcs_links and self.gcs_links[i] is not None:
+            d.update({f"gcs_{k}": v for k, v in vars(self.gcs_links[i].counters).items()})
         return d
 
     def step(self, steps: int = 1, streams: bool = False) -> None:
@@ -245,16 +307,31 @@ class SimServer:
         handled = 0
         events = self._selector.select(timeout)
         for key, _ in events:
-            i = key.data
-            for msg in self.endpoints[i].receive():
+            k, i = key.data
+            link = self.links[k][i]
+            msgs = link.receive()
+            if link.sock is not key.fileobj:
+                self._rewire(k, i, key.fileobj, link)
+            for msg in msgs:
                 try:
-                    self.autopilot.handle(i, msg)
+                    self.autopilot.handle_on(k, i, msg)
                 except Exception:   # one bad message must not stop N vehicles
                     self.stats.handler_errors += 1
                     if self.stats.handler_errors <= 5:
                         traceback.print_exc(file=sys.stderr)
                 handled += 1
         return handled
+
+    def _rewire(self, k: int, i: int, old, link: TcpLink) -> None:
+        """A TCP client came or went: wait on its socket or on the listener again, and stream to
+        it from now (the link's defaults, what a fresh port sends) or no more."""
+        self._selector.unregister(old)
+        self._selector.register(link.sock, selectors.EVENT_READ, (k, i))
+        table = self.autopilot.streams[k]
+        if link.connected:
+            table.open(i, self.fleet.t)
+        else:
+            table.close(i)
 
     def run(self) -> None:
         """Blocking loop until stop()."""
@@ -287,8 +364,9 @@ class SimServer:
         self._stop.set()
 
     def close(self) -> None:
-        for ep in self.endpoints:
-            ep.close()
+        for link in self.endpoints + self.gcs_links:
+            if link is not None:
+                link.close()
         self._selector.close()
 
     def __enter__(self) -> "SimServer":
