@@ -15,12 +15,13 @@ from simproc import start_sim  # noqa: E402
 
 @pytest.fixture
 def sim_vehicle():
-    """Factory: sim_vehicle(count=1, persona='px4', speedup=5.0, extra=()) -> SimProcess.
+    """Factory: sim_vehicle(count=1, persona='px4', speedup=5.0, extra=(), gcs_link=False) -> SimProcess.
 
     Every process started is killed when the test ends, pass or fail."""
     with contextlib.ExitStack() as stack:
-        def start(count=1, persona="px4", speedup=5.0, extra=()):
-            return stack.enter_context(start_sim(count=count, persona=persona, speedup=speedup, extra=extra))
+        def start(count=1, persona="px4", speedup=5.0, extra=(), gcs_link=False):
+            return stack.enter_context(start_sim(count=count, persona=persona, speedup=speedup, extra=extra,
+                                                 gcs_link=gcs_link))
         yield start
 
 

@@ -169,13 +169,23 @@ def _drain(proc: subprocess.Popen, output: list[str]) -> None:
         output.append(line.decode(errors="replace").rstrip("\n"))
 
 
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    """A loopback port nothing holds right now (UDP, or TCP with SOCK_STREAM)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 @contextlib.contextmanager
-def start_sim(count: int = 1, persona: str = "px4", speedup: float = 5.0, extra=()):
-    """Run sim-vehicle until the with-block ends (killed on exit, also on failure)."""
+def start_sim(count: int = 1, persona: str = "px4", speedup: float = 5.0, extra=(), gcs_link: bool = False):
+    """Run sim-vehicle until the with-block ends (killed on exit, also on failure). Without
+    gcs_link it has the API link only: its default GCS ports (18570+i, 5760+10i) are fixed, and
+    tests run in parallel; a test that wants the GCS link passes free ports in `extra`."""
     for attempt in range(3):   # another test may grab the ports between our check and the bind
         base = free_base_port(count)
         cmd = [sys.executable, "-m", "sim_vehicle", "--count", str(count), "--persona", persona,
-               "--speedup", str(speedup), "--base-port", str(base), *map(str, extra)]
+               "--speedup", str(speedup), "--base-port", str(base), *([] if gcs_link else ["--no-gcs-link"]),
+               *map(str, extra)]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                 env=dict(os.environ, PYTHONUNBUFFERED="1"))
         output: list[str] = []
