@@ -1,0 +1,28 @@
+"""`formation run`'s simulator launcher: GCS ports that move with the base port, warnings passed on."""
+import subprocess
+import sys
+
+from mission.app.launcher import _StderrWatch, gcs_link_args
+
+
+def test_gcs_ports_are_the_sitl_layout_at_the_default_base_and_move_with_it():
+    assert gcs_link_args(14540, "px4", 3) == ["--gcs-local-port", "18570"]
+    assert gcs_link_args(14540, "ardupilot", 3) == ["--tcp-port", "5760"]
+    # tests fly on free bases 100 apart: their GCS ports are as far apart
+    assert gcs_link_args(24000, "px4", 3) == ["--gcs-local-port", "28030"]
+    assert gcs_link_args(24100, "ardupilot", 3) == ["--tcp-port", "15320"]
+    # shifted out of 1..65535: no GCS link rather than no flight
+    assert gcs_link_args(2000, "ardupilot", 3) == ["--no-gcs-link"]
+    assert gcs_link_args(62000, "px4", 3) == ["--no-gcs-link"]
+
+
+def test_a_simulators_warning_reaches_the_user_while_it_runs(capsys):
+    code = ("import sys; print('sim-vehicle: warning: vehicle 0: no GCS link: taken', file=sys.stderr, flush=True);"
+            "print('other noise', file=sys.stderr)")
+    proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE)
+    watch = _StderrWatch(proc)
+    proc.wait(timeout=30)
+    assert watch.last_line() == "other noise"
+    proc.stderr.close()
+    err = capsys.readouterr().err
+    assert err == "formation: sim-vehicle: warning: vehicle 0: no GCS link: taken\n"
