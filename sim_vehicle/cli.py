@@ -122,7 +122,7 @@ _OPTION_OF_FIELD = {"count": "--count", "persona": "--persona", "base_port": "--
                     "speedup": "--speedup", "home": "--home", "spawns_enu": "--spawn", "signing_key": "--signing-key",
                     "gcs_sysid": "--gcs-sysid", "listen_base": "--listen-port", "target_base": "--target-port",
                     "listen_addr": "--listen-addr", "target_addr": "--target-addr",
-                    "wind_enu": "--wind", "gust_std": "--gust", "gps_noise": "--gps-noise", "rates_hz": "--rate",
+                    "wind_enu": "--wind", "gust_std": "--gust", "gps_noise": "--gps-noise", "rates_hz": "--rate", "gcs_rates_hz": "--gcs-rate",
                     "motor_faults": "--motor-fail", "params": "--param", "seed": "--seed",
                     "gcs_port": "--gcs-port", "gcs_local_base": "--gcs-local-port", "tcp_base": "--tcp-port"}
 
@@ -182,6 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
     gcs.add_argument("--tcp-port", type=_int_range(1, 65535), default=AP_TCP_BASE,
                      help=f"ArduPilot: vehicle K+i serves MAVLink on TCP PORT+10(K+i), like SITL's SERIAL0 "
                           f"(default {AP_TCP_BASE}; e.g. mavproxy.py --master tcp:127.0.0.1:{AP_TCP_BASE})")
+    gcs.add_argument("--gcs-rate", type=_rate, action="append", default=[], metavar="NAME=HZ",
+                     help="a GCS-link stream's rate instead of the persona's default (PX4's normal mode; "
+                          "ArduPilot: HEARTBEAT only), e.g. PX4 SITL's px4-rc.mavlink LOCAL_POSITION_NED=50; repeatable")
     return p
 
 
@@ -210,7 +213,7 @@ def config_from_args(argv=None) -> SimConfig:
                          listen_base=a.listen_port, target_base=a.target_port, wind_enu=a.wind, gust_std=a.gust,
                          gps_noise=a.gps_noise, rates_hz=tuple(a.rate), motor_faults=tuple(a.motor_fail),
                          params=tuple(a.param), seed=a.seed, gcs_link=not a.no_gcs_link, gcs_port=a.gcs_port,
-                         gcs_local_base=a.gcs_local_port, tcp_base=a.tcp_port)
+                         gcs_local_base=a.gcs_local_port, tcp_base=a.tcp_port, gcs_rates_hz=tuple(a.gcs_rate))
     except ValueError as e:
         field, _, why = str(e).partition(": ")
         p.error(f"argument {_OPTION_OF_FIELD.get(field, field)}: {why}")

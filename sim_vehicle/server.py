@@ -28,7 +28,7 @@ from sim_vehicle.controller import CascadedController, ControllerGains, FlightLi
 from sim_vehicle.endpoint import Endpoint, Link, TcpLink
 from sim_vehicle.personas import PERSONAS, make_persona
 from sim_vehicle.physics import QuadFleet, Wind
-from sim_vehicle.streams import STREAM_NAMES
+from sim_vehicle.streams import STREAM_NAMES, StreamSet
 
 MAX_LAG_S = 0.25          # wall seconds behind schedule before the clock is re-based
 
@@ -64,6 +64,7 @@ class SimConfig:
     gcs_port: int = GCS_PORT
     gcs_local_base: int = PX4_GCS_LOCAL_BASE
     tcp_base: int = AP_TCP_BASE
+    gcs_rates_hz: tuple[tuple[str, float], ...] = ()   # over the persona's GCS-link defaults
     # (vehicle index in this process, motor 1..4, sim time s, remaining thrust fraction 0..1)
     motor_faults: tuple[tuple[int, int, float, float], ...] = ()
     params: tuple[tuple[str, float], ...] = ()   # (NAME, value) set on every vehicle at start
@@ -124,11 +125,12 @@ class SimConfig:
             bad("gust_std", self.gust_std, "must be in [0, 10] m/s")
         if not 0 <= self.gps_noise <= 50:
             bad("gps_noise", self.gps_noise, "must be in [0, 50] m")
-        for name, hz in self.rates_hz:
-            if name not in STREAM_NAMES:
-                bad("rates_hz", name, f"is not a stream ({', '.join(STREAM_NAMES)})")
-            if not 0 <= hz <= self.physics_hz:
-                bad("rates_hz", (name, hz), f"rate must be in [0, {self.physics_hz:g}] Hz")
+        for field in ("rates_hz", "gcs_rates_hz"):
+            for name, hz in getattr(self, field):
+                if name not in STREAM_NAMES:
+                    bad(field, name, f"is not a stream ({', '.join(STREAM_NAMES)})")
+                if not 0 <= hz <= self.physics_hz:
+                    bad(field, (name, hz), f"rate must be in [0, {self.physics_hz:g}] Hz")
         for fault in self.motor_faults:
             if len(fault) != 4:
                 bad("motor_faults", fault, "must be VEHICLE,MOTOR,TIME[,HEALTH]")
@@ -252,8 +254,10 @@ class SimServer:
                 link = None
                 self.warnings.append(f"vehicle {c.instance + i}: no GCS link: {e}")
             self.gcs_links.append(link)
+        defaults = ap.persona.gcs_streams
+        defaults = StreamSet.of(defaults.name, dict(defaults.rates_hz, **dict(c.gcs_rates_hz)))
         # PX4 streams to the GCS port unasked; a TCP row streams once a client is connected
-        k = ap.add_link(ap.persona.gcs_streams, self._send_gcs, streaming=not tcp)
+        k = ap.add_link(defaults, self._send_gcs, streaming=not tcp)
         for i, link in enumerate(self.gcs_links):
             if link is None:
                 ap.streams[k].close(i)

@@ -28,10 +28,13 @@ ONBOARD_RATES_HZ = {
 STREAM_NAMES = tuple(ONBOARD_RATES_HZ)
 STREAM_IDS = {name: getattr(mav, "MAVLINK_MSG_ID_" + name) for name in STREAM_NAMES}
 # PX4's "normal" mode (its GCS link), configure_streams_to_default MAVLINK_MODE_NORMAL, for the
-# streams simulated here (HEARTBEAT is 1 Hz on every PX4 link).
+# streams simulated here (HEARTBEAT is 1 Hz on every PX4 link). GPS_RAW_INT 5 Hz as measured on
+# PX4 SITL (main 2024-06, ../shared/sitl; older releases: 1 Hz). PX4 SITL's px4-rc.mavlink also
+# raises LOCAL_POSITION_NED, GLOBAL_POSITION_INT, ATTITUDE and ATTITUDE_QUATERNION to 50 Hz on
+# that link; `sim-vehicle --gcs-rate NAME=50` does the same (about 5x the normal set's traffic).
 PX4_NORMAL_RATES_HZ = {
     "HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "EXTENDED_SYS_STATE": 1.0, "LOCAL_POSITION_NED": 1.0,
-    "ATTITUDE": 15.0, "ATTITUDE_QUATERNION": 10.0, "GLOBAL_POSITION_INT": 5.0, "GPS_RAW_INT": 1.0,
+    "ATTITUDE": 15.0, "ATTITUDE_QUATERNION": 10.0, "GLOBAL_POSITION_INT": 5.0, "GPS_RAW_INT": 5.0,
     "BATTERY_STATUS": 0.5, "HOME_POSITION": 0.5, "VFR_HUD": 4.0,
 }
 # ArduPilot: a serial port's SRn_* rates are 0 until a ground station asks; HEARTBEAT always goes.

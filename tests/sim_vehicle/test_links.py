@@ -65,10 +65,11 @@ def _assert_rates(counts, expected_hz, seconds, link):
 
 
 @pytest.fixture
-def px4():
+def px4(request):
     base = free_base_port(1)
     gcs_port = free_port()
-    config = SimConfig(persona="px4", base_port=base, gcs_link=True, gcs_local_base=free_port(), gcs_port=gcs_port)
+    config = SimConfig(persona="px4", base_port=base, gcs_link=True, gcs_local_base=free_port(), gcs_port=gcs_port,
+                       gcs_rates_hz=getattr(request, "param", ()))
     api = Client(f"udpin:127.0.0.1:{base}")
     gcs = Client(f"udpin:127.0.0.1:{gcs_port}")
     server = SimServer(config)
@@ -91,6 +92,16 @@ def test_px4_gcs_link_streams_the_normal_set_beside_the_api_links_onboard_set(px
     print("GCS link Hz", _rates(gcs.counts, 10.0), "API link Hz", _rates(api.counts, 10.0))
 
 
+@pytest.mark.parametrize("px4", [(("LOCAL_POSITION_NED", 50.0), ("ATTITUDE", 50.0))], indirect=True)
+def test_gcs_rate_raises_gcs_streams_as_px4_sitls_startup_script_does(px4):
+    server, api, gcs = px4
+    _fly(server, 1.0, (api, gcs))
+    api.reset(), gcs.reset()
+    _fly(server, 4.0, (api, gcs))
+    _assert_rates(gcs.counts, dict(PX4_NORMAL_RATES_HZ, LOCAL_POSITION_NED=50.0, ATTITUDE=50.0), 4.0, "GCS link")
+    _assert_rates(api.counts, ONBOARD_RATES_HZ, 4.0, "API link")
+
+
 def test_set_message_interval_changes_only_the_link_it_came_in_on(px4):
     server, api, gcs = px4
     _fly(server, 1.0, (api, gcs))      # the udpin clients learn where the vehicle sends from
@@ -104,7 +115,8 @@ def test_set_message_interval_changes_only_the_link_it_came_in_on(px4):
     assert acks == {"api": [mav.MAV_CMD_SET_MESSAGE_INTERVAL], "gcs": [mav.MAV_CMD_SET_MESSAGE_INTERVAL]}
     assert abs(gcs.counts.get("ATTITUDE", 0) - 20) <= 1.5, gcs.counts           # 2 Hz asked on the GCS link
     assert abs(api.counts.get("ATTITUDE", 0) - 500) <= 1.5, api.counts          # the API link keeps 50 Hz
-    assert api.counts.get("GPS_RAW_INT", 0) == 0 and abs(gcs.counts.get("GPS_RAW_INT", 0) - 10) <= 1.5
+    assert api.counts.get("GPS_RAW_INT", 0) == 0
+    assert abs(gcs.counts.get("GPS_RAW_INT", 0) - 10 * PX4_NORMAL_RATES_HZ["GPS_RAW_INT"]) <= 1.5
 
 
 def test_replies_go_to_the_requesting_link_and_statustext_to_every_link(px4):
