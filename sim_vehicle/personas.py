@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import common as mav
 
 from contracts.constants import px4_custom_mode, px4_split_custom_mode
 from sim_vehicle.params import ParamDef, ParamStore
+from sim_vehicle.streams import HEARTBEAT_ONLY_HZ, PX4_NORMAL_RATES_HZ, StreamSet
 
 
 class Mode(IntEnum):
@@ -158,6 +159,8 @@ class Persona(ABC):
                      x: int, y: int, z: float) -> tuple[int, tuple[float, float, float, float], int, int, float]:
         """An uploaded MAV_MISSION_TYPE_MISSION item as the autopilot stores it: (frame, params, x,
         y, z), frames without _INT (x, y: degE7 for global frames); raises MissionItemError."""
+    gcs_streams: StreamSet         # its ground-station link's default streams
+    gcs_over_tcp: bool             # that link: a TCP listener (ArduPilot SERIAL0), else UDP to the GCS port (PX4)
 
     def si(self, store: ParamStore, key: str) -> np.ndarray:
         entry = self.si_map[key]
@@ -364,6 +367,9 @@ class PX4(Persona):
         if kept is None:
             raise MissionItemError(mav.MAV_MISSION_UNSUPPORTED, f"command {command} unsupported")
         return _GLOBAL_FRAMES[frame], kept, x, y, z
+    # PX4 SITL's GCS mavlink instance (px4-rc.mavlink: -u 18570+i, normal mode, to 14550)
+    gcs_streams = StreamSet.of("px4 normal", PX4_NORMAL_RATES_HZ)
+    gcs_over_tcp = False
 
     def reposition_refusal(self, flags, mode):
         # Commander.cpp VEHICLE_CMD_DO_REPOSITION: only "change mode" (bit 0) is supported
@@ -554,6 +560,9 @@ class ArduPilot(Persona):
         if frame not in _AP_FRAMES:
             raise MissionItemError(mav.MAV_MISSION_UNSUPPORTED_FRAME, f"frame {frame} unsupported")
         return _AP_FRAMES[frame], kept, x, y, z
+    # SITL's SERIAL0 (tcp:5760+10*I): SR0_* are 0 until a ground station asks, HEARTBEAT always
+    gcs_streams = StreamSet.of("ardupilot serial0", HEARTBEAT_ONLY_HZ)
+    gcs_over_tcp = True
 
     def reposition_refusal(self, flags, mode):
         # GCS_MAVLink_Copter.cpp handle_command_int_do_reposition
