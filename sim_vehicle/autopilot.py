@@ -812,14 +812,14 @@ class Autopilot:
         """Telemetry values for the whole fleet, computed once per sim time and turned into lists."""
         f = self.fleet
         self._snap_t = self.t
-        pos = f.pos
+        pos, vel = f.pos_estimate(), f.vel_estimate()   # what its estimator believes, as an EKF reports
         if self.gps_noise_m > 0:
             pos = pos + self._rng.normal(0.0, self.gps_noise_m, pos.shape)
         lla = ned_offset_to_geodetic(*self.home_lla, self.spawn_ned + pos)
         eul = f.euler()
         s = {}
         s["pos"] = pos.tolist()
-        s["vel"] = f.vel.tolist()
+        s["vel"] = vel.tolist()
         s["eul"] = eul.tolist()
         s["omega"] = f.omega.tolist()
         s["quat"] = f.quat.tolist()
@@ -827,7 +827,7 @@ class Autopilot:
         s["lon"] = np.round(lla[:, 1] * 1e7).astype(np.int64).tolist()
         s["alt_mm"] = np.clip(np.round(lla[:, 2] * 1000), -2**31, 2**31 - 1).astype(np.int64).tolist()
         s["rel_mm"] = np.clip(np.round(-pos[:, 2] * 1000), -2**31, 2**31 - 1).astype(np.int64).tolist()
-        s["vcm"] = np.clip(np.round(f.vel * 100), -32767, 32767).astype(int).tolist()
+        s["vcm"] = np.clip(np.round(vel * 100), -32767, 32767).astype(int).tolist()
         gs = np.hypot(f.vel[:, 0], f.vel[:, 1])
         s["gs"] = gs.tolist()
         s["gs_cm"] = np.clip(np.round(gs * 100), 0, 65534).astype(int).tolist()

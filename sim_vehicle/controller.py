@@ -6,6 +6,9 @@ quaternion error) -> body-rate PID -> mixer with saturation -> motor commands.
 
 The hover thrust (MPC_THR_HOVER) is taken from the airframe, as a tuned PX4 has it. D terms
 act on measured acceleration / angular acceleration, not on the error (no setpoint kick).
+Position and velocity are the vehicle's estimates (QuadFleet.pos_estimate / vel_estimate), as an
+EKF's are what a real autopilot flies. With ControllerGains.shape_* set (ArduCopter), the position
+loop tracks a jerk-limited path to the setpoint (kernels._shape) instead of the setpoint itself.
 """
 from __future__ import annotations
 
@@ -51,12 +54,23 @@ class ControllerGains:
     rate_max: tuple[float, float, float] = (3.8, 3.8, 1.5)
     thrust_min: float = 0.08  # MPC_THR_MIN, fraction of full collective thrust
     thrust_max: float = 0.95  # MPC_THR_MAX
+    # ArduCopter's position-target shaping (kernels._shape): the loops track a path to the setpoint
+    # whose acceleration is bounded (WPNAV_ACCEL, WPNAV_ACCEL_Z, m/s^2) and changes at most at the
+    # jerk limit (PSC_JERK_XY, PSC_JERK_Z, m/s^3). 0 = none: the setpoint is tracked as given (PX4 offboard).
+    shape_acc_xy: float = 0.0
+    shape_jerk_xy: float = 0.0
+    shape_acc_z: float = 0.0
+    shape_jerk_z: float = 0.0
 
     def __post_init__(self) -> None:
         for name in self.__dataclass_fields__:
             value = np.asarray(getattr(self, name), dtype=float)
             if not np.all(np.isfinite(value)) or np.any(value < 0):
                 raise ValueError(f"ControllerGains.{name} must be finite and >= 0, got {getattr(self, name)!r}")
+        shaped = [self.shape_acc_xy > 0 and self.shape_jerk_xy > 0, self.shape_acc_z > 0 and self.shape_jerk_z > 0]
+        if any(shaped) and not all(shaped):
+            raise ValueError("ControllerGains shaping needs all of shape_acc_xy, shape_jerk_xy, shape_acc_z, "
+                             "shape_jerk_z > 0, or none")
         if not 0 <= self.thrust_min < self.thrust_max <= 1:
             raise ValueError(f"ControllerGains needs 0 <= thrust_min < thrust_max <= 1, got "
                              f"{self.thrust_min!r}, {self.thrust_max!r}")
@@ -183,6 +197,13 @@ class CascadedController:
         self._inertia = np.asarray(airframe.inertia_kgm2, dtype=float)
         self._t_max_total = 4 * airframe.max_thrust_per_motor_n  # N
         self._mix = np.linalg.inv(airframe.allocation)  # [T, tau] -> rotor thrusts
+        self._shaping = gains.shape_jerk_xy > 0
+        self._shape_acc_max = np.array([g.shape_acc_xy, g.shape_acc_z])
+        self._shape_jerk_max = np.array([g.shape_jerk_xy, g.shape_jerk_z])
+        # the shaped target path (position, velocity, acceleration), NED; restarted on the ground
+        self.shape_pos = np.zeros((n, 3))
+        self.shape_vel = np.zeros((n, 3))
+        self.shape_acc = np.zeros((n, 3))
         self.vel_int = np.zeros((n, 3))  # velocity-loop integrator, m/s^2
         self.rate_int = np.zeros((n, 3))  # rate-loop integrator, rad/s^2
         self._prev_omega = np.zeros((n, 3))  # last gyro reading, for the rate D term
@@ -204,7 +225,9 @@ class CascadedController:
         """One control step at sim time t; returns (n, 4) normalised motor commands in [0, 1].
 
         Per vehicle (sim_vehicle.kernels.controller_step, compiled):
-        position P with velocity feed-forward per axis (a stamped setpoint carried along its
+        [with shaping: the setpoint replaced by the next point of a path to it whose acceleration
+        and jerk are bounded, horizontally by norm, with that path's velocity and acceleration as
+        feed-forward] -> position P with velocity feed-forward per axis (a stamped setpoint carried along its
         feed-forward for its age, at most STAMP_AGE_MAX_S) -> velocity setpoint clipped to the
         limits (horizontal by norm, vertical per direction) -> velocity PID with drag feed-forward
         (an axis with only acceleration given skips it) -> thrust vector with vertical priority,
@@ -225,10 +248,11 @@ class CascadedController:
         cmd = np.empty((self.n, 4))
         c = np.ascontiguousarray
         controller_step(
-            dt, t, fleet.pos, fleet.vel, fleet.acc, fleet.quat, fleet.omega, fleet.on_ground,
+            dt, t, fleet.pos_estimate(), fleet.vel_estimate(), fleet.acc, fleet.quat, fleet.omega, fleet.on_ground,
             c(sp.pos), c(sp.vel), c(sp.acc), c(sp.yaw), c(sp.yaw_rate), c(sp.stamp) if has_stamp else self._no_stamp,
             has_stamp, STAMP_AGE_MAX_S,
             xy_vel_max, z_vel_max_up, z_vel_max_dn, tilt_max,
+            self._shaping, self._shape_acc_max, self._shape_jerk_max, self.shape_pos, self.shape_vel, self.shape_acc,
             self._kp_pos, self._kp_vel, self._ki_vel, self._kd_vel, self._drag_ff, float(g.vel_i_max),
             self._yaw_weight, self._att_gain, self._rate_p, self._rate_i, self._rate_d, self._rate_max,
             float(g.rate_i_max), self._inertia, float(self.airframe.mass_kg),

@@ -100,10 +100,54 @@ def physics_step(cmd, pos, vel, quat, omega, motor, health, air_vel, acc, on_gro
         acc[i, :] = a
 
 
+@njit(cache=True, inline="always")
+def _sqrt_gain(mag, p, second_ord_lim, dt):
+    """ArduPilot's sqrt_controller as a gain on an error of size `mag`: P near the target,
+    sqrt(2 a |err|) beyond the linear zone (so the correction can be stopped within the limit),
+    never more than the whole error in one dt."""
+    lin = second_ord_lim / (p * p)
+    out = p * mag if mag <= lin else math.sqrt(2.0 * second_ord_lim * (mag - 0.5 * lin))
+    return min(out, mag / dt) / mag if mag > 0.0 else 0.0
+
+
+@njit(cache=True, inline="always")
+def _clip_norm(x, y, lim):
+    m = math.hypot(x, y)
+    return (x, y) if m <= lim else (x * lim / m, y * lim / m)
+
+
+@njit(cache=True)
+def _shape(i, ax, m, p_in, v_in, a_in, pos_given, sp, sv, sa, acc_max, jerk_max, v_max, dt):
+    """One step of ArduPilot's shape_pos_vel_accel(_xy) on axes ax[:m] (x, y together: their
+    limits on the norm, as AC_PosControl's; or z alone): the shaped target (sp, sv, sa)[i] moves
+    towards the input position (plus velocity feed-forward, or velocity alone) with its
+    acceleration bounded by acc_max and changing at most at jerk_max. KPv = jerk / (2 accel) and
+    KPa = jerk / accel are AC_PosControl's time constants."""
+    kpv, kpa = 0.5 * jerk_max / acc_max, jerk_max / acc_max
+    e0 = p_in[ax[0]] - sp[i, ax[0]] if pos_given else 0.0
+    e1 = (p_in[ax[1]] - sp[i, ax[1]] if pos_given else 0.0) if m == 2 else 0.0
+    g = _sqrt_gain(math.hypot(e0, e1), kpv, acc_max, dt)
+    vt0, vt1 = v_in[ax[0]] + g * e0, (v_in[ax[1]] + g * e1) if m == 2 else 0.0
+    if m == 2:
+        vt0, vt1 = _clip_norm(vt0, vt1, v_max[0])
+    else:
+        vt0 = min(max(vt0, -v_max[0]), v_max[1])
+    d0, d1 = vt0 - sv[i, ax[0]], (vt1 - sv[i, ax[1]]) if m == 2 else 0.0
+    g = _sqrt_gain(math.hypot(d0, d1), kpa, jerk_max, dt)
+    at0, at1 = _clip_norm(g * d0 + a_in[ax[0]], (g * d1 + a_in[ax[1]]) if m == 2 else 0.0, acc_max)
+    j0, j1 = _clip_norm(at0 - sa[i, ax[0]], (at1 - sa[i, ax[1]]) if m == 2 else 0.0, jerk_max * dt)
+    for c in range(m):
+        k = ax[c]
+        sa[i, k] += j0 if c == 0 else j1
+        sp[i, k] += sv[i, k] * dt + 0.5 * sa[i, k] * dt * dt
+        sv[i, k] += sa[i, k] * dt
+
+
 @njit(cache=True)
 def controller_step(dt, t, pos, vel, acc, quat, omega, on_ground,
                     sp_pos, sp_vel, sp_acc, sp_yaw, sp_yaw_rate, stamp, has_stamp, stamp_age_max,
                     xy_vel_max, z_vel_max_up, z_vel_max_dn, tilt_max,
+                    shaping, shape_acc_max, shape_jerk_max, shape_pos, shape_vel, shape_acc,
                     kp_pos, kp_vel, ki_vel, kd_vel, drag_ff, vel_i_max,
                     yaw_weight, att_gain, rate_p, rate_i, rate_d, rate_max, rate_i_max,
                     inertia, mass, t_min, t_max, mix, f_max,
@@ -115,6 +159,10 @@ def controller_step(dt, t, pos, vel, acc, quat, omega, on_ground,
     acc_sp = np.empty(3)
     vel_err = np.empty(3)
     vel_ctrl = np.empty(3, dtype=np.bool_)
+    p_in, v_in, a_in = np.empty(3), np.empty(3), np.empty(3)
+    pos_given, vel_given = np.empty(3, dtype=np.bool_), np.empty(3, dtype=np.bool_)
+    xy_axes, z_axis = np.array([0, 1]), np.array([2, 2])
+    lim = np.empty(2)
     rate_err = np.empty(3)
     torque = np.empty(3)
     thr = np.empty(4)
@@ -132,9 +180,27 @@ def controller_step(dt, t, pos, vel, acc, quat, omega, on_ground,
             if has_stamp:   # its age capped at stamp_age_max: a stale stream cannot run the target away
                 psp, vc = _carry(psp, vff, aff, t - stamp[i], stamp_age_max)
                 vff = vc if vg else 0.0
-            vel_sp[k] = kp_pos[k] * (psp - pos[i, k]) + vff if pg else vff
-            vel_ctrl[k] = pg or vg or not ag
-            acc_sp[k] = aff   # the velocity-loop part is added below, once vel_sp is clipped
+            p_in[k], v_in[k], a_in[k] = psp, vff, aff
+            pos_given[k], vel_given[k], vel_ctrl[k] = pg, vg, pg or vg or not ag
+        if shaping:
+            # ArduCopter: the loops track a jerk-limited path to the setpoint, not the setpoint
+            if not airborne:   # the path starts where the vehicle is (its pos_control init on takeoff)
+                for k in range(3):
+                    shape_pos[i, k], shape_vel[i, k], shape_acc[i, k] = pos[i, k], vel[i, k], 0.0
+            for grp in range(2):
+                ax, m = (xy_axes, 2) if grp == 0 else (z_axis, 1)
+                if not (pos_given[ax[0]] or vel_given[ax[0]]):
+                    continue
+                lim[0], lim[1] = (xy_vel_max[i], xy_vel_max[i]) if grp == 0 else (z_vel_max_up[i], z_vel_max_dn[i])
+                _shape(i, ax, m, p_in, v_in, a_in, pos_given[ax[0]], shape_pos, shape_vel, shape_acc,
+                       shape_acc_max[grp], shape_jerk_max[grp], lim, dt)
+                for c in range(m):   # a velocity-only setpoint flies the path it integrates to
+                    k = ax[c]
+                    p_in[k], v_in[k], a_in[k] = shape_pos[i, k], shape_vel[i, k], shape_acc[i, k]
+                    pos_given[k] = True
+        for k in range(3):
+            vel_sp[k] = kp_pos[k] * (p_in[k] - pos[i, k]) + v_in[k] if pos_given[k] else v_in[k]
+            acc_sp[k] = a_in[k]   # the velocity-loop part is added below, once vel_sp is clipped
         # clip to the limits: horizontal by norm (direction kept), vertical per direction
         scale = min(1.0, xy_vel_max[i] / max(math.hypot(vel_sp[0], vel_sp[1]), 1e-12))
         vel_sp[0] *= scale

@@ -42,6 +42,43 @@ class Wind:
             raise ValueError(f"Wind.gust_time_constant_s must be finite and > 0, got {self.gust_time_constant_s!r}")
 
 
+@dataclass(frozen=True)
+class EstimatorError:
+    """Error of the vehicle's own state estimate (what it believes minus the truth), as first-order
+    Gauss-Markov processes per axis stepped at `update_hz` (a GNSS-fused estimate moves at its
+    fusion rate): position with `time_constant_s`, velocity with `vel_time_constant_s`, the two
+    independent as EKF2's are nearly (its velocity and position corrections come from separate
+    GNSS measurements). The controller flies the estimate and telemetry reports it, as an EKF's; the
+    physics is unaffected. Zero std (the default): the estimate is the truth.
+
+    Deterministic in (seed, vehicle index, update number), like the gusts.
+    """
+    horiz_std_m: float = 0.0        # stationary standard deviation of the north and east errors
+    vert_std_m: float = 0.0         # of the down error
+    time_constant_s: float = 5.0    # correlation time of the position error
+    vel_std_mps: float = 0.0        # of each velocity-error axis
+    vel_time_constant_s: float = 1.0
+    update_hz: float = 10.0
+
+    def __post_init__(self) -> None:
+        for name in ("horiz_std_m", "vert_std_m", "vel_std_mps"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"EstimatorError.{name} must be finite and >= 0, got {v!r}")
+        for name in ("time_constant_s", "vel_time_constant_s", "update_hz"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"EstimatorError.{name} must be finite and > 0, got {v!r}")
+
+    @property
+    def active(self) -> bool:
+        return self.horiz_std_m > 0 or self.vert_std_m > 0 or self.vel_std_mps > 0
+
+
+# Key the estimator's noises apart from the gusts' (same seed, different streams).
+_ESTIMATOR_STREAM, _ESTIMATOR_VEL_STREAM = 0x45535449, 0x45535456
+
+
 def _splitmix64(x: np.ndarray) -> np.ndarray:
     """Counter-based hash (uint64 arrays, wrapping arithmetic): stateless, vectorised randomness."""
     x = x + _U64(0x9E3779B97F4A7C15)
@@ -108,7 +145,7 @@ class QuadFleet:
     """
 
     def __init__(self, n: int, airframe: Airframe = DEFAULT_AIRFRAME, dt: float = 1 / 250,
-                 wind: Wind = Wind(), seed: int = 0) -> None:
+                 wind: Wind = Wind(), seed: int = 0, estimator: EstimatorError = EstimatorError()) -> None:
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"QuadFleet n must be a positive integer, got {n!r}")
         if not (np.isfinite(dt) and 0 < dt <= 0.02):
@@ -139,6 +176,22 @@ class QuadFleet:
         self._lag = 1.0 - np.exp(-self.dt / airframe.motor_time_constant_s)
         self._gust_phi = np.exp(-self.dt / wind.gust_time_constant_s)
         self._vehicle_ids = np.arange(n)
+        self.estimator = estimator
+        self.est_err = np.zeros((n, 3))       # position estimate minus true position, NED m
+        self.est_vel_err = np.zeros((n, 3))   # velocity estimate minus true velocity, NED m/s
+        self._est_every = max(1, round(1.0 / (estimator.update_hz * self.dt)))
+        est_dt = self._est_every * self.dt
+        self._est_phi = np.exp(-est_dt / estimator.time_constant_s)
+        self._est_vel_phi = np.exp(-est_dt / estimator.vel_time_constant_s)
+        self._est_std = np.array([estimator.horiz_std_m, estimator.horiz_std_m, estimator.vert_std_m])
+
+    def pos_estimate(self) -> np.ndarray:
+        """(n, 3) where each vehicle believes it is (NED): the truth plus its estimator's error."""
+        return self.pos + self.est_err if self.estimator.active else self.pos
+
+    def vel_estimate(self) -> np.ndarray:
+        """(n, 3) the velocity each vehicle believes it has (NED)."""
+        return self.vel + self.est_vel_err if self.estimator.active else self.vel
 
     @property
     def air_velocity_ned(self) -> np.ndarray:
@@ -183,6 +236,14 @@ class QuadFleet:
             noise = _normal_noise(self.seed, self._vehicle_ids, self.step_count)
             self.gust_ned *= self._gust_phi
             self.gust_ned += self.wind.gust_std_mps * np.sqrt(1 - self._gust_phi ** 2) * noise
+        if self.estimator.active and self.step_count % self._est_every == 0:
+            k = self.step_count // self._est_every
+            self.est_err *= self._est_phi
+            self.est_err += self._est_std * np.sqrt(1 - self._est_phi ** 2) * _normal_noise(
+                self.seed ^ _ESTIMATOR_STREAM, self._vehicle_ids, k)
+            self.est_vel_err *= self._est_vel_phi
+            self.est_vel_err += self.estimator.vel_std_mps * np.sqrt(1 - self._est_vel_phi ** 2) * _normal_noise(
+                self.seed ^ _ESTIMATOR_VEL_STREAM, self._vehicle_ids, k)
         af = self.airframe
         physics_step(np.ascontiguousarray(cmd), self.pos, self.vel, self.quat, self.omega, self.motor,
                      self.motor_health, self.air_velocity_ned, self.acc, self.on_ground,
