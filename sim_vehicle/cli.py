@@ -13,6 +13,7 @@ import stat
 import sys
 
 from contracts.constants import PX4_BASE_PORT, PX4_LISTEN_OFFSET, PX4_SITL_HOME
+from sim_vehicle.models import MODELS
 from sim_vehicle.personas import PERSONAS
 from sim_vehicle.server import SimConfig, SimServer
 
@@ -121,7 +122,8 @@ _OPTION_OF_FIELD = {"count": "--count", "persona": "--persona", "base_port": "--
                     "gcs_sysid": "--gcs-sysid", "listen_base": "--listen-port", "target_base": "--target-port",
                     "listen_addr": "--listen-addr", "target_addr": "--target-addr",
                     "wind_enu": "--wind", "gust_std": "--gust", "gps_noise": "--gps-noise", "rates_hz": "--rate",
-                    "motor_faults": "--motor-fail", "params": "--param", "seed": "--seed"}
+                    "motor_faults": "--motor-fail", "params": "--param", "seed": "--seed",
+                    "airframe": "--airframe"}
 
 
 def _motor_fault(text: str) -> tuple[int, int, float, float]:
@@ -138,6 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="sim-vehicle", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--count", type=_int_range(1, 1000), default=1, help="number of vehicles (default 1)")
     p.add_argument("--persona", choices=sorted(PERSONAS), default="px4", help="autopilot to emulate (default px4)")
+    p.add_argument("--airframe", choices=list(MODELS), default=None,
+                   help="vehicle model: airframe, controller tuning and estimator error (default: the persona's "
+                        "real SITL, px4-sih or arducopter-sitl; ideal: stiff, drag-compensated, exact estimate)")
     p.add_argument("--base-port", type=_int_range(1, 65535), default=PX4_BASE_PORT,
                    help=f"vehicle i sends to BASE+K+i and listens on BASE+{PX4_LISTEN_OFFSET}+K+i"
                         f" (default {PX4_BASE_PORT})")
@@ -197,7 +202,7 @@ def config_from_args(argv=None) -> SimConfig:
                          gcs_sysid=a.gcs_sysid, listen_addr=a.listen_addr, target_addr=a.target_addr,
                          listen_base=a.listen_port, target_base=a.target_port, wind_enu=a.wind, gust_std=a.gust,
                          gps_noise=a.gps_noise, rates_hz=tuple(a.rate), motor_faults=tuple(a.motor_fail),
-                         params=tuple(a.param), seed=a.seed)
+                         params=tuple(a.param), seed=a.seed, airframe=a.airframe)
     except ValueError as e:
         field, _, why = str(e).partition(": ")
         p.error(f"argument {_OPTION_OF_FIELD.get(field, field)}: {why}")
@@ -217,7 +222,8 @@ def main(argv=None) -> int:
         ta, tp = config.target(i)
         print(f"vehicle {config.instance + i}: sysid {config.sysid(i)} {config.persona} "
               f"sends to {ta}:{tp} listens on {la}:{lp}")
-    print(f"sim-vehicle ready: {config.count} vehicle(s), speedup {config.speedup:g}", flush=True)
+    print(f"sim-vehicle ready: {config.count} vehicle(s), speedup {config.speedup:g}, airframe {config.airframe_name}",
+          flush=True)
     try:
         server.run()
     finally:

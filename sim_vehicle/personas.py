@@ -116,6 +116,7 @@ class Persona(ABC):
     reposition_mode: Mode          # where MAV_CMD_DO_REPOSITION flies
     guided_mission_item: bool      # a MISSION_ITEM(_INT) with current = 2 is a GUIDED destination (ArduPilot)
     sysid_param: str
+    default_airframe: str          # the sim_vehicle.models model calibrated on this autopilot's real SITL
 
     def si(self, store: ParamStore, key: str) -> np.ndarray:
         entry = self.si_map[key]
@@ -237,7 +238,7 @@ class PX4(Persona):
         _p("MPC_XY_CRUISE", "f", 5.0, 3.0, 20.0, "m/s", "horizontal speed in auto modes (reposition)"),
         _p("MPC_Z_VEL_MAX_UP", "f", 3.0, 0.5, 8.0, "m/s", "max climb rate"),
         _p("MPC_Z_VEL_MAX_DN", "f", 1.5, 0.5, 4.0, "m/s", "max descent rate"),
-        _p("MPC_TILTMAX_AIR", "f", 20.0, 5.0, 89.0, "deg", "max tilt in air (~0.35 rad)"),
+        _p("MPC_TILTMAX_AIR", "f", 45.0, 20.0, 89.0, "deg", "max tilt in air"),
         _p("COM_OF_LOSS_T", "f", 1.0, 0.0, 60.0, "s", "offboard setpoint loss timeout"),
         _p("COM_OBL_RC_ACT", "i", 0, 0, 7, "", "offboard loss action: 0-2,5 hold, 3 return, 4 land, 6 terminate, 7 disarm"),
         _p("COM_DISARM_LAND", "f", 2.0, -1.0, 20.0, "s", "auto-disarm delay after landing (<0 off)"),
@@ -292,6 +293,7 @@ class PX4(Persona):
     def reposition_alt_ref(self, frame):
         return "amsl"   # navigator_main.cpp takes param7 as AMSL whatever the frame
     sysid_param = "MAV_SYS_ID"
+    default_airframe = "px4-sih"
 
     def decode_type_mask(self, mask, frame):
         # mavlink_receiver.cpp handle_message_set_position_target_local_ned: in LOCAL_NED every
@@ -389,7 +391,7 @@ class ArduPilot(Persona):
         _p("LAND_SPEED", "f", 50.0, 30.0, 200.0, "cm/s", "final landing descent rate"),
         _p("LAND_SPEED_HIGH", "f", 0.0, 0.0, 2500.0, "cm/s", "landing descent rate above LAND_ALT_LOW (0: WPNAV_SPEED_DN)"),
         _p("LAND_ALT_LOW", "f", 1000.0, 100.0, 10000.0, "cm", "below it landing descends at LAND_SPEED"),
-        _p("ANGLE_MAX", "i", 2000, 1000, 8000, "cdeg", "max lean angle (~0.35 rad)"),
+        _p("ANGLE_MAX", "i", 3000, 1000, 8000, "cdeg", "max lean angle"),
         _p("GUID_TIMEOUT", "f", 3.0, 0.1, 5.0, "s", "GUIDED velocity/acceleration target timeout"),
         _p("RTL_ALT", "f", 1500.0, 0.0, 30000.0, "cm", "return altitude"),
         _p("DISARM_DELAY", "i", 10, 0, 127, "s", "auto-disarm delay when landed (0 off)"),
@@ -444,6 +446,7 @@ class ArduPilot(Persona):
         # a COMMAND_LONG location is taken as MAV_FRAME_GLOBAL (GCS_Common.cpp try_command_long_as_command_int)
         return "amsl" if frame is None else self.global_alt_ref(frame, SetpointUse(_ALL, _NONE, _NONE, False, False))
     sysid_param = "SYSID_THISMAV"
+    default_airframe = "arducopter-sitl"
 
     def decode_type_mask(self, mask, frame):
         # GCS_Mavlink.cpp handle_message_set_position_target_local_ned / _global_int: a group is

@@ -21,10 +21,10 @@ import numpy as np
 
 from contracts.constants import PX4_BASE_PORT, PX4_LISTEN_OFFSET, PX4_SITL_HOME
 from contracts.frames import enu_to_ned
-from sim_vehicle.airframe import DEFAULT_AIRFRAME, Airframe
 from sim_vehicle.autopilot import STREAM_NAMES, Autopilot
 from sim_vehicle.controller import CascadedController, ControllerGains, FlightLimits
 from sim_vehicle.endpoint import Endpoint
+from sim_vehicle.models import MODELS, persona_model
 from sim_vehicle.personas import PERSONAS, make_persona
 from sim_vehicle.physics import QuadFleet, Wind
 
@@ -61,6 +61,7 @@ class SimConfig:
     physics_hz: float = 250.0
     autopilot_hz: float = 50.0
     seed: int = 0
+    airframe: str | None = None   # a sim_vehicle.models name; None: the persona's calibrated one
 
     def __post_init__(self):
         def bad(name, value, why):
@@ -69,6 +70,8 @@ class SimConfig:
             bad("count", self.count, "must be an integer in 1..1000")
         if self.persona not in PERSONAS:
             bad("persona", self.persona, f"must be one of {', '.join(PERSONAS)}")
+        if self.airframe is not None and self.airframe not in MODELS:
+            bad("airframe", self.airframe, f"must be one of {', '.join(MODELS)}")
         if not isinstance(self.instance, int) or not 0 <= self.instance or self.instance + self.count > 250:
             bad("instance", self.instance, "must be >= 0 with instance + count <= 250 (system ids 1..250)")
         for name in ("listen_addr", "target_addr"):
@@ -132,6 +135,10 @@ class SimConfig:
         if not (1 <= self.autopilot_hz <= self.physics_hz):
             bad("autopilot_hz", self.autopilot_hz, "must be in [1, physics_hz]")
 
+    @property
+    def airframe_name(self) -> str:
+        return self.airframe if self.airframe is not None else PERSONAS[self.persona].default_airframe
+
     def sysid(self, i: int) -> int:
         return self.instance + i + 1
 
@@ -166,17 +173,17 @@ class LoopStats:
 class SimServer:
     """N vehicles: physics + controller + autopilot + one UDP endpoint each."""
 
-    def __init__(self, config: SimConfig, airframe: Airframe = DEFAULT_AIRFRAME,
-                 send: Callable[[int, object], None] | None = None):
+    def __init__(self, config: SimConfig, send: Callable[[int, object], None] | None = None):
         """With `send` given, no sockets are opened: vehicle i's messages go to send(i, msg) and
         input is fed with `autopilot.handle(i, msg)` (in-process use and tests)."""
         self.config = c = config
         n = c.count
         spawn_ned = enu_to_ned(c.spawn_enu_array())
         wind = Wind(mean_ned_mps=tuple(enu_to_ned(np.asarray(c.wind_enu, dtype=float)).tolist()), gust_std_mps=c.gust_std)
-        self.fleet = QuadFleet(n, airframe, dt=1.0 / c.physics_hz, wind=wind, seed=c.seed)
+        m = persona_model(make_persona(c.persona), c.airframe)
+        self.fleet = QuadFleet(n, m.airframe, dt=1.0 / c.physics_hz, wind=wind, seed=c.seed, estimator=m.estimator)
         self.limits = FlightLimits.default(n)
-        self.controller = CascadedController(n, airframe, ControllerGains(), self.limits)
+        self.controller = CascadedController(n, m.airframe, m.gains, self.limits)
         self.endpoints: list[Endpoint] = []
         self._selector = selectors.DefaultSelector()
         if send is None:
@@ -193,6 +200,11 @@ class SimServer:
                                    np.array([c.sysid(i) for i in range(n)]), c.home, spawn_ned,
                                    send, gcs_sysid=c.gcs_sysid, rates_hz=dict(c.rates_hz),
                                    gps_noise_m=c.gps_noise, seed=c.seed)
+        persona = self.autopilot.persona
+        for key, value in m.param_defaults:   # the model's own defaults, before the user's --param
+            name, factor = persona.si_map[key]
+            for i in range(n):
+                self.autopilot.params.set(i, name, round(value / factor, 6))
         for name, value in c.params:      # like PX4 SITL's `param set` in its startup script
             for i in range(n):
                 self.autopilot.params.set(i, name, value)

@@ -1,0 +1,91 @@
+"""Vehicle models: an airframe, the controller's gains and the estimator's error, by name.
+
+`sim-vehicle --airframe NAME` picks one; without it each persona flies the model calibrated on its
+real SITL (Persona.default_airframe), measured with tests/data/record_sitl_traces.py:
+
+- `px4-sih`: PX4 SIH's quad X (SIH_* parameters: 1 kg, 5 N per rotor, 0.2 m arms, SIH_KDV 1 N s/m
+  linear drag, 0.05 s rotor lag) under stock mc_pos_control gains (MPC_XY_P 0.95, MPC_XY_VEL_*_ACC
+  1.8 / 0.4 / 0.2, MPC_Z_P 1, MPC_Z_VEL_*_ACC 4 / 2 / 0) with no drag feed-forward, and EKF2's
+  position error (GNSS noise through the filter: the estimate wanders tenths of a metre in hover).
+- `arducopter-sitl`: ArduCopter SITL's built-in `+` quad under its position controller, which first
+  shapes the target into a jerk- and acceleration-limited path (PSC_JERK_XY, WPNAV_ACCEL; the sqrt
+  controller's linear zone) and tracks that with PSC_POSXY_P 1 / PSC_VELXY_P 2, I 1, with velocity
+  and acceleration feed-forward along the shaped path.
+- `ideal`: the stiff, drag-compensating tuning this simulator had before (a 2 m step rises in
+  0.84 s without overshoot, hover within millimetres): for testing the coordinator on vehicles that
+  do what they are told.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from sim_vehicle.airframe import DEFAULT_AIRFRAME, Airframe
+from sim_vehicle.controller import ControllerGains
+from sim_vehicle.personas import Persona
+from sim_vehicle.physics import EstimatorError
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    airframe: Airframe
+    gains: ControllerGains
+    estimator: EstimatorError = EstimatorError()
+    # Persona parameters this model starts with instead of the autopilot's defaults, by the
+    # persona's SI key (Persona.si_map) and in SI units; `--param` still overrides them.
+    param_defaults: tuple[tuple[str, float], ...] = ()
+
+
+# The tilt limit it always flew with (20 degrees, the stock defaults are PX4's 45 and ArduCopter's 30).
+IDEAL = VehicleModel(DEFAULT_AIRFRAME, ControllerGains(), param_defaults=(("tilt_max", 0.3490658503988659),))
+
+PX4_SIH = VehicleModel(
+    Airframe(mass_kg=1.0, inertia_kgm2=(0.025, 0.025, 0.030),   # SIH_MASS, SIH_IXX/IYY/IZZ
+             arm_length_m=0.2 * 2 ** 0.5,                        # SIH_L_ROLL / SIH_L_PITCH 0.2 m per axis
+             max_thrust_per_motor_n=5.0,                         # SIH_T_MAX
+             torque_per_thrust_m=0.1 / 5.0,                      # SIH_Q_MAX / SIH_T_MAX
+             motor_time_constant_s=0.05,                         # SIH_T_TAU
+             drag_coeff_n_s_per_m=(1.0, 1.0, 1.0)),              # SIH_KDV
+    ControllerGains(pos_p_xy=0.95, pos_p_z=1.0, vel_p_xy=1.8, vel_i_xy=0.4, vel_d_xy=0.2,
+                    vel_p_z=4.0, vel_i_z=2.0, vel_d_z=0.0, drag_ff=0.0,
+                    att_p=(6.5, 6.5, 2.8), rate_max=(3.84, 3.84, 3.49),
+                    thrust_min=0.12, thrust_max=1.0),
+    EstimatorError(horiz_std_m=0.2, vert_std_m=0.05, time_constant_s=3.0),
+)
+
+ARDUCOPTER_SITL = VehicleModel(
+    DEFAULT_AIRFRAME,
+    # PSC_POSXY_P 1, PSC_VELXY_P 2, PSC_POSZ_P 1, PSC_VELZ_P 5 as they are; the velocity I and D
+    # are fitted (its PID's D on the filtered error, its z integrator in the acceleration loop,
+    # are not this controller's structure): I 0.5 and D 0.18 give its 2 m step's 6 % overshoot
+    # (PSC_VELXY_I 1, D 0.25 here give 8.5 %). Path limits: WPNAV_ACCEL 2.5 m/s^2, PSC_JERK_XY
+    # 5 m/s^3; vertically GUIDED takes PILOT_ACCEL_Z 2.5 m/s^2 and PSC_JERK_Z 5 m/s^3.
+    ControllerGains(pos_p_xy=1.0, pos_p_z=1.0, vel_p_xy=2.0, vel_i_xy=0.5, vel_d_xy=0.18, vel_p_z=5.0,
+                    vel_i_z=0.0, drag_ff=0.0,
+                    shape_acc_xy=2.5, shape_jerk_xy=5.0, shape_acc_z=2.5, shape_jerk_z=5.0),
+    # EKF3 on SITL's GPS: millimetres of wander in hover (3.7 cm at most measured)
+    EstimatorError(horiz_std_m=0.004, vert_std_m=0.003, time_constant_s=1.0),
+)
+
+MODELS: dict[str, VehicleModel] = {"px4-sih": PX4_SIH, "arducopter-sitl": ARDUCOPTER_SITL, "ideal": IDEAL}
+
+
+def persona_model(persona: Persona, airframe: str | None = None) -> VehicleModel:
+    """The named model, or with None (or "auto") the one calibrated on the persona's real SITL."""
+    return model(persona.default_airframe if airframe in (None, "auto") else airframe)
+
+
+def start_value(persona: Persona, m: VehicleModel, key: str) -> float:
+    """The SI value (Persona.si_map key) a vehicle of model m starts with: the model's own default,
+    else the persona's parameter default."""
+    given = dict(m.param_defaults)
+    if key in given:
+        return given[key]
+    name, factor = persona.si_map[key]
+    return next(d.default for d in persona.params if d.name == name) * factor
+
+
+def model(name: str) -> VehicleModel:
+    try:
+        return MODELS[name]
+    except KeyError:
+        raise ValueError(f"airframe must be one of {', '.join(MODELS)}, got {name!r}") from None
