@@ -15,13 +15,15 @@ from mission.app.runner import fly_mission
 from mission.config.load import load_scenario
 from mission.method.metrics import compute_metrics
 from mission.method.registry import make_controller
+from simproc import IDEAL
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
 def scenario(name: str, **extra):
-    """A shipped config as is (its parameter set), plus test overrides."""
-    return load_scenario(CONFIGS / f"{name}.yaml", extra or None)
+    """A shipped config as is (its parameter set), plus test overrides, flown on the ideal airframe
+    (these tests check the coordinator, see simproc.IDEAL) unless an override names another."""
+    return load_scenario(CONFIGS / f"{name}.yaml", {"sim.airframe": IDEAL, **extra})
 
 
 class SilentAfter(InProcessFleet):

@@ -39,6 +39,10 @@ REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
 TRIANGLE = str(CONFIGS / "triangle.yaml")
 TRIANGLE_SLOTS = ("0,4,0", "4,4,0", "4,0,0")      # triangle.yaml's vehicles.spawn (ENU)
+# The integration tests check the coordinator, the links and the autopilot logic on vehicles that
+# do what they are told: `formation run` and sim-vehicle are started with this airframe unless a
+# test asks for another (tests/sim_vehicle/test_calibration.py flies the calibrated ones).
+IDEAL = "ideal"
 
 
 def formation(*args, timeout: float = 240.0, plots: bool = False) -> subprocess.CompletedProcess:
@@ -74,6 +78,8 @@ def formation_popen(*args, merge_stderr: bool = True, plots: bool = False) -> su
     A run or fly writes no PNG plots unless asked (matplotlib costs ~6 s of CPU per flight)."""
     if args and args[0] in ("run", "fly") and not plots:
         args = (*args, "--no-plots")
+    if args and args[0] == "run" and "--airframe" not in args:
+        args = (*args, "--airframe", IDEAL)
     return subprocess.Popen([sys.executable, "-m", "mission.app.cli", *map(str, args)], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT if merge_stderr else subprocess.PIPE,
                             text=True)
@@ -169,12 +175,15 @@ def _drain(proc: subprocess.Popen, output: list[str]) -> None:
 
 
 @contextlib.contextmanager
-def start_sim(count: int = 1, persona: str = "px4", speedup: float = 5.0, extra=()):
-    """Run sim-vehicle until the with-block ends (killed on exit, also on failure)."""
+def start_sim(count: int = 1, persona: str = "px4", speedup: float = 5.0, extra=(), airframe: str | None = IDEAL):
+    """Run sim-vehicle until the with-block ends (killed on exit, also on failure). The tests fly
+    `--airframe ideal` unless they ask for another (None: the persona's calibrated default)."""
     for attempt in range(3):   # another test may grab the ports between our check and the bind
         base = free_base_port(count)
         cmd = [sys.executable, "-m", "sim_vehicle", "--count", str(count), "--persona", persona,
                "--speedup", str(speedup), "--base-port", str(base), *map(str, extra)]
+        if airframe is not None:
+            cmd += ["--airframe", airframe]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                 env=dict(os.environ, PYTHONUNBUFFERED="1"))
         output: list[str] = []

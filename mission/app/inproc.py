@@ -13,6 +13,8 @@ from contracts.fleet import FleetSetpoint, FleetState
 from contracts.frames import enu_to_ned, ned_to_enu
 from mission.config.types import Scenario
 from sim_vehicle.controller import CascadedController, FlightLimits, SetpointBatch
+from sim_vehicle.models import persona_model, start_value
+from sim_vehicle.personas import make_persona
 from sim_vehicle.physics import QuadFleet, Wind
 
 PHYSICS_DT = 1.0 / 250.0
@@ -26,12 +28,15 @@ class InProcessFleet:
             raise ValueError(f"vehicles.spawn must be ({self.n}, 3), got {self.spawn.shape}")
         wind = Wind(mean_ned_mps=tuple(enu_to_ned(np.asarray(scenario.sim.wind_enu_mps, dtype=float))),
                     gust_std_mps=scenario.sim.gust_std_mps)
-        self.quads = QuadFleet(self.n, dt=PHYSICS_DT, wind=wind, seed=scenario.seed)
+        # the vehicle model `formation run` would start (sim.airframe), with its tilt limit
+        persona = make_persona(scenario.sim.persona)
+        m = persona_model(persona, scenario.sim.airframe)
+        self.quads = QuadFleet(self.n, m.airframe, dt=PHYSICS_DT, wind=wind, seed=scenario.seed, estimator=m.estimator)
         # the same onboard limits `formation run` sets on the vehicles by parameter
         xy, up, dn = scenario.limits.onboard_velocity_limits()
         lim = FlightLimits(xy_vel_max=np.full(self.n, xy), z_vel_max_up=np.full(self.n, up),
-                           z_vel_max_dn=np.full(self.n, dn), tilt_max=FlightLimits.default(self.n).tilt_max)
-        self.ctrl = CascadedController(self.n, limits=lim)
+                           z_vel_max_dn=np.full(self.n, dn), tilt_max=np.full(self.n, start_value(persona, m, "tilt_max")))
+        self.ctrl = CascadedController(self.n, m.airframe, m.gains, lim)
         nan3 = np.full((self.n, 3), np.nan)
         # hold the spawn point (local origin) until the first setpoint
         self._sp = SetpointBatch(pos=np.zeros((self.n, 3)), vel=nan3, acc=nan3.copy(),
@@ -40,7 +45,8 @@ class InProcessFleet:
 
     def state(self) -> FleetState:
         q = self.quads
-        return FleetState(t=q.t, pos=self.spawn + ned_to_enu(q.pos), vel=ned_to_enu(q.vel),
+        # what the vehicles' estimators believe, as their telemetry reports
+        return FleetState(t=q.t, pos=self.spawn + ned_to_enu(q.pos_estimate()), vel=ned_to_enu(q.vel_estimate()),
                           tilt=q.tilt(), healthy=np.all(np.isfinite(q.pos), axis=1))
 
     def send(self, sp: FleetSetpoint) -> None:
@@ -57,7 +63,8 @@ class InProcessFleet:
     def retire(self, i: int, reason: str) -> None:
         """Land vehicle i where it is (its ground level is its spawn point's, local z = 0)."""
         self._retired[i] = True
-        self._sp.pos[i] = [self.quads.pos[i, 0], self.quads.pos[i, 1], 0.0]
+        est = self.quads.pos_estimate()
+        self._sp.pos[i] = [est[i, 0], est[i, 1], 0.0]
         self._sp.vel[i] = np.nan
         self._sp.acc[i] = np.nan
 

@@ -86,6 +86,8 @@ class SimVehicles:
                 cmd += ["--listen-port", str(self.base_port + n)]
             for spawn in self.scenario.vehicles.spawn[first:first + count]:
                 cmd += ["--spawn", _fmt(spawn)]
+            if sim.airframe != "auto":
+                cmd += ["--airframe", sim.airframe]
             if any(sim.wind_enu_mps):
                 cmd += ["--wind", _fmt(sim.wind_enu_mps)]
             if sim.gust_std_mps > 0:

@@ -92,6 +92,9 @@ class SimSpec:
     wind_enu_mps: Vec3 = (0.0, 0.0, 0.0)
     gust_std_mps: float = 0.0
     gps_noise_m: float = 0.0       # std of the vehicles' reported position noise (sim-vehicle --gps-noise)
+    # sim-vehicle --airframe: "auto" flies the persona's model calibrated on its real SITL (px4-sih,
+    # arducopter-sitl); "ideal" the stiff, exact vehicles that do what the coordinator asks
+    airframe: str = "auto"
     home: Vec3 = PX4_SITL_HOME     # lat deg, lon deg, alt m AMSL
 
 

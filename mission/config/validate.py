@@ -29,6 +29,7 @@ from mission.method.geofence import Geofence, beyond_bounds, fence_items
 PARAM_SETS = ("tuned", "paper")
 OBSTACLE_TYPES = ("ellipsoid", "cylinder", "hemisphere")
 PERSONAS = ("px4", "ardupilot")
+AIRFRAMES = ("auto", "px4-sih", "arducopter-sitl", "ideal")   # "auto" and sim_vehicle.models.MODELS
 EDGE_MODES = ("auto-rigid", "all-pairs", "explicit")
 G = 9.81
 MAX_VEHICLES = 10000
@@ -106,7 +107,7 @@ _RANGES = {
 }
 
 _INT_RANGES = {"sim.base_port": (1024, 65535), "sim.vehicles_per_process": (1, MAX_VEHICLES)}
-_CHOICES = {"sim.persona": PERSONAS, "geofence.action": ("hold", "land"),
+_CHOICES = {"sim.persona": PERSONAS, "sim.airframe": AIRFRAMES, "geofence.action": ("hold", "land"),
             "failsafe.coordinator_lost": ("land", "hold")}
 
 _MISSING = object()

@@ -61,7 +61,8 @@ def test_formation_run_clamps_a_path_that_climbs_above_the_fence(tmp_path):
     scenario = load_scenario(cfg)
     ceiling = scenario.geofence.max_altitude_m
     res = subprocess.run([sys.executable, "-m", "mission.app.cli", "run", "--no-plots", str(cfg), "--speedup", str(SPEEDUP),
-                          "--base-port", str(free_base_port(3)), "--out", str(tmp_path)],
+                          "--base-port", str(free_base_port(3)), "--out", str(tmp_path),
+                          "--airframe", "ideal"],   # the coordinator's clamp on exact vehicles (simproc.IDEAL)
                          cwd=REPO, capture_output=True, text=True, timeout=150)
     assert res.returncode == 0, res.stderr[-3000:]
     r = json.loads((tmp_path / "report.json").read_text())

@@ -14,6 +14,7 @@ from contracts.frames import ned_offset_to_geodetic
 from sim_vehicle.params import ParamDef, ParamStore, decode_value, encode_value
 from sim_vehicle.personas import ArduPilot, Mode, PX4, SetpointError, make_persona
 from sim_vehicle.server import SimConfig, SimServer
+from simproc import IDEAL
 
 NAN = math.nan
 LOCAL_NED = mav.MAV_FRAME_LOCAL_NED
@@ -23,6 +24,7 @@ class Rig:
     """A socketless SimServer with a ground station that packs real MAVLink frames."""
 
     def __init__(self, persona="px4", count=1, **cfg):
+        cfg.setdefault("airframe", IDEAL)   # the autopilot logic, on vehicles that fly exactly
         self.out = []
         self.sim = SimServer(SimConfig(count=count, persona=persona, **cfg), send=lambda i, m: self.out.append((i, m)))
         self.ap = self.sim.autopilot

@@ -20,7 +20,7 @@ PENTAGON = Path(__file__).resolve().parents[3] / "configs" / "pentagon.yaml"
 
 @pytest.fixture(scope="module")
 def scenario():
-    return load_scenario(PENTAGON, {"duration": 45.0})
+    return load_scenario(PENTAGON, {"duration": 45.0, "sim.airframe": "ideal"})   # the failsafes on exact vehicles
 
 
 def _fly(scenario, duration_s=None, **faults):

@@ -23,7 +23,7 @@ _CHILD = """
 import json, sys
 from mission.app.fast import run_fast
 from mission.config.load import load_scenario
-r = run_fast(load_scenario(sys.argv[1]), None, show_progress=False)
+r = run_fast(load_scenario(sys.argv[1], {"sim.airframe": "ideal"}), None, show_progress=False)   # as fastflights
 print(json.dumps({"min_separation_m": r["min_separation_m"], "reached": r["reached"]}))
 """
 
