@@ -54,12 +54,14 @@ PX4_SIH = VehicleModel(
 
 ARDUCOPTER_SITL = VehicleModel(
     DEFAULT_AIRFRAME,
-    # PSC_POSXY_P 1, PSC_VELXY_P 2, PSC_POSZ_P 1, PSC_VELZ_P 5 as they are; the velocity I and D
-    # are fitted (its PID's D on the filtered error, its z integrator in the acceleration loop,
-    # are not this controller's structure): I 0.5 and D 0.18 give its 2 m step's 6 % overshoot
-    # (PSC_VELXY_I 1, D 0.25 here give 8.5 %). Path limits: WPNAV_ACCEL 2.5 m/s^2, PSC_JERK_XY
-    # 5 m/s^3; vertically GUIDED takes PILOT_ACCEL_Z 2.5 m/s^2 and PSC_JERK_Z 5 m/s^3.
-    ControllerGains(pos_p_xy=1.0, pos_p_z=1.0, vel_p_xy=2.0, vel_i_xy=0.5, vel_d_xy=0.18, vel_p_z=5.0,
+    # The path's limits are ArduCopter's: WPNAV_ACCEL 2.5 m/s^2, PSC_JERK_XY 5 m/s^3, vertically
+    # GUIDED's PILOT_ACCEL_Z 2.5 m/s^2 and PSC_JERK_Z 5 m/s^3. PSC_VELXY_P 2 and PSC_VELZ_P 5 are
+    # its own; the rest is fitted to the measured steps, as this cascade is not its structure (its
+    # PIDs differentiate the filtered error, its vertical integrator sits in an acceleration loop,
+    # its attitude targets are shaped by ATC_INPUT_TC): with PSC_POSXY_P 1, PSC_VELXY_I 1 and D 0.25
+    # as given, a 2 m step here overshoots 8.5 % and settles in 4.8 s (real: 6 %, 6.4 s); position
+    # P 0.6 / 0.8 and velocity I 0.5, D 0.18 give 5 % and 5.4 s.
+    ControllerGains(pos_p_xy=0.6, pos_p_z=0.8, vel_p_xy=2.0, vel_i_xy=0.5, vel_d_xy=0.18, vel_p_z=5.0,
                     vel_i_z=0.0, drag_ff=0.0,
                     shape_acc_xy=2.5, shape_jerk_xy=5.0, shape_acc_z=2.5, shape_jerk_z=5.0),
     # EKF3 on SITL's GPS: millimetres of wander in hover (3.7 cm at most measured)

@@ -28,6 +28,8 @@ def _overrides(args) -> dict:
         overrides["duration"] = args.duration
     if getattr(args, "base_port", None) is not None:
         overrides["sim.base_port"] = args.base_port
+    if getattr(args, "persona", None) is not None:
+        overrides["sim.persona"] = args.persona
     if getattr(args, "airframe", None) is not None:
         overrides["sim.airframe"] = args.airframe
     return overrides
@@ -267,6 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--speedup", type=float, default=1.0, help="sim time / wall time for the spawned vehicles")
     r.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink", help="link implementation")
     r.add_argument("--base-port", type=int, help="UDP base port of the spawned vehicles (default: the config's sim.base_port)")
+    r.add_argument("--persona", help="the built-in vehicles' autopilot, px4 or ardupilot (default: the config's sim.persona)")
     r.add_argument("--airframe", help="the built-in vehicles' model: auto (the persona's calibrated one, default: "
                                       "the config's sim.airframe), px4-sih, arducopter-sitl or ideal")
     r.add_argument("--link-faults", action="store_true",
