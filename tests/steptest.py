@@ -434,3 +434,33 @@ def ensemble_figures(traces: list[dict]) -> dict:
     out["ramp"] = {k: float(np.mean([f["ramp"][k] for f in figs])) for k in ("lag_mean_m", "end_overshoot_m",
                                                                              "tilt_max_rad")}
     return out
+
+
+# ------------------------------------------------------------------------------ comparing ------
+SITL_KIND = {"px4": "px4", "ardupilot": "arducopter"}   # persona -> the real SITL it is calibrated on
+STEP_TOLERANCE = 0.20    # the issue's bound on rise, overshoot and settling
+FLIGHT_TOLERANCE = 0.25  # and on the triangle flight's figures
+# PX4's estimate wanders ~0.2 m in hover (EKF2 on SIH's GNSS): neither the real one nor its model
+# stays within 2 % or 5 % of a 2 m step, so its settling is read at 10 %; and an overshoot of 0-2.5 %
+# (5 cm) is as good as none against that wander. ArduCopter's hovers within millimetres.
+SETTLE = {"px4": "settle10_s", "ardupilot": "settle2_s"}
+OVERSHOOT_FLOOR_PCT = {"px4": 2.5, "ardupilot": 1.0}
+TRIANGLE_FIGURES = ("settle_time_s", "formation_error_max_m", "max_tilt_rad", "max_speed_mps")
+
+
+def within(sim: float, real: float, rel: float, floor: float = 0.0) -> bool:
+    return abs(sim - real) <= max(rel * abs(real), floor)
+
+
+def step_differences(sim: dict, real: dict, persona: str) -> dict:
+    """{figure: (sim, real)} of one ensemble_figures group (horizontal / vertical) outside
+    STEP_TOLERANCE: rise, overshoot and the persona's settling band."""
+    checks = (("rise_s", 0.0), ("overshoot_pct", OVERSHOOT_FLOOR_PCT[persona]), (SETTLE[persona], 0.0))
+    return {key: (round(sim[key], 3), round(real[key], 3)) for key, floor in checks
+            if not within(sim[key], real[key], STEP_TOLERANCE, floor)}
+
+
+def flight_differences(sim: dict, real: dict) -> dict:
+    """{figure: (sim, real)} of two flight reports' TRIANGLE_FIGURES outside FLIGHT_TOLERANCE."""
+    return {k: (round(sim[k], 3), round(real[k], 3)) for k in TRIANGLE_FIGURES
+            if not within(sim[k], real[k], FLIGHT_TOLERANCE)}

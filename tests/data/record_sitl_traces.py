@@ -32,7 +32,7 @@ import steptest  # noqa: E402
 OUT = HERE / "sitl"
 FIRST = {"px4": 0, "arducopter": 60}     # the instance numbers this machine leaves to us
 SYSID0 = {"px4": FIRST["px4"], "arducopter": 0}   # PX4's sysid is instance + 1, ArduCopter's k + 1
-PERSONA = {"px4": "px4", "arducopter": "ardupilot"}
+PERSONA = {kind: persona for persona, kind in steptest.SITL_KIND.items()}
 TRIANGLE_KEYS = ("reached", "settle_time_s", "formation_error_max_m", "formation_error_mean_m", "edge_error_max_m",
                  "min_separation_m", "max_tilt_rad", "max_speed_mps", "duration_s")
 

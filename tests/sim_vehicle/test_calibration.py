@@ -16,19 +16,7 @@ from sim_vehicle.personas import make_persona
 pytestmark = pytest.mark.slow   # ~20 simulated minutes of flight (six step profiles, two triangles)
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "sitl"
-KIND = {"px4": "px4", "ardupilot": "arducopter"}
 SEEDS = (0, 1, 2)        # as many simulated runs as real ones stored
-STEP_TOLERANCE = 0.20    # the issue's bound on rise, overshoot and settling
-FLIGHT_TOLERANCE = 0.25  # and on the triangle flight's figures
-# PX4's estimate wanders ~0.2 m in hover (EKF2 on SIH's GNSS): neither the real one nor its model
-# stays within 2 % or 5 % of a 2 m step, so its settling is read at 10 %; and an overshoot of 0-2.5 %
-# (5 cm) is as good as none against that wander. ArduCopter's hovers within millimetres.
-SETTLE = {"px4": "settle10_s", "ardupilot": "settle2_s"}
-OVERSHOOT_FLOOR_PCT = {"px4": 2.5, "ardupilot": 1.0}
-
-
-def _within(sim: float, real: float, rel: float, floor: float = 0.0) -> bool:
-    return abs(sim - real) <= max(rel * abs(real), floor)
 
 
 @lru_cache
@@ -48,20 +36,18 @@ def sim_figures(persona: str) -> dict:
 @pytest.mark.parametrize("group", ["horizontal", "vertical"])
 @pytest.mark.parametrize("persona", ["px4", "ardupilot"])
 def test_step_response_within_20_percent_of_the_real_sitl(persona, group):
-    real, sim = real_figures(KIND[persona])[group], sim_figures(persona)[group]
-    checks = (("rise_s", 0.0), ("overshoot_pct", OVERSHOOT_FLOOR_PCT[persona]), (SETTLE[persona], 0.0))
-    off = {key: (round(sim[key], 3), round(real[key], 3)) for key, floor in checks
-           if not _within(sim[key], real[key], STEP_TOLERANCE, floor)}
-    assert not off, f"{persona} {group} (sim, real) outside {STEP_TOLERANCE:.0%}: {off}"
+    real = real_figures(steptest.SITL_KIND[persona])[group]
+    off = steptest.step_differences(sim_figures(persona)[group], real, persona)
+    assert not off, f"{persona} {group} (sim, real) outside {steptest.STEP_TOLERANCE:.0%}: {off}"
 
 
 @pytest.mark.parametrize("persona", ["px4", "ardupilot"])
 def test_velocity_step_speed_and_tilt_within_20_percent(persona):
     # a 4 m/s step: PX4 SIH's drag (SIH_KDV) holds it near 3.4 m/s without feed-forward; the tilt it
     # takes comes from MPC_XY_VEL_P_ACC / the path's acceleration limit
-    real, sim = real_figures(KIND[persona])["vel_step"], sim_figures(persona)["vel_step"]
+    real, sim = real_figures(steptest.SITL_KIND[persona])["vel_step"], sim_figures(persona)["vel_step"]
     for key in ("speed_max_mps", "tilt_max_rad"):
-        assert _within(sim[key], real[key], STEP_TOLERANCE), (persona, key, sim[key], real[key])
+        assert steptest.within(sim[key], real[key], steptest.STEP_TOLERANCE), (persona, key, sim[key], real[key])
 
 
 def test_px4_hover_wanders_like_its_estimator():
@@ -74,7 +60,7 @@ def test_px4_hover_wanders_like_its_estimator():
 @pytest.mark.parametrize("persona", ["px4", "ardupilot"])
 def test_limits_and_gains_come_from_the_real_parameters(persona):
     # the parameters each stored real flight read off its autopilot
-    params = steptest.load(sorted(DATA.glob(f"steps_{KIND[persona]}_*.npz"))[0])[1]["params"]
+    params = steptest.load(sorted(DATA.glob(f"steps_{steptest.SITL_KIND[persona]}_*.npz"))[0])[1]["params"]
     p = make_persona(persona)
     defaults = {d.name: d.default for d in p.params}
     for name in (("MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN", "MPC_TILTMAX_AIR") if persona == "px4"
@@ -97,29 +83,25 @@ def test_limits_and_gains_come_from_the_real_parameters(persona):
 
 
 # ------------------------------------------------------------------------------ triangle flight --
-TRIANGLE_FIGURES = ("settle_time_s", "formation_error_max_m", "max_tilt_rad", "max_speed_mps")
-
-
 def real_triangle(kind: str) -> dict:
     reports = [json.loads(p.read_text()) for p in sorted(DATA.glob(f"triangle_{kind}_*.json"))]
     assert reports, f"no stored {kind} triangle flight in {DATA}"
-    return {k: sum(r[k] for r in reports) / len(reports) for k in TRIANGLE_FIGURES}
+    return {k: sum(r[k] for r in reports) / len(reports) for k in steptest.TRIANGLE_FIGURES}
 
 
 @pytest.mark.parametrize("persona", ["px4", "ardupilot"])
 def test_triangle_flight_within_25_percent_of_the_real_sitl(persona, tmp_path):
-    # over UDP as `formation fly` flew the real ones (their links' timing is part of the figures)
-    res = formation("run", TRIANGLE, "--speedup", 4, "--base-port", free_base_port(3), "--out", tmp_path,
+    # over UDP at speedup 1 as `formation fly` flew the real ones (their links' timing is part of the
+    # figures; at speedup 4 beside a busy test suite the coordinator falls behind and they change)
+    res = formation("run", TRIANGLE, "--speedup", 1, "--base-port", free_base_port(3), "--out", tmp_path,
                     "--persona", persona, "--airframe", "auto")
     assert res.returncode == 0, res.stderr[-3000:]
     r = json.loads((tmp_path / "report.json").read_text())
     assert r["reached"]
-    real = real_triangle(KIND[persona])
-    off = {k: (round(r[k], 3), round(real[k], 3)) for k in TRIANGLE_FIGURES
-           if not _within(r[k], real[k], FLIGHT_TOLERANCE)}
+    off = steptest.flight_differences(r, real_triangle(steptest.SITL_KIND[persona]))
     if persona == "ardupilot" and set(off) == {"formation_error_max_m"}:
         # The one figure not reproduced: ArduCopter SITL's vehicles drift apart 0.13-0.17 m during
         # the flight, the model's stay within a few centimetres (what the real ones do differently
         # is not known yet; see the README's simulator section).
         pytest.xfail(f"ArduCopter formation error (sim, real): {off['formation_error_max_m']}")
-    assert not off, f"{persona} (sim, real) outside {FLIGHT_TOLERANCE:.0%}: {off}"
+    assert not off, f"{persona} (sim, real) outside {steptest.FLIGHT_TOLERANCE:.0%}: {off}"
