@@ -22,7 +22,7 @@ import numpy as np
 from contracts.constants import PX4_BASE_PORT, PX4_LISTEN_OFFSET, PX4_SITL_HOME
 from contracts.frames import enu_to_ned
 from sim_vehicle.autopilot import STREAM_NAMES, Autopilot
-from sim_vehicle.controller import CascadedController, ControllerGains, FlightLimits
+from sim_vehicle.controller import CascadedController, FlightLimits
 from sim_vehicle.endpoint import Endpoint
 from sim_vehicle.models import MODELS, persona_model
 from sim_vehicle.personas import PERSONAS, make_persona

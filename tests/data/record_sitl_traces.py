@@ -52,7 +52,7 @@ def update_figures(name: str, figs: dict) -> None:
 def record_steps(kind: str, runs: int, sim: bool) -> None:
     if sim:
         from simproc import start_sim
-        ctx = start_sim(count=runs, persona=PERSONA[kind], speedup=1.0)
+        ctx = start_sim(count=runs, persona=PERSONA[kind], speedup=1.0, airframe=None)   # its calibrated model
         sim_proc = ctx.__enter__()
         urls = [f"udpin:127.0.0.1:{sim_proc.base_port + i}" for i in range(runs)]
         stop = lambda: ctx.__exit__(None, None, None)   # noqa: E731
