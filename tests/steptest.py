@@ -266,7 +266,10 @@ class Flight:
         if not self.wait(2.0) and math.isnan(self.t):
             raise RuntimeError("no LOCAL_POSITION_NED from the vehicle")
         if self.kind == "px4":
-            self.wait(max(0.0, 25.0 - self.t))    # EKF2's first seconds wander by metres: start from its settled origin
+            # EKF2's first seconds wander by metres (on a loaded host its local position has run off
+            # by 100 m for a minute): start once the estimate has held still for 5 s
+            self.wait(max(0.0, 25.0 - self.t))
+            self.wait(120.0, until=self._estimate_settled)
         params = self.read_params(PARAMS[self.kind])
         x0, y0, z0 = self.pos[-1][1:4]
         hover = np.array([x0, y0, z0 - HOVER_ALT_M])
@@ -317,6 +320,13 @@ class Flight:
         self.params_read = params
         return {"pos": np.array(self.pos), "att": np.array(self.att),
                 "truth": np.array(self.truth).reshape(-1, 3), "seg": np.array(seg)}
+
+    def _estimate_settled(self, span_s: float = 5.0, tol_m: float = 0.5) -> bool:
+        recent = [p for p in self.pos[-400:] if p[0] >= self.t - span_s]
+        if not recent or recent[0][0] > self.t - span_s + 0.5:
+            return False
+        xyz = np.array(recent)[:, 1:4]
+        return bool(np.all(xyz.max(0) - xyz.min(0) < tol_m))
 
     def _wall_wait(self, seconds: float) -> bool:
         end = time.monotonic() + seconds

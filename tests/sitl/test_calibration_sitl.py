@@ -39,7 +39,7 @@ def _fly_profiles(flights: list[tuple[str, int, str]]) -> list[dict]:
 
 
 @pytest.mark.parametrize("persona", ["ardupilot", "px4"])
-def test_step_profile_side_by_side(persona):
+def test_step_profile_side_by_side(persona, tmp_path):
     kind = steptest.SITL_KIND[persona]
     fleet = sitlproc.start(kind, RUNS, 1.0, first=FIRST[kind])
     try:
@@ -49,10 +49,12 @@ def test_step_profile_side_by_side(persona):
             traces = _fly_profiles(real_urls + sim_urls)
     finally:
         fleet.stop()
+    for k, trace in enumerate(traces):   # for a post-mortem (tests/steptest.py load / figures)
+        steptest.save(tmp_path / f"{'real' if k < RUNS else 'sim'}_{k % RUNS}.npz", trace, {"persona": persona})
     real, simulated = steptest.ensemble_figures(traces[:RUNS]), steptest.ensemble_figures(traces[RUNS:])
     for group in ("horizontal", "vertical"):
         off = steptest.step_differences(simulated[group], real[group], persona)
-        assert not off, f"{persona} {group} (sim, real) outside {steptest.STEP_TOLERANCE:.0%}: {off}"
+        assert not off, f"{persona} {group} (sim, real) outside {steptest.STEP_TOLERANCE:.0%}: {off}; traces in {tmp_path}"
 
 
 @pytest.mark.parametrize("persona", ["ardupilot", "px4"])
