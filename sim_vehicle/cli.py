@@ -15,6 +15,7 @@ import sys
 
 from contracts.constants import AP_TCP_BASE, GCS_PORT, PX4_BASE_PORT, PX4_GCS_LOCAL_BASE, PX4_LISTEN_OFFSET, PX4_SITL_HOME
 from sim_vehicle.endpoint import TcpLink
+from sim_vehicle.models import MODELS
 from sim_vehicle.personas import PERSONAS
 from sim_vehicle.server import SimConfig, SimServer
 
@@ -124,7 +125,8 @@ _OPTION_OF_FIELD = {"count": "--count", "persona": "--persona", "base_port": "--
                     "listen_addr": "--listen-addr", "target_addr": "--target-addr",
                     "wind_enu": "--wind", "gust_std": "--gust", "gps_noise": "--gps-noise", "rates_hz": "--rate", "gcs_rates_hz": "--gcs-rate",
                     "motor_faults": "--motor-fail", "params": "--param", "seed": "--seed",
-                    "gcs_port": "--gcs-port", "gcs_local_base": "--gcs-local-port", "tcp_base": "--tcp-port"}
+                    "gcs_port": "--gcs-port", "gcs_local_base": "--gcs-local-port", "tcp_base": "--tcp-port",
+                    "airframe": "--airframe"}
 
 
 def _motor_fault(text: str) -> tuple[int, int, float, float]:
@@ -141,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="sim-vehicle", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--count", type=_int_range(1, 1000), default=1, help="number of vehicles (default 1)")
     p.add_argument("--persona", choices=sorted(PERSONAS), default="px4", help="autopilot to emulate (default px4)")
+    p.add_argument("--airframe", choices=list(MODELS), default=None,
+                   help="vehicle model: airframe, controller tuning and estimator error (default: the persona's "
+                        "real SITL, px4-sih or arducopter-sitl; ideal: stiff, drag-compensated, exact estimate)")
     p.add_argument("--base-port", type=_int_range(1, 65535), default=PX4_BASE_PORT,
                    help=f"vehicle i sends to BASE+K+i and listens on BASE+{PX4_LISTEN_OFFSET}+K+i"
                         f" (default {PX4_BASE_PORT})")
@@ -213,7 +218,8 @@ def config_from_args(argv=None) -> SimConfig:
                          listen_base=a.listen_port, target_base=a.target_port, wind_enu=a.wind, gust_std=a.gust,
                          gps_noise=a.gps_noise, rates_hz=tuple(a.rate), motor_faults=tuple(a.motor_fail),
                          params=tuple(a.param), seed=a.seed, gcs_link=not a.no_gcs_link, gcs_port=a.gcs_port,
-                         gcs_local_base=a.gcs_local_port, tcp_base=a.tcp_port, gcs_rates_hz=tuple(a.gcs_rate))
+                         gcs_local_base=a.gcs_local_port, tcp_base=a.tcp_port, gcs_rates_hz=tuple(a.gcs_rate),
+                         airframe=a.airframe)
     except ValueError as e:
         field, _, why = str(e).partition(": ")
         p.error(f"argument {_OPTION_OF_FIELD.get(field, field)}: {why}")
@@ -240,7 +246,8 @@ def main(argv=None) -> int:
                   f"udp {addr}:{port} -> {link.target[0]}:{link.target[1]}"))
     for warning in server.warnings:
         print(f"sim-vehicle: warning: {warning}", file=sys.stderr, flush=True)
-    print(f"sim-vehicle ready: {config.count} vehicle(s), speedup {config.speedup:g}", flush=True)
+    print(f"sim-vehicle ready: {config.count} vehicle(s), speedup {config.speedup:g}, airframe {config.airframe_name}",
+          flush=True)
     try:
         server.run()
     finally:

@@ -134,6 +134,8 @@ class SimVehicles:
             cmd += gcs_link_args(self.base_port, sim.persona, n)
             for spawn in self.scenario.vehicles.spawn[first:first + count]:
                 cmd += ["--spawn", _fmt(spawn)]
+            if sim.airframe != "auto":
+                cmd += ["--airframe", sim.airframe]
             if any(sim.wind_enu_mps):
                 cmd += ["--wind", _fmt(sim.wind_enu_mps)]
             if sim.gust_std_mps > 0:
