@@ -14,8 +14,11 @@ No sleep stands in for vehicle time: it blocks on telemetry arriving. A caller s
 vehicles (they are already more than ``max_lag_s`` past t) gets their latest common instant
 instead, so it steers on fresh data; ``timing_stats()`` counts those jumps. A vehicle whose clock
 runs ahead of the others' (different rates: lockstep PX4 behind a requested speedup, ArduCopter
-not) is re-anchored onto its latest instant: mission time for it is then clock_i - t0_i - offset_i
-(``clocks[i]``, contracts.clockmap), kept for the replay.
+not) is, with ``reanchor_clocks``, re-anchored onto its latest instant: mission time for it is then
+clock_i - t0_i - offset_i (``clocks[i]``, contracts.clockmap), kept for the replay. The lead is
+judged on the latest arrivals, so a receive thread starved for longer than CLOCK_DRIFT_S passes for
+a faster clock: off for the built-in vehicles (`formation run`), whose processes share one requested
+speedup, where it cost formation coherence (0.44 m against 0.004-0.02 m over UDP at speedup 4).
 
 Health: a vehicle is healthy while its heartbeat is not lost, it is still talking (silent for at
 most ``stale_s`` of its own clock: simulators in several processes drift apart under speedup, so
@@ -159,7 +162,8 @@ class LinkFleet:
 
     def __init__(self, links: Sequence[VehicleLinkApi], *, spawn_enu: np.ndarray | None = None,
                  home_lla: Sequence[float] | None = None, stale_s: float = 1.0,
-                 progress_timeout_s: float = 10.0, use_acc: bool = True, max_lag_s: float = 0.25):
+                 progress_timeout_s: float = 10.0, use_acc: bool = True, max_lag_s: float = 0.25,
+                 reanchor_clocks: bool = False):
         if not links:
             raise ValueError("LinkFleet needs at least one link")
         self.links = list(links)
@@ -179,6 +183,7 @@ class LinkFleet:
         self.progress_timeout_s = progress_timeout_s
         self.use_acc = use_acc
         self.max_lag_s = max_lag_s
+        self.reanchor_clocks = reanchor_clocks   # see advance_to: for fleets whose clocks run at different rates
         self.lag_jumps = 0
         self.max_lag_seen_s = 0.0
         self.origins_enu = np.zeros((self.n, 3)) if spawn_enu is None else spawn_enu.copy()
@@ -608,7 +613,8 @@ class LinkFleet:
         lead = mts - t
         ahead = alive & (lead > self.max_lag_s)
         self._lead_min = np.where(ahead, np.fmin(self._lead_min, lead), np.nan)
-        for i in np.flatnonzero(ahead & ((lead - self._lead_min >= CLOCK_DRIFT_S) | self._skewed)):
+        faster = ahead & ((lead - self._lead_min >= CLOCK_DRIFT_S) | self._skewed) & self.reanchor_clocks
+        for i in np.flatnonzero(faster):
             lead = float(mts[i] - t)
             if not self._skewed[i]:
                 self._skewed[i] = True

@@ -313,8 +313,10 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
         links = open_links(endpoints, n, backend=backend, cfg=link_cfg, tlog=tlog, timeout_s=ready_timeout_s)
         # A coordinator more than two cycles behind its vehicles steers on their latest instant
         # instead of replaying the backlog: stale setpoints would reach the vehicles in a burst.
+        # Real SITL fleets pace their clocks apart (lockstep PX4 behind its speed factor, ArduCopter
+        # on its own): `fly` re-anchors a vehicle whose clock runs ahead (bridge.fleet).
         fleet = LinkFleet(links, spawn_enu=scenario.vehicles.spawn if spawned else None,
-                          max_lag_s=2.0 / scenario.rate_hz, stale_s=STALE_S)
+                          max_lag_s=2.0 / scenario.rate_hz, stale_s=STALE_S, reanchor_clocks=not spawned)
         rescue = False   # set once arming begins: from then on an error lands every armed vehicle
         try:
             # a resumed or landing flight finds its vehicles armed: their pre-arm checks do not matter

@@ -235,7 +235,8 @@ def test_a_vehicle_whose_clock_runs_ahead_is_re_anchored_onto_its_latest_positio
     links = [_ScriptedLink(1, [0, 0, 0]), _ScriptedLink(2, [0, 0, 0])]
     for lk in links:
         lk.tick(100.0)
-    fleet = LinkFleet(links, spawn_enu=np.zeros((2, 3)), stale_s=5.0, max_lag_s=0.04, progress_timeout_s=5.0)
+    fleet = LinkFleet(links, spawn_enu=np.zeros((2, 3)), stale_s=5.0, max_lag_s=0.04, progress_timeout_s=5.0,
+                      reanchor_clocks=True)
     fleet.start_clock()
     for k in range(1, 101):                         # 2 s of vehicle 1, 4 s of vehicle 2
         links[0].tick(100.0 + 0.02 * k)
