@@ -13,6 +13,16 @@ sys.path.insert(0, os.path.dirname(__file__))   # so tests can `from simproc imp
 from simproc import start_sim  # noqa: E402
 
 
+def pytest_collection_modifyitems(config, items):
+    """The conformance tier runs only when asked for (-m conformance): CI's second step."""
+    if "conformance" in (config.getoption("markexpr") or ""):
+        return
+    tier = [it for it in items if it.get_closest_marker("conformance")]
+    if tier:
+        config.hook.pytest_deselected(items=tier)
+        items[:] = [it for it in items if not it.get_closest_marker("conformance")]
+
+
 @pytest.fixture
 def sim_vehicle():
     """Factory: sim_vehicle(count=1, persona='px4', speedup=5.0, extra=(), gcs_link=False) -> SimProcess.

@@ -13,7 +13,9 @@ from simproc import TRIANGLE, formation, free_base_port
 from sim_vehicle.models import persona_model
 from sim_vehicle.personas import make_persona
 
-pytestmark = pytest.mark.slow   # ~20 simulated minutes of flight (six step profiles, two triangles)
+# ~20 simulated minutes of flight (six step profiles, two triangles at speedup 1): its own tier, run
+# by CI after the main suite, so its CPU-bound step profiles do not starve the suite's UDP flights
+pytestmark = [pytest.mark.slow, pytest.mark.conformance]
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "sitl"
 SEEDS = (0, 1, 2)        # as many simulated runs as real ones stored
