@@ -13,14 +13,19 @@ sys.path.insert(0, os.path.dirname(__file__))   # so tests can `from simproc imp
 from simproc import start_sim  # noqa: E402
 
 
+# Tiers that run only when asked for by marker (-m NAME): CI runs each after the main suite.
+TIERS = ("conformance", "sitl")
+
+
 def pytest_collection_modifyitems(config, items):
-    """The conformance tier runs only when asked for (-m conformance): CI's second step."""
-    if "conformance" in (config.getoption("markexpr") or ""):
-        return
-    tier = [it for it in items if it.get_closest_marker("conformance")]
-    if tier:
-        config.hook.pytest_deselected(items=tier)
-        items[:] = [it for it in items if not it.get_closest_marker("conformance")]
+    asked = config.getoption("markexpr") or ""
+    for tier in TIERS:
+        if tier in asked:
+            continue
+        out = [it for it in items if it.get_closest_marker(tier)]
+        if out:
+            config.hook.pytest_deselected(items=out)
+            items[:] = [it for it in items if not it.get_closest_marker(tier)]
 
 
 @pytest.fixture

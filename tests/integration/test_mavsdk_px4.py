@@ -8,6 +8,8 @@ import math
 
 import pytest
 
+import asyncwait
+
 mavsdk = pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
@@ -21,21 +23,8 @@ pytestmark = pytest.mark.slow
 WAIT_S = 40.0
 
 
-async def wait_until(probe, what: str, timeout: float = WAIT_S, period: float = 0.05):
-    """Poll the async probe until it returns a truthy value; that value is returned."""
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout
-    last = None
-    while loop.time() < deadline:
-        try:
-            last = await probe()
-        except Exception as e:   # telemetry not there yet
-            last = e
-        else:
-            if last:
-                return last
-        await asyncio.sleep(period)
-    raise AssertionError(f"timed out waiting for {what} (last: {last!r})")
+async def wait_until(probe, what: str, timeout: float = WAIT_S):
+    return await asyncwait.wait_until(probe, what, timeout)
 
 
 async def fly(base_port: int):

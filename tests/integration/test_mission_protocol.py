@@ -7,6 +7,8 @@ import math
 
 import pytest
 
+import asyncwait
+
 import missionflows
 
 pytestmark = pytest.mark.slow
@@ -65,18 +67,7 @@ WAIT_S = 60.0
 
 
 async def _until(probe, what, timeout=WAIT_S):
-    loop = asyncio.get_running_loop()
-    deadline, last = loop.time() + timeout, None
-    while loop.time() < deadline:
-        try:
-            last = await probe()
-        except Exception as e:      # telemetry not there yet
-            last = e
-        else:
-            if last:
-                return last
-        await asyncio.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what} (last {last!r})")
+    return await asyncwait.wait_until(probe, what, timeout)
 
 
 def _item(lat, lon, alt, action=MissionItem.VehicleAction.NONE, hold=NAN, radius=NAN):

@@ -1,7 +1,7 @@
 """The `sitl` tier: flights against real PX4 and ArduCopter SITL (see sitlproc.py).
 
-Not part of the main suite: these tests run only when `-m sitl` is asked for (CI does, after the
-main suite), and skip with the reason when ../shared/sitl is not there.
+Not part of the main suite: these tests run only when `-m sitl` is asked for (tests/conftest.py
+TIERS; CI does, after the main suite), and skip with the reason when ../shared/sitl is not there.
 
 A module starts its fleet once (an EKF needs ~40 s / ~30 s of vehicle time before it flies) and
 flies it through several tests, each ending landed and disarmed; it is stopped before the next
@@ -14,15 +14,6 @@ import pytest
 sys.path.insert(0, os.path.dirname(__file__))   # the sitl tests import sitlproc
 
 import sitlproc  # noqa: E402
-
-
-def pytest_collection_modifyitems(config, items):
-    if "sitl" in (config.getoption("markexpr") or ""):
-        return
-    here = [it for it in items if it.get_closest_marker("sitl")]
-    if here:
-        config.hook.pytest_deselected(items=here)
-        items[:] = [it for it in items if not it.get_closest_marker("sitl")]
 
 
 @pytest.fixture(scope="session", autouse=True)
