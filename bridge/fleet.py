@@ -187,11 +187,7 @@ class LinkFleet:
         self.lag_jumps = 0
         self.max_lag_seen_s = 0.0
         self.origins_enu = np.zeros((self.n, 3)) if spawn_enu is None else spawn_enu.copy()
-        self.t0_boot_s = np.full(self.n, np.nan)
-        self.clocks = [ClockMap(math.nan) for _ in range(self.n)]   # mission time <-> each vehicle's clock
-        self._offset_s = np.zeros(self.n)                            # each clock map's current offset
-        self._lead_min = np.full(self.n, np.nan)
-        self._skewed = np.zeros(self.n, dtype=bool)
+        self._reset_clocks(np.full(self.n, np.nan))
         self._t = 0.0
         self._lost_marked = np.zeros(self.n, dtype=bool)
         # failsafe watch (see the module doc): on between start_clock() and land_all()/hold_all()
@@ -479,17 +475,21 @@ class LinkFleet:
         for lk in self.links:
             lk.wait_until(lambda t, lk=lk: math.isfinite(t.pos_clock_s)
                           and math.isfinite(lk.sample_at(t.pos_clock_s)[2]), 5.0, "a local position and an attitude")
-        self.t0_boot_s = np.array([lk.clock_aligned_now() for lk in self.links])
-        self.clocks = [ClockMap(float(t0)) for t0 in self.t0_boot_s]
-        self._offset_s = np.zeros(self.n)
-        self._lead_min = np.full(self.n, np.nan)      # each vehicle's least lead since it is ahead
-        self._skewed = np.zeros(self.n, dtype=bool)    # its clock runs faster: re-anchored whenever ahead
+        self._reset_clocks(np.array([lk.clock_aligned_now() for lk in self.links]))
         self._t = 0.0
         for link in self.links:
             link.reset_setpoint_gap()  # measured from here: set-up pauses are not gaps
             link.note("mission_start")
         self._watch = True
         self._check_failsafe()
+
+    def _reset_clocks(self, t0_boot_s: np.ndarray) -> None:
+        """Mission time 0 at each vehicle's clock t0_boot_s, nothing re-anchored yet."""
+        self.t0_boot_s = t0_boot_s
+        self.clocks = [ClockMap(float(t0)) for t0 in t0_boot_s]   # mission time <-> each vehicle's clock
+        self._offset_s = np.zeros(self.n)              # each clock map's current offset (advance_to reads it per sample)
+        self._lead_min = np.full(self.n, np.nan)      # each vehicle's least lead since it is ahead
+        self._skewed = np.zeros(self.n, dtype=bool)    # its clock runs faster: re-anchored whenever ahead
 
     # ------------------------------------------------------------------ Fleet protocol
     def _clock_ok(self):
@@ -615,12 +615,11 @@ class LinkFleet:
         self._lead_min = np.where(ahead, np.fmin(self._lead_min, lead), np.nan)
         faster = ahead & ((lead - self._lead_min >= CLOCK_DRIFT_S) | self._skewed) & self.reanchor_clocks
         for i in np.flatnonzero(faster):
-            lead = float(mts[i] - t)
             if not self._skewed[i]:
                 self._skewed[i] = True
-                self.links[i].note("clock_ahead", f"clock {lead:.3f} s ahead of the fleet's at mission t={t:.2f} s: "
+                self.links[i].note("clock_ahead", f"clock {lead[i]:.3f} s ahead of the fleet's at mission t={t:.2f} s: "
                                                   "re-anchored onto its latest position (and each time again)")
-            self.clocks[i].skip(t, lead)
+            self.clocks[i].skip(t, float(lead[i]))
             self._offset_s[i] = self.clocks[i].offset_s
         self._t = t
         self._check_failsafe()
