@@ -187,6 +187,9 @@ class LinkFleet:
         self.lag_jumps = 0
         self.max_lag_seen_s = 0.0
         self.origins_enu = np.zeros((self.n, 3)) if spawn_enu is None else spawn_enu.copy()
+        # (N,) 1/s: each vehicle's drag its autopilot leaves uncompensated, fed forward in send()
+        # (AutopilotStrategy.uncompensated_drag_per_s; `fly` reads it with the onboard parameters)
+        self.drag_per_s = np.zeros(self.n)
         self._reset_clocks(np.full(self.n, np.nan))
         self._t = 0.0
         self._lost_marked = np.zeros(self.n, dtype=bool)
@@ -547,6 +550,8 @@ class LinkFleet:
                 # the acceleration too it could pass the coordinator's speed cap.
                 age = link.clock_now() - (self.t0_boot_s[i] + self._offset_s[i] + self._t)
                 local[i], _ = carry(local[i], v, a if a is not None else np.zeros(3), age, MAX_LEAD_S)
+                if a is not None and self.drag_per_s[i] > 0:
+                    a = a + self.drag_per_s[i] * v   # the thrust the drag at this speed takes
             try:
                 link.send_setpoint(pos_enu=local[i], vel_enu=v, acc_enu=a)
             except LinkError as e:  # one vehicle's link trouble must not stop the others

@@ -34,6 +34,9 @@ class FleetSetpoint:
 
 class Fleet(Protocol):
     n: int
+    # (N,) 1/s: each vehicle's linear drag over mass that its own controller leaves uncompensated
+    # (0: none, or not known); the backend adds drag x velocity to the acceleration it sends
+    drag_per_s: np.ndarray
 
     def state(self) -> FleetState: ...
 

@@ -102,7 +102,7 @@ class Autopilot:
     def __init__(self, persona: Persona, fleet, limits: FlightLimits, sysids: np.ndarray,
                  home_lla: tuple[float, float, float], spawn_ned: np.ndarray, send: Sender,
                  gcs_sysid: int | None = None, rates_hz: dict[str, float] | None = None,
-                 gps_noise_m: float = 0.0, seed: int = 0):
+                 gps_noise_m: float = 0.0, seed: int = 0, airframe_params: tuple = ()):
         n = fleet.n
         self.n, self.persona, self.fleet, self.limits = n, persona, fleet, limits
         self.sysids = np.asarray(sysids, dtype=int)
@@ -115,7 +115,8 @@ class Autopilot:
         self._rng = np.random.default_rng(seed)
         self.t = 0.0
 
-        self.params = ParamStore(n, persona.params)
+        own = {p.name for p in airframe_params}
+        self.params = ParamStore(n, tuple(p for p in persona.params if p.name not in own) + tuple(airframe_params))
         self.params.values[:, self.params.index[persona.sysid_param]] = self.sysids
         self._apply_limits()
 

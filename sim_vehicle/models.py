@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 from sim_vehicle.airframe import DEFAULT_AIRFRAME, Airframe
 from sim_vehicle.controller import ControllerGains
+from sim_vehicle.params import ParamDef
 from sim_vehicle.personas import Persona
 from sim_vehicle.physics import EstimatorError
 
@@ -33,6 +34,10 @@ class VehicleModel:
     # Persona parameters this model starts with instead of the autopilot's defaults, by the
     # persona's SI key (Persona.si_map) and in SI units; `--param` still overrides them.
     param_defaults: tuple[tuple[str, float], ...] = ()
+    # Parameters the model adds to the persona's table (or whose default it sets, by name),
+    # describing the airframe as the real SITL publishes it (PX4 SIH's SYS_AUTOSTART and SIH_*):
+    # read by ground stations, not flown from.
+    airframe_params: tuple[ParamDef, ...] = ()
 
 
 # The tilt limit it always flew with (20 degrees, the stock defaults are PX4's 45 and ArduCopter's 30).
@@ -50,6 +55,10 @@ PX4_SIH = VehicleModel(
                     att_p=(6.5, 6.5, 2.8), rate_max=(3.84, 3.84, 3.49),
                     thrust_min=0.12, thrust_max=1.0),
     EstimatorError(horiz_std_m=0.2, vert_std_m=0.05, time_constant_s=3.0),
+    # what `formation fly` reads on PX4 SIH to feed its drag forward (bridge.autopilots.px4)
+    airframe_params=(ParamDef("SYS_AUTOSTART", "i", 10040.0, 0.0, 9999999.0, "", "airframe: sihsim_quadx (read only here)"),
+                     ParamDef("SIH_MASS", "f", 1.0, 0.1, 50.0, "kg", "vehicle mass (SIH; read only here)"),
+                     ParamDef("SIH_KDV", "f", 1.0, 0.0, 10.0, "N/(m/s)", "first-order drag (SIH; read only here)")),
 )
 
 ARDUCOPTER_SITL = VehicleModel(

@@ -314,6 +314,8 @@ class PX4(Persona):
         _p("SIM_BAT_MIN_PCT", "f", 50.0, 0.0, 100.0, "%", "floor of the simulated drain"),
         _p("SYS_FAILURE_EN", "i", 0, 0, 1, "", "allow MAV_CMD_INJECT_FAILURE"),
         _p("MAV_SYS_ID", "i", 1, 1, 250, "", "system id (read only here)"),
+        # the airframe PX4 was started with (4001 gz_x500, PX4 SITL's default; 10040 its SIH quad)
+        _p("SYS_AUTOSTART", "i", 4001, 0, 9999999, "", "airframe (read only here)"),
     )
     si_map = {
         "takeoff_alt": ("MIS_TAKEOFF_ALT", 1.0), "takeoff_speed": ("MPC_TKO_SPEED", 1.0),

@@ -233,7 +233,7 @@ class SimServer:
         self.autopilot = Autopilot(make_persona(c.persona), self.fleet, self.limits,
                                    np.array([c.sysid(i) for i in range(n)]), c.home, spawn_ned,
                                    send, gcs_sysid=c.gcs_sysid, rates_hz=dict(c.rates_hz),
-                                   gps_noise_m=c.gps_noise, seed=c.seed)
+                                   gps_noise_m=c.gps_noise, seed=c.seed, airframe_params=m.airframe_params)
         persona = self.autopilot.persona
         for key, value in m.param_defaults:   # the model's own defaults, before the user's --param
             name, factor = persona.si_map[key]

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Callable, ClassVar
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -112,6 +112,13 @@ class AutopilotStrategy(ABC):
     def coordinator_loss_params(self, action: str) -> dict[str, float]:
         """The dialect's parameters (name -> value, in the order to set them) that make the vehicle
         itself "land" or "hold" once the coordinator is gone (its setpoints or heartbeats stop)."""
+
+    def uncompensated_drag_per_s(self, get_param: Callable[[str], float]) -> float:
+        """The airframe's linear drag over mass (1/s) that the autopilot's velocity control leaves
+        to its integrator, where the vehicle says what it is (0: unknown, or compensated onboard).
+        The coordinator feeds it forward in the setpoints' acceleration and budgets the tilt it
+        costs at speed (mission.method.reference). get_param reads one of the vehicle's parameters."""
+        return 0.0
 
     @abstractmethod
     def encode_param(self, value: float, param_type: int) -> float:

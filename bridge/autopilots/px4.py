@@ -64,6 +64,18 @@ class PX4Strategy(AutopilotStrategy):
         # COM_OF_LOSS_T: PX4's default 1 s without setpoints, whatever the vehicle had
         return {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": self._OBL_ACTIONS[action]}
 
+    # SYS_AUTOSTART of PX4's SIH quadrotor (10040 sihsim_quadx in SITL, 1100 rc_quad_x_sih on a
+    # flight controller): SIH publishes its model's SIH_MASS and SIH_KDV (1 kg, 1 N/(m/s) by default),
+    # a drag of 1 m/s^2 per m/s that mc_pos_control has no feed-forward for. Uncompensated, it held
+    # the velocity loop ~1 m behind the reference at 5 m/s and cost 0.47 rad of tilt (measured on the
+    # px4-sih model: tilt 0.52 rad, settle 26.8 s; fed forward and budgeted: 0.30 rad, 22.4 s).
+    _SIH_QUAD_AUTOSTART = frozenset({1100, 10040})
+
+    def uncompensated_drag_per_s(self, get_param) -> float:
+        if int(get_param("SYS_AUTOSTART")) not in self._SIH_QUAD_AUTOSTART:
+            return 0.0   # a real airframe: its drag is not published (other PX4 params are not asked for it)
+        return max(float(get_param("SIH_KDV")), 0.0) / max(float(get_param("SIH_MASS")), 1e-3)
+
     # v1.15 goes back to the mode the user had before a commanded AUTO.LAND once it auto-disarms:
     # OFFBOARD after our flights (measured on PX4 SITL: nav_state 18 -> 14 at "Disarmed by landing").
     # Disarmed in OFFBOARD without setpoints its PREARM_CHECK stays unhealthy (the offboard signal

@@ -16,7 +16,7 @@ def run_fast(scenario: Scenario, out_dir: Path | None, show_progress: bool = Tru
     from mission.method.registry import make_controller
 
     fleet = InProcessFleet(scenario)
-    controller = make_controller(scenario, fleet.state().pos)
+    controller = make_controller(scenario, fleet.state().pos, drag_per_s=fleet.drag_per_s)
     progress = Progress(scenario.duration_s, f"{scenario.name} (fast)") if show_progress else None
     traj = fly_mission(scenario, fleet, controller, progress=progress)
     if progress:

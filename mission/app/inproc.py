@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from contracts.fleet import FleetSetpoint, FleetState
+from bridge.autopilots import strategy_for
 from contracts.frames import enu_to_ned, ned_to_enu
 from mission.config.types import Scenario
 from sim_vehicle.controller import CascadedController, FlightLimits, SetpointBatch
@@ -37,6 +38,10 @@ class InProcessFleet:
         lim = FlightLimits(xy_vel_max=np.full(self.n, xy), z_vel_max_up=np.full(self.n, up),
                            z_vel_max_dn=np.full(self.n, dn), tilt_max=np.full(self.n, start_value(persona, m, "tilt_max")))
         self.ctrl = CascadedController(self.n, m.airframe, m.gains, lim)
+        # what `formation run` learns from the same vehicles over MAVLink (their published airframe)
+        params = {p.name: p.default for p in persona.params} | {p.name: p.default for p in m.airframe_params}
+        drag = strategy_for(persona.autopilot, 1).uncompensated_drag_per_s(params.__getitem__)
+        self.drag_per_s = np.full(self.n, drag)
         nan3 = np.full((self.n, 3), np.nan)
         # hold the spawn point (local origin) until the first setpoint
         self._sp = SetpointBatch(pos=np.zeros((self.n, 3)), vel=nan3, acc=nan3.copy(),
@@ -54,7 +59,9 @@ class InProcessFleet:
         given = np.all(np.isfinite(sp.pos), axis=1) & ~self._retired
         pos = np.where(given[:, None], enu_to_ned(np.nan_to_num(sp.pos) - self.spawn), self._sp.pos)
         vel = np.where(given[:, None], enu_to_ned(sp.vel), self._sp.vel)
-        acc = np.where(given[:, None], enu_to_ned(sp.acc), self._sp.acc)
+        # the drag the onboard controller leaves uncompensated, fed forward as LinkFleet does
+        drag = self.drag_per_s[:, None]
+        acc = np.where(given[:, None], enu_to_ned(sp.acc + np.where(drag > 0, drag * sp.vel, 0.0)), self._sp.acc)
         stamp = np.where(given, self.quads.t, self._sp.stamp if self._sp.stamp is not None else np.nan)
         # stamped like the MAVLink vehicles' setpoints (carried along the feed-forward between cycles)
         self._sp = SetpointBatch(pos=pos, vel=vel, acc=acc, yaw=self._sp.yaw, yaw_rate=self._sp.yaw_rate,

@@ -106,7 +106,8 @@ def _configure_onboard(fleet: LinkFleet, scenario: Scenario, *, coordinator_loss
     - the scenario's geofence as a backstop containing the fence the coordinator clamps to (see
       Geofence.onboard_limits);
     - with ``coordinator_loss``, what the vehicle does by itself once the coordinator is gone
-      (failsafe.coordinator_lost)."""
+      (failsafe.coordinator_lost).
+    Reads each vehicle's uncompensated drag where its airframe publishes it (fleet.drag_per_s)."""
     xy, up, dn = scenario.limits.onboard_velocity_limits()
     fence = Geofence.from_spec(scenario.geofence)
     if fence is not None:
@@ -120,8 +121,12 @@ def _configure_onboard(fleet: LinkFleet, scenario: Scenario, *, coordinator_loss
             return
         for name, value in link.strategy.velocity_limit_params(xy, up, dn).items():
             link.set_param(name, value)
+        i = fleet.links.index(link)
+        fleet.drag_per_s[i] = link.strategy.uncompensated_drag_per_s(link.get_param)
+        if fleet.drag_per_s[i] > 0:
+            link.note("drag_feedforward", f"{fleet.drag_per_s[i]:g} m/s^2 per m/s (the airframe's, "
+                      "uncompensated onboard): fed forward and budgeted in the reference's tilt")
         if fence is not None:
-            i = fleet.links.index(link)
             params = link.strategy.fence_params(float(alt[i]), float(dist[i]), fence.action)
             for name, value in params.items():
                 link.set_param(name, value)
@@ -358,7 +363,7 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
                               origins_enu=fleet.origins_enu.tolist(), t0_boot_s=fleet.t0_boot_s.tolist(),
                               rate_hz=scenario.rate_hz, offsets=scenario.formation.offsets.tolist())
             meta.save(meta_path_for(tlog_path))
-            controller = make_controller(scenario, fleet.state().pos)
+            controller = make_controller(scenario, fleet.state().pos, drag_per_s=fleet.drag_per_s)
             _say(f"mission started ({scenario.method}, {n} vehicles, {scenario.rate_hz:g} Hz)")
             wall0 = time.monotonic()
             interrupted = False

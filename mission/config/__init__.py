@@ -30,7 +30,8 @@ Schema (required: vehicles.count, formation.shape, target; everything else has a
     field: {eps, kp, m, k, eta, ko, d_l, k_s, inside_gain, vertical_gain, vertical_margin,
             vortex_gain, stall_speed, stall_time, separation_gain}
     constraints: {enabled, ks, kd}
-    limits: {max_speed, tilt_max, accel_z_min, accel_z_max, min_separation, drag, jerk_max}
+    limits: {max_speed, tilt_max, accel_z_min, accel_z_max, min_separation, drag, jerk_max,
+             vehicle_drag: auto}   # 1/s the tilt budget pays at speed; auto: what the vehicles publish
     rate_hz: 50, dt: 0.01, duration: 40, goal_tolerance: 0.5, seed: 0
     sim: {persona: px4 | ardupilot, base_port, vehicles_per_process, wind, gust_std, gps_noise,
           home: [lat deg, lon deg, alt m],

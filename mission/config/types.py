@@ -1,6 +1,8 @@
 """The scenario as frozen dataclasses (package docstring: the YAML schema), and ConfigError."""
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,6 +63,9 @@ class LimitParams:
     min_separation_m: float = 1.0
     drag_per_s: float = 1.5        # linear drag of the reference model (f / m), 1/s
     jerk_max_mps3: float = 8.0     # reference external-acceleration rate limit (vehicles lag a step)
+    # the vehicles' linear drag over mass (1/s) the tilt budget pays for at speed; NaN ("auto"):
+    # the largest the vehicles publish (PX4 SIH: SIH_KDV / SIH_MASS), else reference.VEHICLE_DRAG_PER_S
+    vehicle_drag_per_s: float = math.nan
 
     def onboard_velocity_limits(self) -> tuple[float, float, float]:
         """(horizontal, climb, descent) m/s for the vehicles' own controllers (PX4 MPC_XY_VEL_MAX,

@@ -8,6 +8,7 @@ the geometry questions go to mission.method.obstacles and mission.method.geofenc
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,6 +98,7 @@ _RANGES = {
     "limits.max_speed": _POS, "limits.tilt_max": _Range(0.0, np.pi / 2, lo_open=True, hi_open=True),
     "limits.accel_z_min": _Range(-G, 0.0, lo_open=True), "limits.accel_z_max": _POS,
     "limits.min_separation": _NONNEG, "limits.drag": _NONNEG, "limits.jerk_max": _POS,
+    "limits.vehicle_drag": _NONNEG,
     "rate_hz": _Range(0.0, 1000.0, lo_open=True), "dt": _Range(0.0, 1.0, lo_open=True),
     "duration": _Range(0.0, 1e6, lo_open=True), "goal_tolerance": _POS,
     "formation.spacing": _Range(0.0, 1e4, lo_open=True),
@@ -106,6 +108,8 @@ _RANGES = {
     "geofence.max_altitude": _POS, "geofence.max_distance": _POS,
 }
 
+# floats that also take "auto" (NaN: resolved later, see their fields)
+_AUTO_FLOATS = {"limits.vehicle_drag"}
 _INT_RANGES = {"sim.base_port": (1024, 65535), "sim.vehicles_per_process": (1, MAX_VEHICLES)}
 _CHOICES = {"sim.persona": PERSONAS, "sim.airframe": AIRFRAMES, "geofence.action": ("hold", "land"),
             "failsafe.coordinator_lost": ("land", "hold")}
@@ -268,6 +272,10 @@ def _params(ctx: _Ctx, section: str, raw, cls, defaults: dict, skip=()):
             kwargs[f.name] = _bool(ctx, path, value)
         elif isinstance(default, int):
             kwargs[f.name] = _int(ctx, path, value, *_INT_RANGES.get(path, (0, 2**31 - 1)))
+        elif isinstance(default, float) and path in _AUTO_FLOATS and isinstance(value, str):
+            if value != "auto":
+                ctx.fail(path, "must be a number or auto", value)
+            kwargs[f.name] = math.nan
         elif isinstance(default, float):
             kwargs[f.name] = _float(ctx, path, value)
         elif isinstance(default, str) and path in _CHOICES:

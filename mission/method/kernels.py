@@ -420,13 +420,18 @@ def feasible_scale(a, vel, off, z_max, z_min, tan_t, drag, g):
         qb = a0 * b0 + a1 * b1
         qc = (b0 * b0 + b1 * b1) - radius * radius
         disc = qb * qb - qa * qc
-        upper = (-qb + math.sqrt(max(disc, 0.0))) / qa
         if qa <= 1e-18:
             s_xy = 1.0 if qc <= 0 else 0.0
+        elif disc < 0:
+            # the pull's line misses the cone (only when the offset is outside): as near as it goes
+            s_xy = -qb / qa
         else:
-            s_xy = upper if disc >= 0 else 0.0
-        if qc > 0:     # offset alone outside the cone
-            s_xy = 0.0
+            root = math.sqrt(disc)
+            upper = (-qb + root) / qa
+            # offset outside the cone (drag at speed, a lowered cone) and the pull leads in: take
+            # it, or all of it when even s = 1 stays short. Refusing every pull there froze the
+            # reference at a speed the drag alone held at the cone's edge (it flew on past the goal).
+            s_xy = upper if qc <= 0 or (-qb - root) / qa <= 1.0 else 1.0
         out[i, 0] = _clip01_nan0(s_xy)
     return out
 

@@ -2,9 +2,11 @@
 
 ENU, unit mass. The caps follow method.md:
 - vertical acceleration in [accel_z_min, accel_z_max];
-- horizontal: the thrust the vehicle needs, a_xy + c_v v_xy (c_v = VEHICLE_DRAG_PER_S, the
-  airframe's linear drag over mass), within tan(tilt_max) (g + a_z), so the tilt the vehicle
-  flies stays at the tilt limit even at full speed (drag alone costs ~0.1 rad at 5 m/s);
+- horizontal: the thrust the vehicle needs, a_xy + c_v v_xy (c_v = limits.vehicle_drag, the
+  airframe's linear drag over mass: VEHICLE_DRAG_PER_S unless the scenario or the vehicles say
+  otherwise), within tan(tilt_max) (g + a_z), so the tilt the vehicle flies stays at the tilt
+  limit even at full speed (drag alone costs ~0.1 rad at 5 m/s here, 0.47 rad on PX4 SIH's
+  1 m/s^2 per m/s: there the cap on tilt is a cap on speed);
 - speed (3D norm) <= max_speed;
 - separation: a repulsive term between vehicles closer than SEPARATION_RANGE x min_separation,
   and a hard projection that pushes any pair closer than min_separation apart symmetrically.
@@ -13,6 +15,8 @@ The per-vehicle arithmetic is compiled (mission.method.kernels); these functions
 its entry points for the baselines and tests (the coordinator calls the kernels fused).
 """
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
@@ -35,8 +39,21 @@ def _rows(x: np.ndarray) -> np.ndarray:
 def kernel_limits(limits: LimitParams) -> tuple:
     """The limits as the kernels take them: (z_min, z_max, tan(tilt_max), vehicle drag, g,
     max_speed, speed approach gain)."""
+    drag = limits.vehicle_drag_per_s if np.isfinite(limits.vehicle_drag_per_s) else VEHICLE_DRAG_PER_S
     return (float(limits.accel_z_min_mps2), float(limits.accel_z_max_mps2), float(np.tan(limits.tilt_max_rad)),
-            VEHICLE_DRAG_PER_S, G, float(limits.max_speed_mps), SPEED_APPROACH_GAIN)
+            float(drag), G, float(limits.max_speed_mps), SPEED_APPROACH_GAIN)
+
+
+def with_fleet_drag(limits: LimitParams, drag_per_s) -> LimitParams:
+    """limits with vehicle_drag resolved: the scenario's if it sets one, else the largest drag the
+    vehicles published (the reference keeps every one of them within its tilt), at least
+    VEHICLE_DRAG_PER_S."""
+    if np.isfinite(limits.vehicle_drag_per_s) or drag_per_s is None or len(drag_per_s) == 0:
+        return limits
+    known = np.asarray(drag_per_s, dtype=float)
+    known = known[np.isfinite(known)]
+    drag = max(VEHICLE_DRAG_PER_S, float(known.max()) if len(known) else 0.0)
+    return dataclasses.replace(limits, vehicle_drag_per_s=drag) if drag != VEHICLE_DRAG_PER_S else limits
 
 
 def speed_governor(f: np.ndarray, vel: np.ndarray, limits: LimitParams) -> np.ndarray:
@@ -51,8 +68,9 @@ def speed_governor(f: np.ndarray, vel: np.ndarray, limits: LimitParams) -> np.nd
 def feasible_scale(a: np.ndarray, vel: np.ndarray, limits: LimitParams, offset: np.ndarray | None = None) -> np.ndarray:
     """(N, 2) largest scales [s_xy, s_z] in [0, 1] with offset + (s_xy a_xy, s_z a_z) inside each
     vehicle's caps: s_z from the vertical range (and from keeping the cone open for the offset),
-    then s_xy from the tilt cone at that vertical acceleration, |s A + B| <= R (a quadratic in s; closed form). 0 where the offset alone is
-    outside.
+    then s_xy from the tilt cone at that vertical acceleration, |s A + B| <= R (a quadratic in s; closed form).
+    Where the offset alone is outside, the s in [0, 1] that brings it nearest or into the cone
+    (0 when the pull leads further out).
 
     Horizontal and vertical are scaled separately so a capped horizontal pull does not also
     throttle the climb (a vehicle's tilt limit and thrust range are separate limits too).

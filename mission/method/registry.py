@@ -3,6 +3,8 @@ loader validates `method` against, `formation --method` and `compare` offer, a s
 `make_controller` builds a controller from."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from contracts.controller import Controller
@@ -10,6 +12,7 @@ from contracts.fleet import FleetState
 from mission.config.types import Scenario
 from mission.method.baselines import BehaviorBased, LeaderFollower, VirtualStructure
 from mission.method.coordinator import Coordinator
+from mission.method.reference import with_fleet_drag
 
 # method name -> controller class: __init__(scenario, start_pos), the contracts.controller.Controller
 # protocol, ref_pos / ref_vel and remove_vehicle
@@ -21,10 +24,12 @@ METHODS = {
 }
 
 
-def make_controller(scenario: Scenario, start_pos: np.ndarray) -> Controller:
-    """The controller for scenario.method (METHODS)."""
+def make_controller(scenario: Scenario, start_pos: np.ndarray, drag_per_s: np.ndarray | None = None) -> Controller:
+    """The controller for scenario.method (METHODS). drag_per_s: (N,) the fleet's uncompensated
+    drag (Fleet.drag_per_s), which an "auto" limits.vehicle_drag takes (reference.with_fleet_drag)."""
     if scenario.method not in METHODS:
         raise ValueError(f"method {scenario.method!r}: no controller (known: {', '.join(METHODS)})")
+    scenario = dataclasses.replace(scenario, limits=with_fleet_drag(scenario.limits, drag_per_s))
     return METHODS[scenario.method](scenario, start_pos)
 
 

@@ -302,6 +302,19 @@ def test_param_fields_added_by_the_coordinator_load_by_their_short_name(tmp_path
     assert error_of(tmp_path, tree) == "limits.jerk_max: must be > 0 (got 0)"
 
 
+def test_vehicle_drag_is_auto_unless_given(tmp_path):
+    tree = base()
+    assert np.isnan(load_scenario(write(tmp_path, tree)).limits.vehicle_drag_per_s)   # auto by default
+    for given, expected in (("auto", None), (1.0, 1.0), (0, 0.0)):
+        tree["limits"] = {"vehicle_drag": given}
+        got = load_scenario(write(tmp_path, tree)).limits.vehicle_drag_per_s
+        assert np.isnan(got) if expected is None else got == expected
+    tree["limits"] = {"vehicle_drag": "sih"}
+    assert error_of(tmp_path, tree) == "limits.vehicle_drag: must be a number or auto (got 'sih')"
+    tree["limits"] = {"vehicle_drag": -0.5}
+    assert error_of(tmp_path, tree) == "limits.vehicle_drag: must be >= 0 (got -0.5)"
+
+
 def test_geofence_section(tmp_path):
     tree = base()
     tree["geofence"] = {"enabled": True, "max_altitude": 50, "max_distance": 200, "action": "land",

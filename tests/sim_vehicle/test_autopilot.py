@@ -192,6 +192,32 @@ def test_param_set_over_mavlink_changes_limits_and_uses_bytewise_ints():
     assert len([m for _, m in rig.out if m.get_type() == "PARAM_VALUE"]) == len(PX4.params)
 
 
+def test_px4_sih_airframe_publishes_its_drag_as_px4_sih_does():
+    """The px4-sih model answers SYS_AUTOSTART 10040 (sihsim_quadx), SIH_MASS and SIH_KDV as real
+    PX4 SIH does (1 kg, 1 N/(m/s)), and PX4Strategy reads a 1 m/s^2 per m/s drag to feed forward from
+    them; the ideal model is another airframe (4001) whose drag PX4 does not publish: 0, and SIH_*
+    never asked."""
+    from bridge.autopilots import PX4Strategy
+
+    def reader(rig, asked):
+        def get(name):
+            asked.append(name)
+            rig.out.clear()
+            rig.feed(mav.MAVLink_param_request_read_message(1, 1, name.encode(), -1))
+            answers = [m for _, m in rig.out if m.get_type() == "PARAM_VALUE"]
+            assert len(answers) == 1, f"{name}: no PARAM_VALUE"
+            return PX4Strategy().decode_param(answers[0].param_value, answers[0].param_type)
+        return get
+
+    asked = []
+    assert PX4Strategy().uncompensated_drag_per_s(reader(Rig("px4", airframe="px4-sih"), asked)) == 1.0
+    assert asked == ["SYS_AUTOSTART", "SIH_KDV", "SIH_MASS"]
+    asked = []
+    ideal = Rig("px4")
+    assert PX4Strategy().uncompensated_drag_per_s(reader(ideal, asked)) == 0.0
+    assert asked == ["SYS_AUTOSTART"] and "SIH_KDV" not in ideal.ap.params.index
+
+
 # ---------------------------------------------------------- state machine --
 def test_arming_checks_and_force_disarm():
     rig = Rig("px4")

@@ -18,3 +18,21 @@ def test_inprocess_fleet_frames_and_ground_start():
     st = fleet.advance_to(6.0)
     assert abs(st.t - 6.0) < 1e-6
     np.testing.assert_allclose(st.pos, target, atol=0.1)
+
+
+def test_the_px4_sih_model_gets_its_drag_fed_forward_and_budgeted_as_over_mavlink():
+    """`--fast` learns what `formation run` would over MAVLink: PX4 on the px4-sih model publishes
+    1 m/s^2 per m/s (SIH_KDV / SIH_MASS), fed forward in the setpoint's acceleration; the ideal model
+    and ArduCopter none. The coordinator's reference then budgets that drag in the tilt cone."""
+    from mission.method.registry import make_controller
+
+    drags = {(persona, airframe): InProcessFleet(scenario("triangle", **{"sim.persona": persona, "sim.airframe": airframe})).drag_per_s
+             for persona, airframe in (("px4", "px4-sih"), ("px4", "ideal"), ("ardupilot", "arducopter-sitl"))}
+    np.testing.assert_array_equal(drags["px4", "px4-sih"], [1.0, 1.0, 1.0])
+    assert not drags["px4", "ideal"].any() and not drags["ardupilot", "arducopter-sitl"].any()
+    sc = scenario("triangle", **{"sim.airframe": "px4-sih"})
+    fleet = InProcessFleet(sc)
+    vel = np.tile([2.0, 0.0, 0.0], (3, 1))
+    fleet.send(FleetSetpoint(pos=np.asarray(sc.vehicles.spawn, dtype=float), vel=vel, acc=np.zeros((3, 3))))
+    np.testing.assert_allclose(fleet._sp.acc, np.tile([0.0, 2.0, 0.0], (3, 1)))   # NED: east is y
+    assert make_controller(sc, fleet.state().pos, drag_per_s=fleet.drag_per_s)._kernel_limits[3] == 1.0

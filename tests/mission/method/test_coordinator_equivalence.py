@@ -21,6 +21,10 @@ its commit: python tests/mission/method/test_coordinator_equivalence.py --record
   cylinders, moving_obstacle: within 2.3e-11 m; swarm100: 1.9e-8 m, LAPACK's banded Cholesky;
   pentagon: 4.6e-3 m). The code was the same: the numpy implementation before mission.method.kernels and
   the kernels agree bit for bit on both hosts.
+- triangle and pentagon were re-recorded when the reference's tilt cone stopped refusing every
+  pull while the offset alone (constraint correction + drag at speed) lay outside it: a pull that
+  leads back into the cone is taken (reference.feasible_scale). Both runs' slow vehicle 0 puts
+  the offset there (moved by up to 0.13 / 0.18 m); the other runs were unchanged, bit for bit.
 
 Where the pin holds. The pentagon run is ill-conditioned: its lost
 vehicle and slow leader keep the limits switching (feasible scales, clamps), so a 1e-12 m change of
