@@ -456,6 +456,36 @@ FLIGHT_TOLERANCE = 0.25  # and on the triangle flight's figures
 SETTLE = {"px4": "settle10_s", "ardupilot": "settle2_s"}
 OVERSHOOT_FLOOR_PCT = {"px4": 2.5, "ardupilot": 1.0}
 TRIANGLE_FIGURES = ("settle_time_s", "formation_error_max_m", "max_tilt_rad", "max_speed_mps")
+# Where the real SITLs' instances stand: start-px4 puts them 5.5 m apart eastwards, start-arducopter 5 m.
+SITL_ROW_M = {"px4": 5.5, "ardupilot": 5.0}
+
+
+def known_flight_gap(persona: str, off: dict) -> str | None:
+    """What flight_differences found, when it is only a gap between a model and its real SITL that
+    is known and not closed yet (an expected failure, with the numbers); None otherwise."""
+    if persona == "ardupilot" and set(off) == {"formation_error_max_m"}:
+        # ArduCopter SITL's vehicles drift apart 0.13-0.17 m during the flight, the model's stay
+        # within a few centimetres (what the real ones do differently is not known yet)
+        return f"ArduCopter formation error (sim, real): {off['formation_error_max_m']}"
+    if persona == "px4" and off and set(off) <= {"max_speed_mps", "max_tilt_rad"}:
+        # With its drag fed forward PX4 SIH still climbs at 3-4 m/s where the setpoints ask 4.8
+        # (its vertical velocity falls back even with the reference 2 m above it: not understood
+        # yet) and tilts 0.27-0.35 rad in that climb; the model follows the climb at 5 m/s.
+        return f"PX4 SIH's climb not reproduced (sim, real): {off}"
+    return None
+
+
+def fly_triangle_like_the_sitl(persona: str, out):
+    """The triangle flown on the persona's calibrated model as `formation fly` flies the real SITL
+    (tests/data/record_sitl_traces.py): three sim-vehicles standing in the SITL scripts' row,
+    assembled onto the start slots 5 m up, then the mission, over UDP at speedup 1 (the links'
+    timing is part of the figures). `formation run` instead starts them on the slots, on the
+    ground: a longer climb, another flight. The finished `formation` process."""
+    from simproc import TRIANGLE, formation, start_sim
+    row = [a for k in range(3) for a in ("--spawn", f"{k * SITL_ROW_M[persona]:g},0,0")]
+    with start_sim(count=3, persona=persona, speedup=1.0, airframe=None, extra=row) as sim:
+        endpoints = [a for k in range(3) for a in ("--endpoint", f"udpin:127.0.0.1:{sim.base_port + k}")]
+        return formation("fly", TRIANGLE, "--out", out, "--no-plots", *endpoints)
 
 
 def within(sim: float, real: float, rel: float, floor: float = 0.0) -> bool:

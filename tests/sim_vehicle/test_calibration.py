@@ -9,7 +9,6 @@ from pathlib import Path
 import pytest
 
 import steptest
-from simproc import TRIANGLE, formation, free_base_port
 from sim_vehicle.models import persona_model
 from sim_vehicle.personas import make_persona
 
@@ -93,17 +92,14 @@ def real_triangle(kind: str) -> dict:
 
 @pytest.mark.parametrize("persona", ["px4", "ardupilot"])
 def test_triangle_flight_within_25_percent_of_the_real_sitl(persona, tmp_path):
-    # over UDP at speedup 1 as `formation fly` flew the real ones (their links' timing is part of the
-    # figures; at speedup 4 beside a busy test suite the coordinator falls behind and they change)
-    res = formation("run", TRIANGLE, "--speedup", 1, "--base-port", free_base_port(3), "--out", tmp_path,
-                    "--persona", persona, "--airframe", "auto")
+    # at speedup 1 as the real ones flew (at speedup 4 beside a busy suite the coordinator falls
+    # behind and the figures change)
+    res = steptest.fly_triangle_like_the_sitl(persona, tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     r = json.loads((tmp_path / "report.json").read_text())
     assert r["reached"]
     off = steptest.flight_differences(r, real_triangle(steptest.SITL_KIND[persona]))
-    if persona == "ardupilot" and set(off) == {"formation_error_max_m"}:
-        # The one figure not reproduced: ArduCopter SITL's vehicles drift apart 0.13-0.17 m during
-        # the flight, the model's stay within a few centimetres (what the real ones do differently
-        # is not known yet; see the README's simulator section).
-        pytest.xfail(f"ArduCopter formation error (sim, real): {off['formation_error_max_m']}")
+    gap = steptest.known_flight_gap(persona, off)
+    if gap:
+        pytest.xfail(gap)
     assert not off, f"{persona} (sim, real) outside {steptest.FLIGHT_TOLERANCE:.0%}: {off}"

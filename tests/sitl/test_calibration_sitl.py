@@ -2,6 +2,7 @@
 speedup 1: the step profile (tests/steptest.py) on three of each, then the triangle flight
 (tests/sim_vehicle/test_calibration.py compares with the stored real flights instead)."""
 import json
+import math
 import threading
 
 import pytest
@@ -9,7 +10,7 @@ import pytest
 import sitlproc
 import steptest
 from flights import fly
-from simproc import TRIANGLE, formation, free_base_port, start_sim
+from simproc import start_sim
 
 pytestmark = pytest.mark.sitl
 
@@ -51,10 +52,22 @@ def test_step_profile_side_by_side(persona, tmp_path):
         fleet.stop()
     for k, trace in enumerate(traces):   # for a post-mortem (tests/steptest.py load / figures)
         steptest.save(tmp_path / f"{'real' if k < RUNS else 'sim'}_{k % RUNS}.npz", trace, {"persona": persona})
-    real, simulated = steptest.ensemble_figures(traces[:RUNS]), steptest.ensemble_figures(traces[RUNS:])
+    # A real run whose vehicle did not follow a step (PX4 failing safe on a starved setpoint stream,
+    # once: its step never rose, and the ensemble's mean rise read NaN) measures the host, not the
+    # autopilot: left out, as long as two real runs remain. The simulated runs are never left out.
+    flown = [tr for tr in traces[:RUNS] if _followed_every_step(tr)]
+    assert len(flown) >= 2, f"{persona}: only {len(flown)} of {RUNS} real runs followed every step; traces in {tmp_path}"
+    for k in range(RUNS, len(traces)):
+        assert _followed_every_step(traces[k]), f"{persona}: simulated run {k - RUNS} missed a step; traces in {tmp_path}"
+    real, simulated = steptest.ensemble_figures(flown), steptest.ensemble_figures(traces[RUNS:])
     for group in ("horizontal", "vertical"):
         off = steptest.step_differences(simulated[group], real[group], persona)
         assert not off, f"{persona} {group} (sim, real) outside {steptest.STEP_TOLERANCE:.0%}: {off}; traces in {tmp_path}"
+
+
+def _followed_every_step(trace: dict) -> bool:
+    figs = steptest.figures(trace)
+    return all(math.isfinite(figs[name]["rise_s"]) for name in steptest.STEPS)
 
 
 @pytest.mark.parametrize("persona", ["ardupilot", "px4"])
@@ -63,9 +76,8 @@ def test_triangle_side_by_side(persona, tmp_path):
     fleet = sitlproc.start(kind, 3, 1.0, first=FIRST[kind])
     results = {}
     try:
-        run = threading.Thread(target=lambda: results.setdefault("sim", formation(
-            "run", TRIANGLE, "--speedup", 1, "--base-port", free_base_port(3), "--out", tmp_path / "sim",
-            "--persona", persona, "--airframe", "auto")))
+        run = threading.Thread(target=lambda: results.setdefault(
+            "sim", steptest.fly_triangle_like_the_sitl(persona, tmp_path / "sim")))
         run.start()
         results["real"] = fly(fleet, tmp_path / "real")
         run.join()
@@ -75,6 +87,7 @@ def test_triangle_side_by_side(persona, tmp_path):
         assert proc.returncode == 0, (name, proc.stderr[-3000:])
     sim, real = (json.loads((tmp_path / name / "report.json").read_text()) for name in ("sim", "real"))
     off = steptest.flight_differences(sim, real)
-    if persona == "ardupilot" and set(off) == {"formation_error_max_m"}:
-        pytest.xfail(f"ArduCopter formation error (sim, real), see test_calibration: {off['formation_error_max_m']}")
+    gap = steptest.known_flight_gap(persona, off)
+    if gap:
+        pytest.xfail(gap)
     assert not off, f"{persona} (sim, real) outside {steptest.FLIGHT_TOLERANCE:.0%}: {off}"
