@@ -332,6 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("sweep", help="sweep YAML (configs/sweeps/*.yaml): base scenario, fixed / grid / random fields, samples")
     sw.add_argument("--out", help="output directory (default out/sweep-<name>); a rerun skips the rows already there")
     sw.add_argument("--jobs", type=_positive_int, help="parallel runs (default: all cores)")
+    sw.add_argument("--ray", metavar="ADDRESS", help="run on Ray instead of this machine's process pool: local (a "
+                    "private instance here), auto (the cluster this machine joined), or a cluster address")
     sw.add_argument("--summary", action="store_true", help="only summarise the results already in --out (no runs)")
     sw.add_argument("--no-plots", dest="plots", action="store_false", help="no box plots")
     sw.set_defaults(func=cmd_sweep)
@@ -345,7 +347,8 @@ def cmd_sweep(args) -> int:
     if not args.summary:
         spec = sweep.load_sweep(args.sweep)
         todo = len(sweep.variations(spec))
-        done = sweep.run_sweep(spec, out_dir, jobs=args.jobs, progress=Progress(todo, f"sweep {Path(args.sweep).stem}"))
+        done = sweep.run_sweep(spec, out_dir, jobs=args.jobs, progress=Progress(todo, f"sweep {Path(args.sweep).stem}"),
+                               ray=args.ray)
         print(f"  ran {done['ran']} ({done['failed']} failed), skipped {done['skipped']} already in {results}")
     elif not results.exists():
         raise ConfigError(f"{results}: no results to summarise (run the sweep first)")

@@ -19,6 +19,8 @@ Rows go to `results.csv` in the output directory as each run ends (flushed); a r
 hash of its overrides, so a rerun skips every row already written (finished or failed) and a
 killed sweep loses nothing but the runs in flight. A run that raises is a `failed` row with its
 error. Runs go to a process pool (all cores by default): each is an independent `--fast` flight.
+With `ray` they go to a Ray cluster instead (RayPool): the same tasks, Ray's own scheduling,
+retries of a task whose worker died, and its object store for the results; the rows are the same.
 """
 from __future__ import annotations
 
@@ -187,6 +189,41 @@ def run_one(base: str, overrides: dict) -> dict:
     return row
 
 
+class RayPool:
+    """The process pool's submit() over Ray: each run a Ray task (retried by Ray when its worker
+    dies: a crash inside the flight is a failed row, not a retry), its result a concurrent Future.
+
+    address: "local" starts a private Ray instance on this machine (num_cpus = jobs), "auto" joins
+    the cluster this machine belongs to (`ray start`, RAY_ADDRESS), anything else is a cluster
+    address (host:6379, ray://host:10001). The cluster's nodes run this package's code: install it
+    there as here (the same version), as for any Ray job that ships no runtime_env."""
+
+    def __init__(self, address: str, jobs: int | None = None):
+        try:
+            import ray
+        except ImportError:
+            raise ConfigError("--ray needs Ray: pip install 'ray>=2.40' (or this package's [test] extra)") from None
+        self._ray = ray
+        self._own = not ray.is_initialized()
+        if self._own:
+            local = address == "local"
+            ray.init(address=None if local else address, num_cpus=jobs if local else None,
+                     include_dashboard=False, log_to_driver=False)
+        self._run = ray.remote(max_retries=2)(run_one)
+
+    def submit(self, fn, *args):
+        if fn is not run_one:
+            raise ValueError("RayPool runs sweep runs (run_one) only")
+        return self._run.remote(*args).future()
+
+    def __enter__(self) -> "RayPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._own:
+            self._ray.shutdown()
+
+
 def _columns(spec: SweepSpec) -> list[str]:
     return ["key", "status", "error", "method", "seed", *(f"in.{p}" for p in spec.input_paths), *METRICS, "wall_s"]
 
@@ -224,8 +261,9 @@ def _drop_cut_line(results: Path) -> None:
             f.truncate(data.rfind(b"\n") + 1)
 
 
-def run_sweep(spec: SweepSpec, out_dir: Path, jobs: int | None = None, progress=None) -> dict:
-    """Run every variation not yet in out_dir/results.csv; returns {"ran", "skipped", "failed"}."""
+def run_sweep(spec: SweepSpec, out_dir: Path, jobs: int | None = None, progress=None, ray: str | None = None) -> dict:
+    """Run every variation not yet in out_dir/results.csv; returns {"ran", "skipped", "failed"}.
+    ray: a Ray address (RayPool) to run them on instead of this machine's process pool."""
     out_dir.mkdir(parents=True, exist_ok=True)
     results = out_dir / "results.csv"
     columns = _columns(spec)
@@ -233,12 +271,16 @@ def run_sweep(spec: SweepSpec, out_dir: Path, jobs: int | None = None, progress=
     todo = [(run_key(o), o) for o in variations(spec)]
     skipped = sum(k in done for k, _ in todo)
     todo = [(k, o) for k, o in todo if k not in done]
+    if not todo:     # finished: no pool (nor Ray instance) to start
+        return {"ran": 0, "skipped": skipped, "failed": 0, "results": str(results)}
     jobs = jobs or os.cpu_count() or 1
     _drop_cut_line(results)
     fresh = not results.exists() or results.stat().st_size == 0
     ran = failed = 0
     t0 = time.monotonic()
-    with results.open("a", newline="") as f, ProcessPoolExecutor(max_workers=jobs, initializer=_die_with_the_sweep) as pool:
+    pool_cm = (RayPool(ray, jobs=jobs) if ray is not None
+               else ProcessPoolExecutor(max_workers=jobs, initializer=_die_with_the_sweep))
+    with results.open("a", newline="") as f, pool_cm as pool:
         writer = csv.writer(f)
         if fresh:
             writer.writerow(columns)
@@ -252,7 +294,12 @@ def run_sweep(spec: SweepSpec, out_dir: Path, jobs: int | None = None, progress=
                 finished, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in finished:
                     key, o = pending.pop(fut)
-                    row = dict(fut.result(), key=key, seed=o["seed"], **{f"in.{p}": o.get(p) for p in spec.input_paths})
+                    try:
+                        result = fut.result()
+                    except Exception as e:   # the run's worker itself died (and Ray's retries with it)
+                        result = {"status": "failed", "error": f"{type(e).__name__}: {e}"[:500],
+                                  "method": o.get("method", ""), "wall_s": None}
+                    row = dict(result, key=key, seed=o["seed"], **{f"in.{p}": o.get(p) for p in spec.input_paths})
                     writer.writerow([_cell(row.get(c)) for c in columns])
                     f.flush()
                     ran += 1

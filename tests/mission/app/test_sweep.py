@@ -95,6 +95,25 @@ def test_sweep_writes_a_row_per_run_and_a_rerun_runs_nothing(tmp_path):
     assert all(p.stat().st_size > 0 for p in box_plots(out / "results.csv", out))
 
 
+# what depends on the host's speed, not on the flight
+TIMING = ("wall_s", "coordinator_step_ms_median")
+
+
+def test_the_same_sweep_through_ray_gives_the_same_rows(tmp_path):
+    """`--ray local`: the runs as Ray tasks on a private local instance; every row (inputs and every
+    report metric but the timings) equals the process pool's, and a rerun through either skips all."""
+    pytest.importorskip("ray", reason="Ray is in the [test] extra")
+    spec = load_sweep(_sweep_file(tmp_path, SMALL))
+    assert run_sweep(spec, tmp_path / "pool", jobs=2)["ran"] == 4
+    assert run_sweep(spec, tmp_path / "ray", jobs=2, ray="local")["ran"] == 4
+    by_key = {name: {r["key"]: {k: v for k, v in r.items() if k not in TIMING} for r in _rows(tmp_path / name)}
+              for name in ("pool", "ray")}
+    assert by_key["ray"] == by_key["pool"] and len(by_key["ray"]) == 4
+    assert all(r["status"] == "ok" for r in by_key["ray"].values())
+    assert run_sweep(spec, tmp_path / "ray", jobs=2, ray="local") == {
+        "ran": 0, "skipped": 4, "failed": 0, "results": str(tmp_path / "ray" / "results.csv")}
+
+
 def test_a_sweep_file_from_another_sweep_is_refused(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
