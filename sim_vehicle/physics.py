@@ -23,14 +23,20 @@ _U64 = np.uint64
 
 @dataclass(frozen=True)
 class Wind:
-    """Constant mean wind plus first-order Gauss-Markov gusts, per vehicle and axis.
+    """Constant mean wind plus first-order Gauss-Markov gusts per axis.
 
-    Gusts are a deterministic function of (seed, vehicle index, step number), so a
-    vehicle sees the same gusts whatever the fleet size.
+    gust_length_m = 0: each vehicle has its own gust process, a deterministic function of (seed,
+    vehicle index, step number), so a vehicle sees the same gusts whatever the fleet size.
+    gust_length_m > 0: one gust field over space, correlated over that length (Gaussian covariance
+    std^2 exp(-d^2 / 2 L^2) between points d apart, in the limit of many modes): GUST_MODES random
+    Fourier modes cos(k . x + phase) with k ~ N(0, 1/L^2), each with its own Gauss-Markov
+    amplitude per axis. Vehicles close together then meet nearly the same gust, vehicles far apart
+    independent ones, and a vehicle flying through the field meets its changes.
     """
     mean_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)  # air velocity over ground, NED
     gust_std_mps: float = 0.0  # stationary standard deviation of each gust axis
     gust_time_constant_s: float = 2.0  # correlation time of the gusts
+    gust_length_m: float = 0.0  # correlation length of the gust field (0: independent per vehicle)
 
     def __post_init__(self) -> None:
         mean = np.asarray(self.mean_ned_mps, dtype=float)
@@ -40,6 +46,8 @@ class Wind:
             raise ValueError(f"Wind.gust_std_mps must be finite and >= 0, got {self.gust_std_mps!r}")
         if not (np.isfinite(self.gust_time_constant_s) and self.gust_time_constant_s > 0):
             raise ValueError(f"Wind.gust_time_constant_s must be finite and > 0, got {self.gust_time_constant_s!r}")
+        if not (np.isfinite(self.gust_length_m) and self.gust_length_m >= 0):
+            raise ValueError(f"Wind.gust_length_m must be finite and >= 0, got {self.gust_length_m!r}")
 
 
 @dataclass(frozen=True)
@@ -75,8 +83,12 @@ class EstimatorError:
         return self.horiz_std_m > 0 or self.vert_std_m > 0 or self.vel_std_mps > 0
 
 
-# Key the estimator's noises apart from the gusts' (same seed, different streams).
+# Key the estimator's noises and the gust field's apart from the gusts' (same seed, different streams).
 _ESTIMATOR_STREAM, _ESTIMATOR_VEL_STREAM = 0x45535449, 0x45535456
+_GUST_FIELD_STREAM = 0x47555354
+# Fourier modes of a correlated gust field: the covariance at 0 is exact, elsewhere within
+# ~1/sqrt(GUST_MODES) of the Gaussian
+GUST_MODES = 64
 
 
 def _splitmix64(x: np.ndarray) -> np.ndarray:
@@ -145,7 +157,11 @@ class QuadFleet:
     """
 
     def __init__(self, n: int, airframe: Airframe = DEFAULT_AIRFRAME, dt: float = 1 / 250,
-                 wind: Wind = Wind(), seed: int = 0, estimator: EstimatorError = EstimatorError()) -> None:
+                 wind: Wind = Wind(), seed: int = 0, estimator: EstimatorError = EstimatorError(),
+                 origin_ned: np.ndarray | None = None) -> None:
+        """origin_ned: (n, 3) where each vehicle's local frame (its state's origin) lies in a frame
+        common to the fleet, and to other processes given the same seed: where the gust field is
+        read (default: all at one point, as if the fleet shared one frame)."""
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"QuadFleet n must be a positive integer, got {n!r}")
         if not (np.isfinite(dt) and 0 < dt <= 0.02):
@@ -175,6 +191,13 @@ class QuadFleet:
         self._alloc = airframe.allocation  # (4, 4): thrusts -> [T, tau_x, tau_y, tau_z]
         self._lag = 1.0 - np.exp(-self.dt / airframe.motor_time_constant_s)
         self._gust_phi = np.exp(-self.dt / wind.gust_time_constant_s)
+        self._origin_ned = np.zeros((n, 3)) if origin_ned is None else np.asarray(origin_ned, dtype=float).reshape(n, 3)
+        if wind.gust_length_m > 0:   # the field's modes: wavevectors and phases from the seed alone
+            rng = np.random.default_rng([self.seed, _GUST_FIELD_STREAM])
+            self._gust_k = rng.normal(0.0, 1.0 / wind.gust_length_m, (GUST_MODES, 3))
+            self._gust_phase = rng.uniform(0.0, 2 * np.pi, GUST_MODES)
+            self._gust_amp = np.zeros((GUST_MODES, 3))      # unit Gauss-Markov amplitude per mode and axis
+            self._mode_ids = np.arange(GUST_MODES)
         self._vehicle_ids = np.arange(n)
         self.estimator = estimator
         self.est_err = np.zeros((n, 3))       # position estimate minus true position, NED m
@@ -232,7 +255,14 @@ class QuadFleet:
         cmd = np.asarray(motor_cmd, dtype=float)
         if cmd.shape != (self.n, 4):
             raise ValueError(f"motor_cmd must have shape ({self.n}, 4), got {cmd.shape}")
-        if self.wind.gust_std_mps > 0:
+        if self.wind.gust_std_mps > 0 and self.wind.gust_length_m > 0:
+            noise = _normal_noise(self.seed ^ _GUST_FIELD_STREAM, self._mode_ids, self.step_count)
+            self._gust_amp *= self._gust_phi
+            self._gust_amp += np.sqrt(1 - self._gust_phi ** 2) * noise
+            basis = np.cos((self.pos + self._origin_ned) @ self._gust_k.T + self._gust_phase)   # (n, modes)
+            # sqrt(2 / modes): each mode's cos has mean square 1/2 over the random phase
+            self.gust_ned[:] = self.wind.gust_std_mps * np.sqrt(2.0 / GUST_MODES) * (basis @ self._gust_amp)
+        elif self.wind.gust_std_mps > 0:
             noise = _normal_noise(self.seed, self._vehicle_ids, self.step_count)
             self.gust_ned *= self._gust_phi
             self.gust_ned += self.wind.gust_std_mps * np.sqrt(1 - self._gust_phi ** 2) * noise

@@ -55,6 +55,7 @@ class SimConfig:
     target_base: int | None = None     # default base_port
     wind_enu: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gust_std: float = 0.0
+    gust_length: float = 0.0         # m; > 0: one gust field over space (physics.Wind)
     gps_noise: float = 0.0
     rates_hz: tuple[tuple[str, float], ...] = ()       # the API link's streams
     # The persona's ground-station link beside the API link (off here; `sim-vehicle` turns it on):
@@ -126,6 +127,8 @@ class SimConfig:
             bad("wind_enu", self.wind_enu, "must be three finite numbers, at most 30 m/s")
         if not 0 <= self.gust_std <= 10:
             bad("gust_std", self.gust_std, "must be in [0, 10] m/s")
+        if not 0 <= self.gust_length <= 1e4:
+            bad("gust_length", self.gust_length, "must be in [0, 10000] m")
         if not 0 <= self.gps_noise <= 50:
             bad("gps_noise", self.gps_noise, "must be in [0, 50] m")
         for field in ("rates_hz", "gcs_rates_hz"):
@@ -210,9 +213,11 @@ class SimServer:
         self.config = c = config
         n = c.count
         spawn_ned = enu_to_ned(c.spawn_enu_array())
-        wind = Wind(mean_ned_mps=tuple(enu_to_ned(np.asarray(c.wind_enu, dtype=float)).tolist()), gust_std_mps=c.gust_std)
+        wind = Wind(mean_ned_mps=tuple(enu_to_ned(np.asarray(c.wind_enu, dtype=float)).tolist()), gust_std_mps=c.gust_std,
+                    gust_length_m=c.gust_length)
         m = persona_model(make_persona(c.persona), c.airframe)
-        self.fleet = QuadFleet(n, m.airframe, dt=1.0 / c.physics_hz, wind=wind, seed=c.seed, estimator=m.estimator)
+        self.fleet = QuadFleet(n, m.airframe, dt=1.0 / c.physics_hz, wind=wind, seed=c.seed, estimator=m.estimator,
+                               origin_ned=spawn_ned)
         self.limits = FlightLimits.default(n)
         self.controller = CascadedController(n, m.airframe, m.gains, self.limits)
         self.endpoints: list[Endpoint] = []            # each vehicle's API link (link kind 0)

@@ -28,11 +28,12 @@ class InProcessFleet:
         if self.spawn.shape != (self.n, 3):
             raise ValueError(f"vehicles.spawn must be ({self.n}, 3), got {self.spawn.shape}")
         wind = Wind(mean_ned_mps=tuple(enu_to_ned(np.asarray(scenario.sim.wind_enu_mps, dtype=float))),
-                    gust_std_mps=scenario.sim.gust_std_mps)
+                    gust_std_mps=scenario.sim.gust_std_mps, gust_length_m=scenario.sim.gust_length_m)
         # the vehicle model `formation run` would start (sim.airframe), with its tilt limit
         persona = make_persona(scenario.sim.persona)
         m = persona_model(persona, scenario.sim.airframe)
-        self.quads = QuadFleet(self.n, m.airframe, dt=PHYSICS_DT, wind=wind, seed=scenario.seed, estimator=m.estimator)
+        self.quads = QuadFleet(self.n, m.airframe, dt=PHYSICS_DT, wind=wind, seed=scenario.seed, estimator=m.estimator,
+                               origin_ned=enu_to_ned(self.spawn))
         # the same onboard limits `formation run` sets on the vehicles by parameter
         xy, up, dn = scenario.limits.onboard_velocity_limits()
         lim = FlightLimits(xy_vel_max=np.full(self.n, xy), z_vel_max_up=np.full(self.n, up),

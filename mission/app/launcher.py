@@ -140,6 +140,8 @@ class SimVehicles:
                 cmd += ["--wind", _fmt(sim.wind_enu_mps)]
             if sim.gust_std_mps > 0:
                 cmd += ["--gust", f"{sim.gust_std_mps:g}"]
+            if sim.gust_length_m > 0:
+                cmd += ["--gust-length", f"{sim.gust_length_m:g}"]
             if sim.gps_noise_m > 0:
                 cmd += ["--gps-noise", f"{sim.gps_noise_m:g}"]
             if self.scenario.security.signing_key is not None:

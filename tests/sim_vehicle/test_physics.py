@@ -196,6 +196,34 @@ def test_gusts_are_seeded_deterministic_with_the_requested_spread():
     np.testing.assert_allclose(a.air_velocity_ned, a.gust_ned)  # no mean wind given
 
 
+def test_a_gust_field_is_one_over_space_correlated_over_its_length():
+    """gust_length_m = L: 150 pairs of vehicles spread over 100 L, each pair d apart. The gusts'
+    correlation across pairs is exp(-d^2 / 2 L^2) (Gaussian covariance; 64 Fourier modes: within
+    ~0.15), their spread the requested std; the same seed and origins give the same field in
+    another process (QuadFleet), a vehicle's gust is read where it is."""
+    L, std = 10.0, 1.5
+    wind = Wind(gust_std_mps=std, gust_time_constant_s=0.5, gust_length_m=L)
+    rng = np.random.default_rng(3)
+    centres = rng.uniform(-50 * L, 50 * L, (150, 3))
+    direction = rng.normal(size=(150, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+
+    def gusts(d, seed=5):
+        origin = np.vstack([centres, centres + d * direction])
+        fleet = airborne(300, wind=wind, seed=seed, origin_ned=origin)
+        for _ in range(250):   # 1 s = 2 correlation times: 98 % of the stationary variance
+            fleet.step(np.zeros((300, 4)))
+        return fleet.gust_ned[:150], fleet.gust_ned[150:]
+
+    for d in (0.0, 0.3 * L, L, 3 * L):
+        a, b = gusts(d)
+        corr = np.corrcoef(a.ravel(), b.ravel())[0, 1]
+        assert corr == pytest.approx(np.exp(-d * d / (2 * L * L)), abs=0.15), d
+    assert np.std(a) == pytest.approx(std, rel=0.25)
+    np.testing.assert_array_equal(gusts(3 * L)[0], a)               # seeded
+    assert not np.allclose(gusts(3 * L, seed=6)[0], a)
+
+
 def test_euler_and_quaternion_conversions_round_trip():
     rng = np.random.default_rng(1)
     euler = np.column_stack([rng.uniform(-3, 3, 200), rng.uniform(-1.5, 1.5, 200), rng.uniform(-3.1, 3.1, 200)])

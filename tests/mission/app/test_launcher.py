@@ -26,3 +26,19 @@ def test_a_simulators_warning_reaches_the_user_while_it_runs(capsys):
     proc.stderr.close()
     err = capsys.readouterr().err
     assert err == "formation: sim-vehicle: warning: vehicle 0: no GCS link: taken\n"
+
+
+def test_a_gust_field_reaches_the_simulators_as_it_reaches_fast():
+    """sim.gust_length goes to every sim-vehicle process (--gust-length, into its SimConfig), with
+    the spawn points as the field's common frame, as `--fast` reads it (InProcessFleet)."""
+    from fastflights import scenario
+    from mission.app.inproc import InProcessFleet
+    from mission.app.launcher import SimVehicles
+    from sim_vehicle.cli import config_from_args
+
+    sc = scenario("triangle", **{"sim.gust_std": 1.5, "sim.gust_length": 20.0})
+    (cmd,) = SimVehicles(sc, speedup=1.0).commands()
+    config = config_from_args(cmd[3:])      # after python -m sim_vehicle
+    assert (config.gust_std, config.gust_length) == (1.5, 20.0)
+    fast = InProcessFleet(sc).quads
+    assert (fast.wind.gust_std_mps, fast.wind.gust_length_m) == (1.5, 20.0)
