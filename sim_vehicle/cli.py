@@ -123,7 +123,7 @@ _OPTION_OF_FIELD = {"count": "--count", "persona": "--persona", "base_port": "--
                     "speedup": "--speedup", "home": "--home", "spawns_enu": "--spawn", "signing_key": "--signing-key",
                     "gcs_sysid": "--gcs-sysid", "listen_base": "--listen-port", "target_base": "--target-port",
                     "listen_addr": "--listen-addr", "target_addr": "--target-addr",
-                    "wind_enu": "--wind", "gust_std": "--gust", "gust_length": "--gust-length", "gps_noise": "--gps-noise", "rates_hz": "--rate", "gcs_rates_hz": "--gcs-rate",
+                    "wind_enu": "--wind", "gust_std": "--gust", "gust_length": "--gust-length", "airframe_spread": "--airframe-spread", "gps_noise": "--gps-noise", "rates_hz": "--rate", "gcs_rates_hz": "--gcs-rate",
                     "motor_faults": "--motor-fail", "params": "--param", "seed": "--seed",
                     "gcs_port": "--gcs-port", "gcs_local_base": "--gcs-local-port", "tcp_base": "--tcp-port",
                     "airframe": "--airframe"}
@@ -170,6 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gust", type=_nonneg(10.0), default=0.0, help="gust standard deviation, m/s")
     p.add_argument("--gust-length", type=_nonneg(1e4), default=0.0, metavar="M",
                    help="gusts as one field over space correlated over M metres (default 0: each vehicle its own)")
+    p.add_argument("--airframe-spread", type=_nonneg(0.5), default=0.0, metavar="F",
+                   help="each vehicle's mass, drag and rotor thrust drawn within +-F of the model's (seeded per "
+                        "vehicle; the controllers fly the nominal airframe)")
     p.add_argument("--gps-noise", type=_nonneg(50.0), default=0.0, help="telemetry position noise std, m")
     p.add_argument("--motor-fail", type=_motor_fault, action="append", default=[], metavar="V,M,T[,H]",
                    help="fault: vehicle V's (0-based in this process) motor M (1-4) drops to thrust fraction H "
@@ -217,7 +220,7 @@ def config_from_args(argv=None) -> SimConfig:
         return SimConfig(count=a.count, persona=a.persona, base_port=a.base_port, instance=a.instance,
                          speedup=a.speedup, home=a.home, spawns_enu=tuple(a.spawn), signing_key=key,
                          gcs_sysid=a.gcs_sysid, listen_addr=a.listen_addr, target_addr=a.target_addr,
-                         listen_base=a.listen_port, target_base=a.target_port, wind_enu=a.wind, gust_std=a.gust, gust_length=a.gust_length,
+                         listen_base=a.listen_port, target_base=a.target_port, wind_enu=a.wind, gust_std=a.gust, gust_length=a.gust_length, airframe_spread=a.airframe_spread,
                          gps_noise=a.gps_noise, rates_hz=tuple(a.rate), motor_faults=tuple(a.motor_fail),
                          params=tuple(a.param), seed=a.seed, gcs_link=not a.no_gcs_link, gcs_port=a.gcs_port,
                          gcs_local_base=a.gcs_local_port, tcp_base=a.tcp_port, gcs_rates_hz=tuple(a.gcs_rate),

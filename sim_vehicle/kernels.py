@@ -45,7 +45,8 @@ def limits_ok(xy_vel_max, z_vel_max_up, z_vel_max_dn, tilt_max):
 @njit(cache=True)
 def physics_step(cmd, pos, vel, quat, omega, motor, health, air_vel, acc, on_ground,
                  lag, alloc, inertia, drag, mass, f_max, dt):
-    """Advance every vehicle by dt in place (see QuadFleet.step); cmd (n, 4) normalised commands."""
+    """Advance every vehicle by dt in place (see QuadFleet.step); cmd (n, 4) normalised commands;
+    drag (n, 3), mass (n,) and f_max (n,) per vehicle (an airframe spread)."""
     n = pos.shape[0]
     thrust = np.empty(4)
     wrench = np.empty(4)   # T, tau_x, tau_y, tau_z
@@ -58,7 +59,7 @@ def physics_step(cmd, pos, vel, quat, omega, motor, health, air_vel, acc, on_gro
             elif c > 1.0:
                 c = 1.0
             motor[i, j] += (c - motor[i, j]) * lag
-            thrust[j] = motor[i, j] * health[i, j] * f_max
+            thrust[j] = motor[i, j] * health[i, j] * f_max[i]
         for k in range(4):
             wrench[k] = (thrust[0] * alloc[k, 0] + thrust[1] * alloc[k, 1]
                          + thrust[2] * alloc[k, 2] + thrust[3] * alloc[k, 3])
@@ -66,9 +67,10 @@ def physics_step(cmd, pos, vel, quat, omega, motor, health, air_vel, acc, on_gro
         bz0 = 2 * (x * z + w * y)           # body z in NED: column 2 of the rotation matrix
         bz1 = 2 * (y * z - w * x)
         bz2 = 1 - 2 * (x * x + y * y)
-        a[0] = (-bz0 * wrench[0] + -drag[0] * (vel[i, 0] - air_vel[i, 0])) / mass
-        a[1] = (-bz1 * wrench[0] + -drag[1] * (vel[i, 1] - air_vel[i, 1])) / mass
-        a[2] = (-bz2 * wrench[0] + -drag[2] * (vel[i, 2] - air_vel[i, 2])) / mass + GRAVITY_MPS2
+        m = mass[i]
+        a[0] = (-bz0 * wrench[0] + -drag[i, 0] * (vel[i, 0] - air_vel[i, 0])) / m
+        a[1] = (-bz1 * wrench[0] + -drag[i, 1] * (vel[i, 1] - air_vel[i, 1])) / m
+        a[2] = (-bz2 * wrench[0] + -drag[i, 2] * (vel[i, 2] - air_vel[i, 2])) / m + GRAVITY_MPS2
         if pos[i, 2] >= 0.0 and a[2] >= 0.0:   # resting on the ground while the net force pushes down
             a[:] = 0.0
             vel[i, :] = 0.0

@@ -111,6 +111,23 @@ def _normal_noise(seed: int, vehicle: np.ndarray, step: int) -> np.ndarray:
     return r * np.cos(2 * np.pi * u[:, 3:])
 
 
+_SPREAD_STREAM = 0x53505244
+
+
+def airframe_spread(seed: int, vehicle: np.ndarray, fraction: float) -> np.ndarray:
+    """(n, 3) factors on each vehicle's mass, drag and rotor thrust, uniform in [1 - f, 1 + f],
+    keyed by (seed, vehicle index): the same vehicle gets the same airframe in --fast and in any
+    sim-vehicle process (its index counted from the fleet's first vehicle)."""
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"airframe spread must be in [0, 1), got {fraction!r}")
+    with np.errstate(over="ignore"):
+        key = (_splitmix64(np.uint64(seed) ^ _U64(_SPREAD_STREAM))
+               + np.asarray(vehicle).astype(np.uint64)[:, None] * _U64(0x9E3779B97F4A7C15) + np.arange(3, dtype=np.uint64))
+        bits = _splitmix64(key)
+    u = ((bits >> _U64(11)).astype(float) + 0.5) / 2.0 ** 53
+    return 1.0 + fraction * (2.0 * u - 1.0)
+
+
 def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
     """(n, 4) [w, x, y, z] -> (n, 3, 3) rotation matrices body -> world."""
     w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
@@ -158,10 +175,12 @@ class QuadFleet:
 
     def __init__(self, n: int, airframe: Airframe = DEFAULT_AIRFRAME, dt: float = 1 / 250,
                  wind: Wind = Wind(), seed: int = 0, estimator: EstimatorError = EstimatorError(),
-                 origin_ned: np.ndarray | None = None) -> None:
+                 origin_ned: np.ndarray | None = None, spread: np.ndarray | None = None) -> None:
         """origin_ned: (n, 3) where each vehicle's local frame (its state's origin) lies in a frame
         common to the fleet, and to other processes given the same seed: where the gust field is
-        read (default: all at one point, as if the fleet shared one frame)."""
+        read (default: all at one point, as if the fleet shared one frame).
+        spread: (n, 3) each vehicle's factors on the airframe's mass, drag and rotor thrust
+        (airframe_spread; default all 1): the vehicles differ, their controllers fly the nominal."""
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"QuadFleet n must be a positive integer, got {n!r}")
         if not (np.isfinite(dt) and 0 < dt <= 0.02):
@@ -187,7 +206,12 @@ class QuadFleet:
         self.gust_ned = np.zeros((n, 3))
         self.acc = np.zeros((n, 3))  # NED acceleration over the last step, m/s^2
         self._inertia = np.asarray(airframe.inertia_kgm2, dtype=float)
-        self._drag = np.asarray(airframe.drag_coeff_n_s_per_m, dtype=float)
+        factors = np.ones((n, 3)) if spread is None else np.asarray(spread, dtype=float).reshape(n, 3)
+        if not np.all(np.isfinite(factors) & (factors > 0)):
+            raise ValueError("QuadFleet spread factors must be finite and > 0")
+        self.mass_kg = airframe.mass_kg * factors[:, 0]                                  # (n,)
+        self._drag = np.ascontiguousarray(np.asarray(airframe.drag_coeff_n_s_per_m, dtype=float) * factors[:, 1:2])
+        self.max_thrust_n = airframe.max_thrust_per_motor_n * factors[:, 2]               # (n,) per rotor
         self._alloc = airframe.allocation  # (4, 4): thrusts -> [T, tau_x, tau_y, tau_z]
         self._lag = 1.0 - np.exp(-self.dt / airframe.motor_time_constant_s)
         self._gust_phi = np.exp(-self.dt / wind.gust_time_constant_s)
@@ -237,7 +261,7 @@ class QuadFleet:
 
     def thrust_n(self) -> np.ndarray:
         """(n, 4) rotor thrusts now, N (lagged motor state times health)."""
-        return self.motor * self.motor_health * self.airframe.max_thrust_per_motor_n
+        return self.motor * self.motor_health * self.max_thrust_n[:, None]
 
     def specific_force(self) -> np.ndarray:
         """(n, 3) non-gravitational acceleration in NED (what an accelerometer reads, rotated)."""
@@ -274,10 +298,8 @@ class QuadFleet:
             self.est_vel_err *= self._est_vel_phi
             self.est_vel_err += self.estimator.vel_std_mps * np.sqrt(1 - self._est_vel_phi ** 2) * _normal_noise(
                 self.seed ^ _ESTIMATOR_VEL_STREAM, self._vehicle_ids, k)
-        af = self.airframe
         physics_step(np.ascontiguousarray(cmd), self.pos, self.vel, self.quat, self.omega, self.motor,
                      self.motor_health, self.air_velocity_ned, self.acc, self.on_ground,
-                     self._lag, self._alloc, self._inertia, self._drag, float(af.mass_kg),
-                     float(af.max_thrust_per_motor_n), self.dt)
+                     self._lag, self._alloc, self._inertia, self._drag, self.mass_kg, self.max_thrust_n, self.dt)
         self.step_count += 1
         self.t = self.step_count * self.dt

@@ -27,7 +27,7 @@ from sim_vehicle.controller import CascadedController, FlightLimits
 from sim_vehicle.endpoint import Endpoint, Link, TcpLink
 from sim_vehicle.models import MODELS, persona_model
 from sim_vehicle.personas import PERSONAS, make_persona
-from sim_vehicle.physics import QuadFleet, Wind
+from sim_vehicle.physics import QuadFleet, Wind, airframe_spread
 from sim_vehicle.streams import STREAM_NAMES, StreamSet
 
 MAX_LAG_S = 0.25          # wall seconds behind schedule before the clock is re-based
@@ -56,6 +56,7 @@ class SimConfig:
     wind_enu: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gust_std: float = 0.0
     gust_length: float = 0.0         # m; > 0: one gust field over space (physics.Wind)
+    airframe_spread: float = 0.0     # each vehicle's mass, drag and thrust within +-this fraction (physics.airframe_spread)
     gps_noise: float = 0.0
     rates_hz: tuple[tuple[str, float], ...] = ()       # the API link's streams
     # The persona's ground-station link beside the API link (off here; `sim-vehicle` turns it on):
@@ -129,6 +130,8 @@ class SimConfig:
             bad("gust_std", self.gust_std, "must be in [0, 10] m/s")
         if not 0 <= self.gust_length <= 1e4:
             bad("gust_length", self.gust_length, "must be in [0, 10000] m")
+        if not 0 <= self.airframe_spread <= 0.5:
+            bad("airframe_spread", self.airframe_spread, "must be in [0, 0.5]")
         if not 0 <= self.gps_noise <= 50:
             bad("gps_noise", self.gps_noise, "must be in [0, 50] m")
         for field in ("rates_hz", "gcs_rates_hz"):
@@ -216,8 +219,9 @@ class SimServer:
         wind = Wind(mean_ned_mps=tuple(enu_to_ned(np.asarray(c.wind_enu, dtype=float)).tolist()), gust_std_mps=c.gust_std,
                     gust_length_m=c.gust_length)
         m = persona_model(make_persona(c.persona), c.airframe)
+        spread = airframe_spread(c.seed, c.instance + np.arange(n), c.airframe_spread) if c.airframe_spread else None
         self.fleet = QuadFleet(n, m.airframe, dt=1.0 / c.physics_hz, wind=wind, seed=c.seed, estimator=m.estimator,
-                               origin_ned=spawn_ned)
+                               origin_ned=spawn_ned, spread=spread)
         self.limits = FlightLimits.default(n)
         self.controller = CascadedController(n, m.airframe, m.gains, self.limits)
         self.endpoints: list[Endpoint] = []            # each vehicle's API link (link kind 0)

@@ -16,7 +16,7 @@ from mission.config.types import Scenario
 from sim_vehicle.controller import CascadedController, FlightLimits, SetpointBatch
 from sim_vehicle.models import persona_model, start_value
 from sim_vehicle.personas import make_persona
-from sim_vehicle.physics import QuadFleet, Wind
+from sim_vehicle.physics import QuadFleet, Wind, airframe_spread
 
 PHYSICS_DT = 1.0 / 250.0
 
@@ -32,8 +32,10 @@ class InProcessFleet:
         # the vehicle model `formation run` would start (sim.airframe), with its tilt limit
         persona = make_persona(scenario.sim.persona)
         m = persona_model(persona, scenario.sim.airframe)
+        spread = scenario.sim.airframe_spread
         self.quads = QuadFleet(self.n, m.airframe, dt=PHYSICS_DT, wind=wind, seed=scenario.seed, estimator=m.estimator,
-                               origin_ned=enu_to_ned(self.spawn))
+                               origin_ned=enu_to_ned(self.spawn),
+                               spread=airframe_spread(scenario.seed, np.arange(self.n), spread) if spread else None)
         # the same onboard limits `formation run` sets on the vehicles by parameter
         xy, up, dn = scenario.limits.onboard_velocity_limits()
         lim = FlightLimits(xy_vel_max=np.full(self.n, xy), z_vel_max_up=np.full(self.n, up),

@@ -142,6 +142,8 @@ class SimVehicles:
                 cmd += ["--gust", f"{sim.gust_std_mps:g}"]
             if sim.gust_length_m > 0:
                 cmd += ["--gust-length", f"{sim.gust_length_m:g}"]
+            if sim.airframe_spread > 0:
+                cmd += ["--airframe-spread", f"{sim.airframe_spread:g}"]
             if sim.gps_noise_m > 0:
                 cmd += ["--gps-noise", f"{sim.gps_noise_m:g}"]
             if self.scenario.security.signing_key is not None:

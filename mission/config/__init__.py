@@ -33,7 +33,7 @@ Schema (required: vehicles.count, formation.shape, target; everything else has a
     limits: {max_speed, tilt_max, accel_z_min, accel_z_max, min_separation, drag, jerk_max,
              vehicle_drag: auto}   # 1/s the tilt budget pays at speed; auto: what the vehicles publish
     rate_hz: 50, dt: 0.01, duration: 40, goal_tolerance: 0.5, seed: 0
-    sim: {persona: px4 | ardupilot, base_port, vehicles_per_process, wind, gust_std, gust_length, gps_noise,
+    sim: {persona: px4 | ardupilot, base_port, vehicles_per_process, wind, gust_std, gust_length, airframe_spread, gps_noise,
           home: [lat deg, lon deg, alt m],
           airframe: auto | px4-sih | arducopter-sitl | ideal}   # auto: the persona's calibrated model
     origin: [lat deg, lon deg, alt m]   # the ENU frame's origin (default: sim.home if written,

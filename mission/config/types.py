@@ -97,6 +97,7 @@ class SimSpec:
     wind_enu_mps: Vec3 = (0.0, 0.0, 0.0)
     gust_std_mps: float = 0.0
     gust_length_m: float = 0.0     # > 0: the gusts are one field over space correlated over this length
+    airframe_spread: float = 0.0   # each vehicle's mass, drag, thrust within +-this fraction of the model's
     gps_noise_m: float = 0.0       # std of the vehicles' reported position noise (sim-vehicle --gps-noise)
     # sim-vehicle --airframe: "auto" flies the persona's model calibrated on its real SITL (px4-sih,
     # arducopter-sitl); "ideal" the stiff, exact vehicles that do what the coordinator asks

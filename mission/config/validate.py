@@ -102,7 +102,7 @@ _RANGES = {
     "rate_hz": _Range(0.0, 1000.0, lo_open=True), "dt": _Range(0.0, 1.0, lo_open=True),
     "duration": _Range(0.0, 1e6, lo_open=True), "goal_tolerance": _POS,
     "formation.spacing": _Range(0.0, 1e4, lo_open=True),
-    "sim.gust_std": _Range(0.0, 10.0), "sim.gust_length": _Range(0.0, 1e4), "sim.gps_noise": _Range(0.0, 50.0),   # sim-vehicle's ranges
+    "sim.gust_std": _Range(0.0, 10.0), "sim.gust_length": _Range(0.0, 1e4), "sim.airframe_spread": _Range(0.0, 0.5), "sim.gps_noise": _Range(0.0, 50.0),   # sim-vehicle's ranges
     "failsafe.battery_low": _Range(0.0, 1.0), "failsafe.failure_tilt": _Range(0.0, np.pi, lo_open=True),
     "failsafe.failure_time": _NONNEG, "failsafe.failure_descent": _POS, "failsafe.separation_guard": _NONNEG,
     "geofence.max_altitude": _POS, "geofence.max_distance": _POS,

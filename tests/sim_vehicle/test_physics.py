@@ -196,6 +196,31 @@ def test_gusts_are_seeded_deterministic_with_the_requested_spread():
     np.testing.assert_allclose(a.air_velocity_ned, a.gust_ned)  # no mean wind given
 
 
+def test_an_airframe_spread_changes_each_vehicles_mass_drag_and_thrust():
+    """At the nominal hover command, level: a vehicle 10 % heavier sinks at g (1 - 1/1.1), one with
+    10 % weaker rotors at g (1 - 0.9), the nominal one holds; in a wind, each one's horizontal
+    velocity relaxes with its own m / c. The factors are seeded per vehicle, within the fraction."""
+    from sim_vehicle.physics import airframe_spread
+    g = 9.80665
+    hover = DEFAULT_AIRFRAME.hover_command
+    wind = (4.0, 0.0, 0.0)
+    spread = np.array([[1.0, 1.0, 1.0], [1.1, 1.0, 1.0], [1.0, 1.0, 0.9], [1.0, 2.0, 1.0]])
+    fleet = airborne(4, wind=Wind(mean_ned_mps=wind), z=-50.0, spread=spread)
+    fleet.motor[:] = hover
+    run(fleet, hover, 1.0)
+    t, mass, c = fleet.t, DEFAULT_AIRFRAME.mass_kg * spread[:, 0], np.asarray(DEFAULT_AIRFRAME.drag_coeff_n_s_per_m)
+    # sinking from rest against the vertical drag: v = a0 tau (1 - exp(-t / tau)), tau = m / c_z
+    a0 = np.array([0.0, g * (1 - 1 / 1.1), g * 0.1, 0.0])
+    tau_z = mass / (c[2] * spread[:, 1])
+    np.testing.assert_allclose(fleet.vel[:, 2], a0 * tau_z * (1 - np.exp(-t / tau_z)), rtol=2e-3, atol=1e-9)
+    tau = mass / (c[0] * spread[:, 1])
+    np.testing.assert_allclose(fleet.vel[:, 0], wind[0] * (1 - np.exp(-t / tau)), rtol=1e-2)
+    f = airframe_spread(7, np.arange(200), 0.1)
+    assert f.shape == (200, 3) and np.all((f >= 0.9) & (f <= 1.1)) and f.std() > 0.05
+    np.testing.assert_array_equal(airframe_spread(7, np.arange(5, 10), 0.1), f[5:10])   # by vehicle index
+    assert not np.allclose(airframe_spread(8, np.arange(200), 0.1), f)
+
+
 def test_a_gust_field_is_one_over_space_correlated_over_its_length():
     """gust_length_m = L: 150 pairs of vehicles spread over 100 L, each pair d apart. The gusts'
     correlation across pairs is exp(-d^2 / 2 L^2) (Gaussian covariance; 64 Fourier modes: within

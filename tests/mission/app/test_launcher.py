@@ -2,6 +2,8 @@
 import subprocess
 import sys
 
+import numpy as np
+
 from mission.app.launcher import _StderrWatch, gcs_link_args
 
 
@@ -28,17 +30,23 @@ def test_a_simulators_warning_reaches_the_user_while_it_runs(capsys):
     assert err == "formation: sim-vehicle: warning: vehicle 0: no GCS link: taken\n"
 
 
-def test_a_gust_field_reaches_the_simulators_as_it_reaches_fast():
-    """sim.gust_length goes to every sim-vehicle process (--gust-length, into its SimConfig), with
-    the spawn points as the field's common frame, as `--fast` reads it (InProcessFleet)."""
+def test_a_gust_field_and_an_airframe_spread_reach_the_simulators_as_they_reach_fast():
+    """sim.gust_length and sim.airframe_spread go to every sim-vehicle process (into its SimConfig;
+    the field read in the spawn points' frame), and `--fast` flies the same airframes."""
     from fastflights import scenario
     from mission.app.inproc import InProcessFleet
     from mission.app.launcher import SimVehicles
     from sim_vehicle.cli import config_from_args
 
-    sc = scenario("triangle", **{"sim.gust_std": 1.5, "sim.gust_length": 20.0})
+    from sim_vehicle.server import SimServer
+
+    sc = scenario("triangle", **{"sim.gust_std": 1.5, "sim.gust_length": 20.0, "sim.airframe_spread": 0.1})
     (cmd,) = SimVehicles(sc, speedup=1.0).commands()
     config = config_from_args(cmd[3:])      # after python -m sim_vehicle
-    assert (config.gust_std, config.gust_length) == (1.5, 20.0)
+    assert (config.gust_std, config.gust_length, config.airframe_spread) == (1.5, 20.0, 0.1)
     fast = InProcessFleet(sc).quads
     assert (fast.wind.gust_std_mps, fast.wind.gust_length_m) == (1.5, 20.0)
+    sim = SimServer(config, send=lambda i, m: None).fleet
+    np.testing.assert_array_equal(sim.mass_kg, fast.mass_kg)
+    np.testing.assert_array_equal(sim.max_thrust_n, fast.max_thrust_n)
+    assert len(set(fast.mass_kg)) == 3
