@@ -50,11 +50,17 @@ class InProcessFleet:
         self._sp = SetpointBatch(pos=np.zeros((self.n, 3)), vel=nan3, acc=nan3.copy(),
                                  yaw=np.zeros(self.n), yaw_rate=np.full(self.n, np.nan))
         self._retired = np.zeros(self.n, dtype=bool)
+        # sim.gps_noise: white noise on the reported positions, as sim-vehicle's telemetry has it
+        self._gps_noise_m = scenario.sim.gps_noise_m
+        self._noise = np.random.default_rng([scenario.seed, 0x475053])
 
     def state(self) -> FleetState:
         q = self.quads
         # what the vehicles' estimators believe, as their telemetry reports
-        return FleetState(t=q.t, pos=self.spawn + ned_to_enu(q.pos_estimate()), vel=ned_to_enu(q.vel_estimate()),
+        pos = self.spawn + ned_to_enu(q.pos_estimate())
+        if self._gps_noise_m > 0:
+            pos = pos + self._noise.normal(0.0, self._gps_noise_m, pos.shape)
+        return FleetState(t=q.t, pos=pos, vel=ned_to_enu(q.vel_estimate()),
                           tilt=q.tilt(), healthy=np.all(np.isfinite(q.pos), axis=1))
 
     def send(self, sp: FleetSetpoint) -> None:

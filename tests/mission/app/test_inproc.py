@@ -36,3 +36,13 @@ def test_the_px4_sih_model_gets_its_drag_fed_forward_and_budgeted_as_over_mavlin
     fleet.send(FleetSetpoint(pos=np.asarray(sc.vehicles.spawn, dtype=float), vel=vel, acc=np.zeros((3, 3))))
     np.testing.assert_allclose(fleet._sp.acc, np.tile([0.0, 2.0, 0.0], (3, 1)))   # NED: east is y
     assert make_controller(sc, fleet.state().pos, drag_per_s=fleet.drag_per_s)._kernel_limits[3] == 1.0
+
+
+def test_gps_noise_is_on_the_reported_positions_seeded_as_sim_vehicles_telemetry():
+    sc = scenario("triangle", **{"sim.gps_noise": 0.3})
+    a, b = InProcessFleet(sc), InProcessFleet(sc)
+    reported = np.array([a.state().pos for _ in range(400)])              # on the ground at spawn
+    np.testing.assert_allclose(reported.std(axis=0), 0.3, rtol=0.15)
+    np.testing.assert_allclose(reported.mean(axis=0), sc.vehicles.spawn, atol=0.06)
+    np.testing.assert_array_equal(np.array([b.state().pos for _ in range(400)]), reported)
+    np.testing.assert_array_equal(a.quads.pos, 0.0)                        # the vehicles themselves stand still
