@@ -17,7 +17,9 @@ recording (tests/mission/method/test_coordinator_equivalence.py). The module con
 define are passed in as arguments (this module imports none of them: no import cycle, and no
 constant frozen into a cached kernel behind its definition's back). fastmath stays off;
 error_model="numpy" gives IEEE results (inf / NaN) where numpy's np.where evaluated a branch it
-then discarded. The constraint solve itself stays in scipy's LAPACK wrappers (see dynamics.py).
+then discarded. Small fleets' constraint solve stays in scipy's LAPACK wrappers; large fleets'
+is the sparse Cholesky here (sparse_cholesky, sparse_solve; see dynamics.py): a different
+summation order than the band it replaced, so its runs agree to rounding, not bit for bit.
 """
 from __future__ import annotations
 
@@ -701,12 +703,12 @@ def hard_leash(q, v, meas, follow, min_speed, max_lead):
 @njit(**_JIT)
 def constraint_system(q, v, forces, edges, desired, incidence, target, size, ks, kd, drag, dt):
     """ConstraintDynamics' linear system: the matrix entries summed into a flat array of `size`
-    (the dense matrix or LAPACK's band; entry k goes to target[k], skipped where < 0, in the
+    (the dense matrix or the sparse factor's storage; entry k goes to target[k], skipped where < 0, in the
     order of ConstraintDynamics.__init__'s COO list) and the right-hand sides (1 + K, 3N):
     v - dt Ks J^T rho, then dt f for each of the K forces (K, N, 3).
 
     J^T rho = D (u rho) with D the (N, E) incidence matrix: given (dense fleets), as a BLAS
-    product like numpy's (its kernel's summation order); empty (banded fleets), summed per
+    product like numpy's (its kernel's summation order); empty (sparse fleets), summed per
     vehicle in edge order, as the CSR product did."""
     n = q.shape[0]
     e = edges.shape[0]
@@ -755,6 +757,99 @@ def constraint_system(q, v, forces, edges, desired, incidence, target, size, ks,
                         out[t] += bo if sign > 0 else -bo
         base += 9 * e
     return out, rhs
+
+
+# ---- sparse Cholesky (dynamics, large fleets) ------------------------------------------------
+@njit(cache=True, inline="always")
+def _axpy(a, x, y):
+    """y += a x over equal-length views (indexed from 0, so LLVM vectorises it: no wraparound)."""
+    for r in range(y.shape[0]):
+        y[r] = _fma(x[r], a, y[r])
+
+
+@njit(cache=True, inline="always")
+def _dot(x, y, t):
+    """t - x . y over equal-length views."""
+    for r in range(y.shape[0]):
+        t = _fma(-x[r], y[r], t)
+    return t
+
+
+@njit(**_JIT)
+def sparse_cholesky(flat, col0, width, length, off, rows, rows_ptr, upd_ptr, upd_d, upd_p, upd_q, upd_rel, rel):
+    """In place A = L L^T of ConstraintDynamics' supernodal storage (its _sparse_structure):
+    supernode s owns the columns col0[s] .. + width[s], stored column by column from off[s],
+    each column over the rows rows[rows_ptr[s]:] (length[s] of them, its own columns first).
+    Left-looking: before s is factored, every earlier supernode d whose rows reach into s
+    (update u: rows p .. q of d are columns of s) subtracts L_d[p:] L_d[p:q]^T, scattered to the
+    positions rel[upd_rel[u]:] of s's rows. Returns 0, or the 1-based column whose pivot was
+    not positive (the matrix was not positive definite)."""
+    tmp = np.empty(length.max())
+    for s in range(col0.shape[0]):
+        w, ms, o = width[s], length[s], off[s]
+        for u in range(upd_ptr[s], upd_ptr[s + 1]):
+            d, p, q, rp = upd_d[u], upd_p[u], upd_q[u], upd_rel[u]
+            ld, od = length[d], off[d]
+            m = ld - p
+            for c in range(q - p):
+                acc = tmp[:m - c]
+                acc[:] = 0.0
+                for k in range(width[d]):
+                    base = od + k * ld + p
+                    _axpy(flat[base + c], flat[base + c:base + m], acc)
+                dst = flat[o + (rows[rows_ptr[d] + p + c] - col0[s]) * ms:]
+                at = rel[rp + c:rp + m]
+                for r in range(acc.shape[0]):
+                    dst[at[r]] -= acc[r]
+        for c in range(w):            # the supernode's own columns, right-looking
+            col = flat[o + c * ms:o + (c + 1) * ms]
+            piv = col[c]
+            if not piv > 0.0:
+                return col0[s] + c + 1
+            dg = math.sqrt(piv)
+            col[c] = dg
+            below = col[c + 1:]
+            for r in range(below.shape[0]):
+                below[r] /= dg
+            for c2 in range(c + 1, w):
+                b2 = o + c2 * ms
+                _axpy(-col[c2], col[c2:], flat[b2 + c2:b2 + ms])
+    return 0
+
+
+@njit(**_JIT)
+def sparse_solve(flat, col0, width, length, off, rows, rows_ptr, x):
+    """Solves L L^T y = x in place for each row of x (K, dof), L from sparse_cholesky."""
+    buf = np.empty(length.max())
+    for f in range(x.shape[0]):
+        b = x[f]
+        for s in range(col0.shape[0]):          # L z = x
+            w, ms, o, c0 = width[s], length[s], off[s], col0[s]
+            at = rows[rows_ptr[s] + w:rows_ptr[s] + ms]
+            g = buf[:ms - w]
+            for r in range(g.shape[0]):
+                g[r] = b[at[r]]
+            own = b[c0:c0 + w]
+            for c in range(w):
+                col = flat[o + c * ms:o + (c + 1) * ms]
+                y = own[c] / col[c]
+                own[c] = y
+                _axpy(-y, col[c + 1:w], own[c + 1:])
+                _axpy(-y, col[w:], g)
+            for r in range(g.shape[0]):
+                b[at[r]] = g[r]
+        for s in range(col0.shape[0] - 1, -1, -1):   # L^T y = z
+            w, ms, o, c0 = width[s], length[s], off[s], col0[s]
+            at = rows[rows_ptr[s] + w:rows_ptr[s] + ms]
+            g = buf[:ms - w]
+            for r in range(g.shape[0]):
+                g[r] = b[at[r]]
+            own = b[c0:c0 + w]
+            for c in range(w - 1, -1, -1):
+                col = flat[o + c * ms:o + (c + 1) * ms]
+                t = _dot(col[w:], g, _dot(col[c + 1:w], own[c + 1:], own[c]))
+                own[c] = t / col[c]
+    return x
 
 
 # ---- the coordinator's sub-step (Coordinator.step) -------------------------------------------

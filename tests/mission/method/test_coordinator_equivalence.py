@@ -21,6 +21,10 @@ its commit: python tests/mission/method/test_coordinator_equivalence.py --record
   cylinders, moving_obstacle: within 2.3e-11 m; swarm100: 1.9e-8 m, LAPACK's banded Cholesky;
   pentagon: 4.6e-3 m). The code was the same: the numpy implementation before mission.method.kernels and
   the kernels agree bit for bit on both hosts.
+- The large-fleet solve then became a supernodal sparse Cholesky in minimum-degree order
+  (mission.method.kernels.sparse_cholesky, 2-3x cheaper than the band): exact to rounding like
+  the band, in another summation order, so swarm100 moved by 2.0e-9 m (within SOLVER_TOL, as
+  across CPUs), not re-recorded; the other runs (dense solves) are unchanged, bit for bit.
 - triangle and pentagon were re-recorded when the reference's tilt cone stopped refusing every
   pull while the offset alone (constraint correction + drag at speed) lay outside it: a pull that
   leads back into the cone is taken (reference.feasible_scale). Both runs' slow vehicle 0 puts
@@ -52,7 +56,7 @@ from mission.method.obstacles import Obstacles
 CONFIGS = Path(__file__).resolve().parents[3] / "configs"
 FIXTURE = Path(__file__).resolve().parent / "data" / "coordinator_equivalence.npz"
 TOL = 1e-9
-SOLVER_TOL = 1e-7          # swarm100: LAPACK's banded Cholesky differs by CPU (1.9e-8 m measured)
+SOLVER_TOL = 1e-7          # swarm100: its sparse Cholesky rounds unlike the band it replaced (2e-9 m), as CPUs do (1.9e-8 m)
 ILL_CONDITIONED = {"pentagon"}
 FOLLOW_GAIN = 0.3          # fraction of the reference error a stand-in vehicle closes per period
 SLOW_SPEED_MPS = 3.0       # vehicle 0 flies at most this fast (the reference runs ahead of it)

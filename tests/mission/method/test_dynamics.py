@@ -86,18 +86,18 @@ def test_split_step_separates_correction_and_external_response():
     np.testing.assert_allclose(a_ext, f, atol=1e-9)                  # a uniform push is a rigid translation
 
 
-def test_banded_and_dense_solves_agree():
-    off = slot_offsets("grid", 60, 4.0)                              # 180 dof: banded path
+def test_sparse_and_dense_solves_agree():
+    off = slot_offsets("grid", 60, 4.0)                              # 180 dof: sparse path
     e = auto_rigid_edges(off)
     d = desired_distances(off, e)
     rng = np.random.default_rng(3)
     q, v, f = off + 0.2 * rng.standard_normal(off.shape), rng.standard_normal(off.shape), rng.standard_normal(off.shape)
-    banded = ConstraintDynamics(60, e, d, 1000.0, 100.0)
-    assert not banded._dense
-    _, v_new = banded.step(q, v, f, DT)
-    j = banded.jacobian(q).toarray()
+    sparse = ConstraintDynamics(60, e, d, 1000.0, 100.0)
+    assert not sparse._dense
+    _, v_new = sparse.step(q, v, f, DT)
+    j = sparse.jacobian(q).toarray()
     a = np.eye(180) + (DT * 100.0 + DT * DT * 1000.0) * j.T @ j
-    rhs = v.ravel() + DT * (f.ravel() - 1000.0 * (j.T @ banded.residual(q)))
+    rhs = v.ravel() + DT * (f.ravel() - 1000.0 * (j.T @ sparse.residual(q)))
     np.testing.assert_allclose(v_new, np.linalg.solve(a, rhs).reshape(-1, 3), atol=1e-10)
 
 
