@@ -116,14 +116,11 @@ class ConstraintDynamics:
 
     # ---- integration -------------------------------------------------------------------------
     def _sparse_solve(self, flat: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-        """(1 + K, 3N) right-hand sides -> (3N, 1 + K) solutions."""
+        """(1 + K, 3N) right-hand sides -> their solutions, the same shape."""
         info = kernels.sparse_cholesky(flat, *self._factor)
         if info:
             raise np.linalg.LinAlgError(f"constraint system not positive definite (column {info})")
-        x = kernels.sparse_solve(flat, *self._factor[:6], rhs[:, self._perm])
-        sol = np.empty_like(x)
-        sol[:, self._perm] = x
-        return sol.T
+        return kernels.sparse_solve(flat, *self._factor[:6], self._perm, rhs)
 
     def split_step(self, q: np.ndarray, v: np.ndarray, f_ext: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The step's acceleration (v+ - v) / dt in two parts, both (N, 3), by linearity:
@@ -151,11 +148,10 @@ class ConstraintDynamics:
             chol, info = dpotrf(flat.reshape(dof, dof).T, lower=0, overwrite_a=1, clean=0)
             if info:
                 raise np.linalg.LinAlgError(f"constraint system not positive definite (potrf info {info})")
-            sol, _ = dpotrs(chol, rhs.T, lower=0)           # (3N, 1 + K), Fortran-ordered
+            sol = dpotrs(chol, rhs.T, lower=0)[0].T          # (its solutions are Fortran-ordered)
         else:
             sol = self._sparse_solve(flat, rhs)
-        a_ext = (sol[:, 1:].T / dt).reshape(f_ext.shape)
-        return (sol[:, 0].reshape(-1, 3) - v) / dt, a_ext
+        return (sol[0].reshape(-1, 3) - v) / dt, (sol[1:] / dt).reshape(f_ext.shape)
 
     def step(self, q: np.ndarray, v: np.ndarray, f_ext: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """One linearly-implicit step (module docstring): returns (q+, v+), both (N, 3)."""

@@ -768,11 +768,27 @@ def _axpy(a, x, y):
 
 
 @njit(cache=True, inline="always")
-def _dot(x, y, t):
-    """t - x . y over equal-length views."""
+def _axpy2(a, x, b, z, y):
+    """y += a x + b z over equal-length views."""
     for r in range(y.shape[0]):
-        t = _fma(-x[r], y[r], t)
-    return t
+        y[r] = _fma(z[r], b, _fma(x[r], a, y[r]))
+
+
+@njit(cache=True, inline="always")
+def _dot(x, y, t):
+    """t - x . y over equal-length views, in 4 partial sums (LLVM vectorises no single-sum
+    floating-point reduction without fastmath)."""
+    n = y.shape[0]
+    m = n - n % 4
+    s0 = s1 = s2 = s3 = 0.0
+    for r in range(0, m, 4):
+        s0 = _fma(x[r], y[r], s0)
+        s1 = _fma(x[r + 1], y[r + 1], s1)
+        s2 = _fma(x[r + 2], y[r + 2], s2)
+        s3 = _fma(x[r + 3], y[r + 3], s3)
+    for r in range(m, n):
+        s0 = _fma(x[r], y[r], s0)
+    return t - ((s0 + s1) + (s2 + s3))
 
 
 @njit(**_JIT)
@@ -794,9 +810,14 @@ def sparse_cholesky(flat, col0, width, length, off, rows, rows_ptr, upd_ptr, upd
             for c in range(q - p):
                 acc = tmp[:m - c]
                 acc[:] = 0.0
-                for k in range(width[d]):
-                    base = od + k * ld + p
-                    _axpy(flat[base + c], flat[base + c:base + m], acc)
+                wd = width[d]
+                for k in range(0, wd - 1, 2):     # two columns of d a pass: half the traffic on acc
+                    b0 = od + k * ld + p
+                    b1 = b0 + ld
+                    _axpy2(flat[b0 + c], flat[b0 + c:b0 + m], flat[b1 + c], flat[b1 + c:b1 + m], acc)
+                if wd % 2:
+                    b0 = od + (wd - 1) * ld + p
+                    _axpy(flat[b0 + c], flat[b0 + c:b0 + m], acc)
                 dst = flat[o + (rows[rows_ptr[d] + p + c] - col0[s]) * ms:]
                 at = rel[rp + c:rp + m]
                 for r in range(acc.shape[0]):
@@ -818,37 +839,45 @@ def sparse_cholesky(flat, col0, width, length, off, rows, rows_ptr, upd_ptr, upd
 
 
 @njit(**_JIT)
-def sparse_solve(flat, col0, width, length, off, rows, rows_ptr, x):
-    """Solves L L^T y = x in place for each row of x (K, dof), L from sparse_cholesky."""
-    buf = np.empty(length.max())
-    for f in range(x.shape[0]):
-        b = x[f]
-        for s in range(col0.shape[0]):          # L z = x
+def sparse_solve(flat, col0, width, length, off, rows, rows_ptr, perm, b):
+    """x with L L^T x = b for each row of b (K, dof) (L from sparse_cholesky, of the matrix
+    reordered so that its dof k is dof perm[k]); all K at once, so each factor column is read
+    once per sweep."""
+    nr, dof = b.shape
+    z = np.empty((nr, dof))
+    for f in range(nr):
+        for k in range(dof):
+            z[f, k] = b[f, perm[k]]
+    g = np.empty((nr, length.max()))
+    for sweep in range(2):
+        forward = sweep == 0               # L y = b, then L^T x = y
+        for i in range(col0.shape[0]):
+            s = i if forward else col0.shape[0] - 1 - i
             w, ms, o, c0 = width[s], length[s], off[s], col0[s]
             at = rows[rows_ptr[s] + w:rows_ptr[s] + ms]
-            g = buf[:ms - w]
-            for r in range(g.shape[0]):
-                g[r] = b[at[r]]
-            own = b[c0:c0 + w]
-            for c in range(w):
+            for f in range(nr):
+                for r in range(at.shape[0]):
+                    g[f, r] = z[f, at[r]]
+            for j in range(w):
+                c = j if forward else w - 1 - j
                 col = flat[o + c * ms:o + (c + 1) * ms]
-                y = own[c] / col[c]
-                own[c] = y
-                _axpy(-y, col[c + 1:w], own[c + 1:])
-                _axpy(-y, col[w:], g)
-            for r in range(g.shape[0]):
-                b[at[r]] = g[r]
-        for s in range(col0.shape[0] - 1, -1, -1):   # L^T y = z
-            w, ms, o, c0 = width[s], length[s], off[s], col0[s]
-            at = rows[rows_ptr[s] + w:rows_ptr[s] + ms]
-            g = buf[:ms - w]
-            for r in range(g.shape[0]):
-                g[r] = b[at[r]]
-            own = b[c0:c0 + w]
-            for c in range(w - 1, -1, -1):
-                col = flat[o + c * ms:o + (c + 1) * ms]
-                t = _dot(col[w:], g, _dot(col[c + 1:w], own[c + 1:], own[c]))
-                own[c] = t / col[c]
+                for f in range(nr):
+                    own = z[f, c0:c0 + w]
+                    if forward:
+                        y = own[c] / col[c]
+                        own[c] = y
+                        _axpy(-y, col[c + 1:w], own[c + 1:])
+                        _axpy(-y, col[w:], g[f, :ms - w])
+                    else:
+                        own[c] = _dot(col[w:], g[f, :ms - w], _dot(col[c + 1:w], own[c + 1:], own[c])) / col[c]
+            if forward:
+                for f in range(nr):
+                    for r in range(at.shape[0]):
+                        z[f, at[r]] = g[f, r]
+    x = np.empty((nr, dof))
+    for f in range(nr):
+        for k in range(dof):
+            x[f, perm[k]] = z[f, k]
     return x
 
 

@@ -21,21 +21,22 @@ its commit: python tests/mission/method/test_coordinator_equivalence.py --record
   cylinders, moving_obstacle: within 2.3e-11 m; swarm100: 1.9e-8 m, LAPACK's banded Cholesky;
   pentagon: 4.6e-3 m). The code was the same: the numpy implementation before mission.method.kernels and
   the kernels agree bit for bit on both hosts.
-- The large-fleet solve then became a supernodal sparse Cholesky in minimum-degree order
-  (mission.method.kernels.sparse_cholesky, 2-3x cheaper than the band): exact to rounding like
-  the band, in another summation order, so swarm100 moved by 2.0e-9 m (within SOLVER_TOL, as
-  across CPUs), not re-recorded; the other runs (dense solves) are unchanged, bit for bit.
 - triangle and pentagon were re-recorded when the reference's tilt cone stopped refusing every
   pull while the offset alone (constraint correction + drag at speed) lay outside it: a pull that
   leads back into the cone is taken (reference.feasible_scale). Both runs' slow vehicle 0 puts
   the offset there (moved by up to 0.13 / 0.18 m); the other runs were unchanged, bit for bit.
+- Not re-recorded when the large-fleet solve became a supernodal sparse Cholesky in
+  minimum-degree order (mission.method.kernels.sparse_cholesky, 2-3x cheaper than the band it
+  replaced): exact to rounding like the band, in another summation order (partial sums, fused
+  multiply-adds), so swarm100 moves by 1.4e-8 m, within SOLVER_TOL (the band moved it by
+  1.9e-8 m across CPUs); the other runs (dense solves) are unchanged, bit for bit.
 
 Where the pin holds. The pentagon run is ill-conditioned: its lost
 vehicle and slow leader keep the limits switching (feasible scales, clamps), so a 1e-12 m change of
 the start moves it by 0.01-0.14 m (measured with the vehicle lost at period 250, 280, 300 or 320).
 It is pinned only where this host reproduces the recording's arithmetic (the triangle run equal
 bit for bit), and skipped with that reason elsewhere; the other runs hold across hosts within TOL
-(swarm100 within SOLVER_TOL, as its solve is LAPACK's).
+(swarm100 within SOLVER_TOL, as its sparse solve rounds differently).
 """
 from __future__ import annotations
 
@@ -56,7 +57,7 @@ from mission.method.obstacles import Obstacles
 CONFIGS = Path(__file__).resolve().parents[3] / "configs"
 FIXTURE = Path(__file__).resolve().parent / "data" / "coordinator_equivalence.npz"
 TOL = 1e-9
-SOLVER_TOL = 1e-7          # swarm100: its sparse Cholesky rounds unlike the band it replaced (2e-9 m), as CPUs do (1.9e-8 m)
+SOLVER_TOL = 1e-7          # swarm100: its sparse Cholesky rounds unlike the band it replaced (1.4e-8 m), as CPUs do (1.9e-8 m)
 ILL_CONDITIONED = {"pentagon"}
 FOLLOW_GAIN = 0.3          # fraction of the reference error a stand-in vehicle closes per period
 SLOW_SPEED_MPS = 3.0       # vehicle 0 flies at most this fast (the reference runs ahead of it)
