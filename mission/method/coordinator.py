@@ -27,6 +27,8 @@ and `desired` still describe the formation graph, so formation error stays measu
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from contracts.fleet import FleetSetpoint, FleetState
@@ -63,7 +65,7 @@ class Coordinator(ReferenceFormation):
         n = self._substeps(t)
         if n <= self.n_sub:
             return n, self.dt
-        m = max(self.n_sub, int(np.ceil(n / CATCHUP_DT_FACTOR)))
+        m = max(self.n_sub, math.ceil(n / CATCHUP_DT_FACTOR))
         return m, n * self.dt / m
 
     # ---- formation graph and its constraints -----------------------------------------------
@@ -73,6 +75,10 @@ class Coordinator(ReferenceFormation):
         current distances after a loss (RECONFIG_*)."""
         local = super()._rebuild(mode, explicit, from_current)
         idx = self._idx
+        # the step's rows of the per-vehicle arrays: all of them (as views, no gather or
+        # scatter copies) until a vehicle is lost
+        self._rows = slice(None) if idx.size == self.n else idx
+        self._idx64 = idx.astype(np.int64)
         c = self.scenario.constraints
         used = local if c.enabled else np.zeros((0, 2), int)
         # drag is applied (explicitly, it is not stiff) with the field force, before the caps
@@ -101,19 +107,20 @@ class Coordinator(ReferenceFormation):
         if idx.size == 0:
             nan = np.full((self.n, 3), np.nan)
             return FleetSetpoint(pos=nan, vel=nan.copy(), acc=nan.copy())
-        q, v = self.ref_pos[idx], self.ref_vel[idx]
-        goals = self.goals[idx]
-        meas = np.asarray(state.pos, dtype=float)[idx]
-        follow = np.asarray(state.healthy, dtype=bool)[idx] & np.all(np.isfinite(meas), axis=1)
+        rows = self._rows
+        q, v = self.ref_pos[rows], self.ref_vel[rows]       # (read only: the kernels return new arrays)
+        goals = self.goals[rows]
+        meas = np.asarray(state.pos, dtype=float)[rows]
+        follow = np.asarray(state.healthy, dtype=bool)[rows] & np.isfinite(meas).all(axis=1)
         meas = np.where(follow[:, None], meas, 0.0)     # rows not followed are masked below
         coupled = self.dynamics.edges.shape[0] > 0
         n_steps, dt = self._catchup(t)
         if coupled and self._length_rate is not None:
             self._ramp_lengths(n_steps * dt)
         lim = sc.limits
-        a_ext_prev = self._a_ext[idx]
+        a_ext_prev = self._a_ext[rows]
         field, obstacles = self.field, self.obstacles
-        idx64 = idx.astype(np.int64)
+        idx64 = self._idx64
         drag, min_sep, jerk = float(lim.drag_per_s), float(lim.min_separation_m), lim.jerk_max_mps3
         # One sub-step (mission.method.kernels, compiled; the formulas are the functions named here):
         #   f_goal = speed_governor(limit_acceleration(field goal part + separation_force
@@ -140,8 +147,10 @@ class Coordinator(ReferenceFormation):
             q, v, acc, a_ext_prev = kernels.coordinator_integrate(
                 q, v, a_corr, a_goal, a_avoid, a_ext_prev, coupled, self._kernel_limits, jerk * dt, min_sep, dt)
         q, v = self._hard_leash(q, v, meas, follow)
-        self._a_ext[idx] = a_ext_prev
-        self.ref_pos[idx], self.ref_vel[idx], self.ref_acc[idx] = q, v, acc
+        self._a_ext[rows] = a_ext_prev
+        self.ref_pos[rows], self.ref_vel[rows], self.ref_acc[rows] = q, v, acc
+        if idx.size == self.n:
+            return FleetSetpoint(pos=q, vel=v, acc=acc)    # (new arrays, copied into ref_*)
         pos = np.full((self.n, 3), np.nan)
         vel = np.full((self.n, 3), np.nan)
         acc_out = np.full((self.n, 3), np.nan)

@@ -65,7 +65,7 @@ class ReferenceFormation:
         coordinator rate, more when cycles were skipped (the reference keeps vehicle time)."""
         elapsed = 1.0 / self.scenario.rate_hz if self._t is None else t - self._t
         self._t = t
-        return int(np.clip(round(elapsed / self.dt), 1, MAX_CATCHUP_PERIODS * self.n_sub))
+        return min(max(round(elapsed / self.dt), 1), MAX_CATCHUP_PERIODS * self.n_sub)   # (np.clip: 10 us)
 
     # ---- formation graph ---------------------------------------------------------------------
     def _rebuild(self, mode: str, explicit=(), from_current: bool = False) -> np.ndarray:
