@@ -768,27 +768,40 @@ def _axpy(a, x, y):
 
 
 @njit(cache=True, inline="always")
-def _axpy2(a, x, b, z, y):
-    """y += a x + b z over equal-length views."""
+def _axpy3(a, x, b, z, c, u, y):
+    """y += a x + b z + c u: three columns a pass over y (a vehicle's three dofs)."""
     for r in range(y.shape[0]):
-        y[r] = _fma(z[r], b, _fma(x[r], a, y[r]))
+        y[r] = _fma(u[r], c, _fma(z[r], b, _fma(x[r], a, y[r])))
 
 
 @njit(cache=True, inline="always")
-def _dot(x, y, t):
-    """t - x . y over equal-length views, in 4 partial sums (LLVM vectorises no single-sum
+def _spread3(x, a, y, b, z, c, u):
+    """y += a x, z += b x, u += c x: one column into three right-hand sides."""
+    for r in range(x.shape[0]):
+        y[r] = _fma(x[r], a, y[r])
+        z[r] = _fma(x[r], b, z[r])
+        u[r] = _fma(x[r], c, u[r])
+
+
+@njit(cache=True, inline="always")
+def _dot3(x, y, z, u):
+    """(x . y, x . z, x . u), each in 2 partial sums (LLVM vectorises no single-sum
     floating-point reduction without fastmath)."""
-    n = y.shape[0]
-    m = n - n % 4
-    s0 = s1 = s2 = s3 = 0.0
-    for r in range(0, m, 4):
-        s0 = _fma(x[r], y[r], s0)
-        s1 = _fma(x[r + 1], y[r + 1], s1)
-        s2 = _fma(x[r + 2], y[r + 2], s2)
-        s3 = _fma(x[r + 3], y[r + 3], s3)
-    for r in range(m, n):
-        s0 = _fma(x[r], y[r], s0)
-    return t - ((s0 + s1) + (s2 + s3))
+    n = x.shape[0]
+    m = n - n % 2
+    y0 = y1 = z0 = z1 = u0 = u1 = 0.0
+    for r in range(0, m, 2):
+        y0 = _fma(x[r], y[r], y0)
+        y1 = _fma(x[r + 1], y[r + 1], y1)
+        z0 = _fma(x[r], z[r], z0)
+        z1 = _fma(x[r + 1], z[r + 1], z1)
+        u0 = _fma(x[r], u[r], u0)
+        u1 = _fma(x[r + 1], u[r + 1], u1)
+    if m < n:
+        y0 = _fma(x[m], y[m], y0)
+        z0 = _fma(x[m], z[m], z0)
+        u0 = _fma(x[m], u[m], u0)
+    return y0 + y1, z0 + z1, u0 + u1
 
 
 @njit(**_JIT)
@@ -798,8 +811,9 @@ def sparse_cholesky(flat, col0, width, length, off, rows, rows_ptr, upd_ptr, upd
     each column over the rows rows[rows_ptr[s]:] (length[s] of them, its own columns first).
     Left-looking: before s is factored, every earlier supernode d whose rows reach into s
     (update u: rows p .. q of d are columns of s) subtracts L_d[p:] L_d[p:q]^T, scattered to the
-    positions rel[upd_rel[u]:] of s's rows. Returns 0, or the 1-based column whose pivot was
-    not positive (the matrix was not positive definite)."""
+    positions rel[upd_rel[u]:] of s's rows; then s's own columns, left-looking too. Widths are
+    multiples of 3 (3 dofs a vehicle), so columns go three a pass. Returns 0, or the 1-based
+    column whose pivot was not positive (the matrix was not positive definite)."""
     tmp = np.empty(length.max())
     for s in range(col0.shape[0]):
         w, ms, o = width[s], length[s], off[s]
@@ -810,70 +824,80 @@ def sparse_cholesky(flat, col0, width, length, off, rows, rows_ptr, upd_ptr, upd
             for c in range(q - p):
                 acc = tmp[:m - c]
                 acc[:] = 0.0
-                wd = width[d]
-                for k in range(0, wd - 1, 2):     # two columns of d a pass: half the traffic on acc
+                for k in range(0, width[d], 3):
                     b0 = od + k * ld + p
                     b1 = b0 + ld
-                    _axpy2(flat[b0 + c], flat[b0 + c:b0 + m], flat[b1 + c], flat[b1 + c:b1 + m], acc)
-                if wd % 2:
-                    b0 = od + (wd - 1) * ld + p
-                    _axpy(flat[b0 + c], flat[b0 + c:b0 + m], acc)
+                    b2 = b1 + ld
+                    _axpy3(flat[b0 + c], flat[b0 + c:b0 + m], flat[b1 + c], flat[b1 + c:b1 + m],
+                           flat[b2 + c], flat[b2 + c:b2 + m], acc)
                 dst = flat[o + (rows[rows_ptr[d] + p + c] - col0[s]) * ms:]
                 at = rel[rp + c:rp + m]
                 for r in range(acc.shape[0]):
                     dst[at[r]] -= acc[r]
-        for c in range(w):            # the supernode's own columns, right-looking
-            col = flat[o + c * ms:o + (c + 1) * ms]
-            piv = col[c]
-            if not piv > 0.0:
-                return col0[s] + c + 1
-            dg = math.sqrt(piv)
-            col[c] = dg
-            below = col[c + 1:]
-            for r in range(below.shape[0]):
-                below[r] /= dg
-            for c2 in range(c + 1, w):
-                b2 = o + c2 * ms
-                _axpy(-col[c2], col[c2:], flat[b2 + c2:b2 + ms])
+        for g in range(0, w, 3):      # the supernode's own columns, a vehicle at a time
+            for c2 in range(g, g + 3):
+                tgt = flat[o + c2 * ms + c2:o + (c2 + 1) * ms]
+                for k in range(0, g, 3):
+                    b0 = o + k * ms
+                    b1 = b0 + ms
+                    b2 = b1 + ms
+                    _axpy3(-flat[b0 + c2], flat[b0 + c2:b0 + ms], -flat[b1 + c2], flat[b1 + c2:b1 + ms],
+                           -flat[b2 + c2], flat[b2 + c2:b2 + ms], tgt)
+                for k in range(g, c2):
+                    bk = o + k * ms
+                    _axpy(-flat[bk + c2], flat[bk + c2:bk + ms], tgt)
+                piv = tgt[0]
+                if not piv > 0.0:
+                    return col0[s] + c2 + 1
+                dg = math.sqrt(piv)
+                tgt[0] = dg
+                for r in range(1, tgt.shape[0]):
+                    tgt[r] /= dg
     return 0
 
 
 @njit(**_JIT)
 def sparse_solve(flat, col0, width, length, off, rows, rows_ptr, perm, b):
     """x with L L^T x = b for each row of b (K, dof) (L from sparse_cholesky, of the matrix
-    reordered so that its dof k is dof perm[k]); all K at once, so each factor column is read
-    once per sweep."""
+    reordered so that its dof k is dof perm[k]); three right-hand sides a sweep (padded with
+    zeros), so each factor column is read once for the three."""
     nr, dof = b.shape
-    z = np.empty((nr, dof))
+    nz = nr + (-nr) % 3
+    z = np.zeros((nz, dof))
     for f in range(nr):
         for k in range(dof):
             z[f, k] = b[f, perm[k]]
-    g = np.empty((nr, length.max()))
-    for sweep in range(2):
-        forward = sweep == 0               # L y = b, then L^T x = y
-        for i in range(col0.shape[0]):
-            s = i if forward else col0.shape[0] - 1 - i
-            w, ms, o, c0 = width[s], length[s], off[s], col0[s]
-            at = rows[rows_ptr[s] + w:rows_ptr[s] + ms]
-            for f in range(nr):
-                for r in range(at.shape[0]):
-                    g[f, r] = z[f, at[r]]
-            for j in range(w):
-                c = j if forward else w - 1 - j
-                col = flat[o + c * ms:o + (c + 1) * ms]
-                for f in range(nr):
-                    own = z[f, c0:c0 + w]
+    g = np.empty((3, length.max()))
+    for f0 in range(0, nz, 3):
+        z0, z1, z2 = z[f0], z[f0 + 1], z[f0 + 2]
+        for sweep in range(2):
+            forward = sweep == 0               # L y = b, then L^T x = y
+            for i in range(col0.shape[0]):
+                s = i if forward else col0.shape[0] - 1 - i
+                w, ms, o, c0 = width[s], length[s], off[s], col0[s]
+                at = rows[rows_ptr[s] + w:rows_ptr[s] + ms]
+                nb = at.shape[0]
+                g0, g1, g2 = g[0, :nb], g[1, :nb], g[2, :nb]
+                for r in range(nb):
+                    g0[r], g1[r], g2[r] = z0[at[r]], z1[at[r]], z2[at[r]]
+                o0, o1, o2 = z0[c0:c0 + w], z1[c0:c0 + w], z2[c0:c0 + w]
+                for j in range(w):
+                    c = j if forward else w - 1 - j
+                    col = flat[o + c * ms:o + (c + 1) * ms]
                     if forward:
-                        y = own[c] / col[c]
-                        own[c] = y
-                        _axpy(-y, col[c + 1:w], own[c + 1:])
-                        _axpy(-y, col[w:], g[f, :ms - w])
+                        y0, y1, y2 = o0[c] / col[c], o1[c] / col[c], o2[c] / col[c]
+                        o0[c], o1[c], o2[c] = y0, y1, y2
+                        _spread3(col[c + 1:w], -y0, o0[c + 1:], -y1, o1[c + 1:], -y2, o2[c + 1:])
+                        _spread3(col[w:], -y0, g0, -y1, g1, -y2, g2)
                     else:
-                        own[c] = _dot(col[w:], g[f, :ms - w], _dot(col[c + 1:w], own[c + 1:], own[c])) / col[c]
-            if forward:
-                for f in range(nr):
-                    for r in range(at.shape[0]):
-                        z[f, at[r]] = g[f, r]
+                        a0, a1, a2 = _dot3(col[c + 1:w], o0[c + 1:], o1[c + 1:], o2[c + 1:])
+                        b0, b1, b2 = _dot3(col[w:], g0, g1, g2)
+                        o0[c] = (o0[c] - a0 - b0) / col[c]
+                        o1[c] = (o1[c] - a1 - b1) / col[c]
+                        o2[c] = (o2[c] - a2 - b2) / col[c]
+                if forward:
+                    for r in range(nb):
+                        z0[at[r]], z1[at[r]], z2[at[r]] = g0[r], g1[r], g2[r]
     x = np.empty((nr, dof))
     for f in range(nr):
         for k in range(dof):
