@@ -821,19 +821,23 @@ def sparse_cholesky(flat, col0, width, length, off, rows, rows_ptr, upd_ptr, upd
             d, p, q, rp = upd_d[u], upd_p[u], upd_q[u], upd_rel[u]
             ld, od = length[d], off[d]
             m = ld - p
+            last = od + (width[d] - 3) * ld + p       # d's last three columns
             for c in range(q - p):
                 acc = tmp[:m - c]
                 acc[:] = 0.0
-                for k in range(0, width[d], 3):
+                for k in range(0, width[d] - 3, 3):
                     b0 = od + k * ld + p
                     b1 = b0 + ld
                     b2 = b1 + ld
                     _axpy3(flat[b0 + c], flat[b0 + c:b0 + m], flat[b1 + c], flat[b1 + c:b1 + m],
                            flat[b2 + c], flat[b2 + c:b2 + m], acc)
+                # the last three columns in the pass that scatters (most supernodes are one vehicle)
+                x0, x1, x2 = flat[last + c:last + m], flat[last + ld + c:last + ld + m], flat[last + 2 * ld + c:last + 2 * ld + m]
+                y0, y1, y2 = x0[0], x1[0], x2[0]
                 dst = flat[o + (rows[rows_ptr[d] + p + c] - col0[s]) * ms:]
                 at = rel[rp + c:rp + m]
                 for r in range(acc.shape[0]):
-                    dst[at[r]] -= acc[r]
+                    dst[at[r]] -= _fma(x2[r], y2, _fma(x1[r], y1, _fma(x0[r], y0, acc[r])))
         for g in range(0, w, 3):      # the supernode's own columns, a vehicle at a time
             for c2 in range(g, g + 3):
                 tgt = flat[o + c2 * ms + c2:o + (c2 + 1) * ms]
