@@ -155,9 +155,15 @@ def planar(p, c, radii, hemi, cyl, rim):
                 a0, a1 = radii[k, 0] * s, radii[k, 1] * s
             d0 = p[i, 0] - c[k, 0]
             d1 = p[i, 1] - c[k, 1]
-            r, n0, n1 = _ellipse(d0, d1, a0, a1)
             fr, f0, f1 = _ellipse(d0, d1, radii[k, 0], radii[k, 1])
             ab = pz - (c[k, 2] + radii[k, 2])
+            # the cross-section's outline only where it is used (not above the top of a missing
+            # section), and the footprint's where they are the same ellipse (a cylinder, s = 1)
+            if ex or not ab > 0:
+                if a0 == radii[k, 0] and a1 == radii[k, 1]:
+                    r, n0, n1 = fr, f0, f1
+                else:
+                    r, n0, n1 = _ellipse(d0, d1, a0, a1)
             if ab > 0:
                 pt = math.sqrt(d0 * d0 + d1 * d1)
                 pm = max(pt, 1e-12)
