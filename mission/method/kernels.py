@@ -781,6 +781,20 @@ def _axpy3(a, x, b, z, c, u, y):
 
 
 @njit(cache=True, inline="always")
+def _rank3(x0, x1, x2, a0, a1, a2):
+    """a_j += x0 x0[j] + x1 x1[j] + x2 x2[j] for j = 0, 1, 2: three columns into the three
+    target columns of their first three rows, each column loaded once."""
+    y00, y01, y02 = x0[0], x0[1], x0[2]
+    y10, y11, y12 = x1[0], x1[1], x1[2]
+    y20, y21, y22 = x2[0], x2[1], x2[2]
+    for r in range(a0.shape[0]):
+        v0, v1, v2 = x0[r], x1[r], x2[r]
+        a0[r] = _fma(v2, y20, _fma(v1, y10, _fma(v0, y00, a0[r])))
+        a1[r] = _fma(v2, y21, _fma(v1, y11, _fma(v0, y01, a1[r])))
+        a2[r] = _fma(v2, y22, _fma(v1, y12, _fma(v0, y02, a2[r])))
+
+
+@njit(cache=True, inline="always")
 def _spread3(x, a, y, b, z, c, u):
     """y += a x, z += b x, u += c x: one column into three right-hand sides."""
     for r in range(x.shape[0]):
@@ -820,30 +834,28 @@ def sparse_cholesky(flat, col0, width, length, off, rows, rows_ptr, upd_ptr, upd
     positions rel[upd_rel[u]:] of s's rows; then s's own columns, left-looking too. Widths are
     multiples of 3 (3 dofs a vehicle), so columns go three a pass. Returns 0, or the 1-based
     column whose pivot was not positive (the matrix was not positive definite)."""
-    tmp = np.empty(length.max())
+    tmp = np.empty((3, length.max()))
     for s in range(col0.shape[0]):
         w, ms, o = width[s], length[s], off[s]
         for u in range(upd_ptr[s], upd_ptr[s + 1]):
             d, p, q, rp = upd_d[u], upd_p[u], upd_q[u], upd_rel[u]
             ld, od = length[d], off[d]
             m = ld - p
-            last = od + (width[d] - 3) * ld + p       # d's last three columns
-            for c in range(q - p):
-                acc = tmp[:m - c]
-                acc[:] = 0.0
-                for k in range(0, width[d] - 3, 3):
-                    b0 = od + k * ld + p
-                    b1 = b0 + ld
-                    b2 = b1 + ld
-                    _axpy3(flat[b0 + c], flat[b0 + c:b0 + m], flat[b1 + c], flat[b1 + c:b1 + m],
-                           flat[b2 + c], flat[b2 + c:b2 + m], acc)
-                # the last three columns in the pass that scatters (most supernodes are one vehicle)
-                x0, x1, x2 = flat[last + c:last + m], flat[last + ld + c:last + ld + m], flat[last + 2 * ld + c:last + 2 * ld + m]
-                y0, y1, y2 = x0[0], x1[0], x2[0]
-                dst = flat[o + (rows[rows_ptr[d] + p + c] - col0[s]) * ms:]
+            for c in range(0, q - p, 3):          # a vehicle's three target columns together
+                a0, a1, a2 = tmp[0, :m - c], tmp[1, :m - c], tmp[2, :m - c]
+                a0[:] = 0.0
+                a1[:] = 0.0
+                a2[:] = 0.0
+                for k in range(0, width[d], 3):
+                    b0 = od + k * ld + p + c
+                    x0, x1, x2 = flat[b0:b0 + m - c], flat[b0 + ld:b0 + ld + m - c], flat[b0 + 2 * ld:b0 + 2 * ld + m - c]
+                    _rank3(x0, x1, x2, a0, a1, a2)
+                tc = rows[rows_ptr[d] + p + c] - col0[s]
                 at = rel[rp + c:rp + m]
-                for r in range(acc.shape[0]):
-                    dst[at[r]] -= _fma(x2[r], y2, _fma(x1[r], y1, _fma(x0[r], y0, acc[r])))
+                for j, acc in enumerate((a0, a1, a2)):
+                    dst = flat[o + (tc + j) * ms:]
+                    for r in range(j, acc.shape[0]):    # (rows above j: the upper triangle)
+                        dst[at[r]] -= acc[r]
         for g in range(0, w, 3):      # the supernode's own columns, a vehicle at a time
             for c2 in range(g, g + 3):
                 tgt = flat[o + c2 * ms + c2:o + (c2 + 1) * ms]
