@@ -774,13 +774,6 @@ def _axpy(a, x, y):
 
 
 @njit(cache=True, inline="always")
-def _axpy3(a, x, b, z, c, u, y):
-    """y += a x + b z + c u: three columns a pass over y (a vehicle's three dofs)."""
-    for r in range(y.shape[0]):
-        y[r] = _fma(u[r], c, _fma(z[r], b, _fma(x[r], a, y[r])))
-
-
-@njit(cache=True, inline="always")
 def _rank3(x0, x1, x2, a0, a1, a2):
     """a_j += x0 x0[j] + x1 x1[j] + x2 x2[j] for j = 0, 1, 2: three columns into the three
     target columns of their first three rows, each column loaded once."""
@@ -857,14 +850,18 @@ def sparse_cholesky(flat, col0, width, length, off, rows, rows_ptr, upd_ptr, upd
                     for r in range(j, acc.shape[0]):    # (rows above j: the upper triangle)
                         dst[at[r]] -= acc[r]
         for g in range(0, w, 3):      # the supernode's own columns, a vehicle at a time
+            a0, a1, a2 = tmp[0, :ms - g], tmp[1, :ms - g], tmp[2, :ms - g]
+            a0[:] = 0.0
+            a1[:] = 0.0
+            a2[:] = 0.0
+            for k in range(0, g, 3):
+                b0 = o + k * ms + g
+                _rank3(flat[b0:b0 + ms - g], flat[b0 + ms:b0 + 2 * ms - g], flat[b0 + 2 * ms:b0 + 3 * ms - g], a0, a1, a2)
             for c2 in range(g, g + 3):
                 tgt = flat[o + c2 * ms + c2:o + (c2 + 1) * ms]
-                for k in range(0, g, 3):
-                    b0 = o + k * ms
-                    b1 = b0 + ms
-                    b2 = b1 + ms
-                    _axpy3(-flat[b0 + c2], flat[b0 + c2:b0 + ms], -flat[b1 + c2], flat[b1 + c2:b1 + ms],
-                           -flat[b2 + c2], flat[b2 + c2:b2 + ms], tgt)
+                acc = (a0, a1, a2)[c2 - g][c2 - g:]
+                for r in range(tgt.shape[0]):
+                    tgt[r] -= acc[r]
                 for k in range(g, c2):
                     bk = o + k * ms
                     _axpy(-flat[bk + c2], flat[bk + c2:bk + ms], tgt)

@@ -28,7 +28,7 @@ its commit: python tests/mission/method/test_coordinator_equivalence.py --record
 - Not re-recorded when the large-fleet solve became a supernodal sparse Cholesky in
   minimum-degree order (mission.method.kernels.sparse_cholesky, 2-3x cheaper than the band it
   replaced): exact to rounding like the band, in another summation order (partial sums, fused
-  multiply-adds), so swarm100 moves by 1.5e-8 m, within SOLVER_TOL (the band moved it by
+  multiply-adds), so swarm100 moves by 8.8e-9 m, within SOLVER_TOL (the band moved it by
   1.9e-8 m across CPUs); the other runs (dense solves) are unchanged, bit for bit.
 
 Where the pin holds. The pentagon run is ill-conditioned: its lost
@@ -57,7 +57,7 @@ from mission.method.obstacles import Obstacles
 CONFIGS = Path(__file__).resolve().parents[3] / "configs"
 FIXTURE = Path(__file__).resolve().parent / "data" / "coordinator_equivalence.npz"
 TOL = 1e-9
-SOLVER_TOL = 1e-7          # swarm100: its sparse Cholesky rounds unlike the band it replaced (1.5e-8 m), as CPUs do (1.9e-8 m)
+SOLVER_TOL = 1e-7          # swarm100: its sparse Cholesky rounds unlike the band it replaced (8.8e-9 m), as CPUs do (1.9e-8 m)
 ILL_CONDITIONED = {"pentagon"}
 FOLLOW_GAIN = 0.3          # fraction of the reference error a stand-in vehicle closes per period
 SLOW_SPEED_MPS = 3.0       # vehicle 0 flies at most this fast (the reference runs ahead of it)
