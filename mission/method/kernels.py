@@ -17,7 +17,9 @@ recording (tests/mission/method/test_coordinator_equivalence.py). The module con
 define are passed in as arguments (this module imports none of them: no import cycle, and no
 constant frozen into a cached kernel behind its definition's back). fastmath stays off;
 error_model="numpy" gives IEEE results (inf / NaN) where numpy's np.where evaluated a branch it
-then discarded. The constraint solve itself stays in scipy's LAPACK wrappers (see dynamics.py).
+then discarded. Small fleets' constraint solve stays in scipy's LAPACK wrappers; large fleets'
+is the sparse Cholesky here (sparse_cholesky, sparse_solve; see dynamics.py): a different
+summation order than the band it replaced, so its runs agree to rounding, not bit for bit.
 """
 from __future__ import annotations
 
@@ -153,9 +155,15 @@ def planar(p, c, radii, hemi, cyl, rim):
                 a0, a1 = radii[k, 0] * s, radii[k, 1] * s
             d0 = p[i, 0] - c[k, 0]
             d1 = p[i, 1] - c[k, 1]
-            r, n0, n1 = _ellipse(d0, d1, a0, a1)
             fr, f0, f1 = _ellipse(d0, d1, radii[k, 0], radii[k, 1])
             ab = pz - (c[k, 2] + radii[k, 2])
+            # the cross-section's outline only where it is used (not above the top of a missing
+            # section), and the footprint's where they are the same ellipse (a cylinder, s = 1)
+            if ex or not ab > 0:
+                if a0 == radii[k, 0] and a1 == radii[k, 1]:
+                    r, n0, n1 = fr, f0, f1
+                else:
+                    r, n0, n1 = _ellipse(d0, d1, a0, a1)
             if ab > 0:
                 pt = math.sqrt(d0 * d0 + d1 * d1)
                 pm = max(pt, 1e-12)
@@ -701,12 +709,12 @@ def hard_leash(q, v, meas, follow, min_speed, max_lead):
 @njit(**_JIT)
 def constraint_system(q, v, forces, edges, desired, incidence, target, size, ks, kd, drag, dt):
     """ConstraintDynamics' linear system: the matrix entries summed into a flat array of `size`
-    (the dense matrix or LAPACK's band; entry k goes to target[k], skipped where < 0, in the
+    (the dense matrix or the sparse factor's storage; entry k goes to target[k], skipped where < 0, in the
     order of ConstraintDynamics.__init__'s COO list) and the right-hand sides (1 + K, 3N):
     v - dt Ks J^T rho, then dt f for each of the K forces (K, N, 3).
 
     J^T rho = D (u rho) with D the (N, E) incidence matrix: given (dense fleets), as a BLAS
-    product like numpy's (its kernel's summation order); empty (banded fleets), summed per
+    product like numpy's (its kernel's summation order); empty (sparse fleets), summed per
     vehicle in edge order, as the CSR product did."""
     n = q.shape[0]
     e = edges.shape[0]
@@ -755,6 +763,165 @@ def constraint_system(q, v, forces, edges, desired, incidence, target, size, ks,
                         out[t] += bo if sign > 0 else -bo
         base += 9 * e
     return out, rhs
+
+
+# ---- sparse Cholesky (dynamics, large fleets) ------------------------------------------------
+@njit(cache=True, inline="always")
+def _axpy(a, x, y):
+    """y += a x over equal-length views (indexed from 0, so LLVM vectorises it: no wraparound)."""
+    for r in range(y.shape[0]):
+        y[r] = _fma(x[r], a, y[r])
+
+
+@njit(cache=True, inline="always")
+def _rank3(x0, x1, x2, a0, a1, a2):
+    """a_j += x0 x0[j] + x1 x1[j] + x2 x2[j] for j = 0, 1, 2: three columns into the three
+    target columns of their first three rows, each column loaded once."""
+    y00, y01, y02 = x0[0], x0[1], x0[2]
+    y10, y11, y12 = x1[0], x1[1], x1[2]
+    y20, y21, y22 = x2[0], x2[1], x2[2]
+    for r in range(a0.shape[0]):
+        v0, v1, v2 = x0[r], x1[r], x2[r]
+        a0[r] = _fma(v2, y20, _fma(v1, y10, _fma(v0, y00, a0[r])))
+        a1[r] = _fma(v2, y21, _fma(v1, y11, _fma(v0, y01, a1[r])))
+        a2[r] = _fma(v2, y22, _fma(v1, y12, _fma(v0, y02, a2[r])))
+
+
+@njit(cache=True, inline="always")
+def _spread3(x, a, y, b, z, c, u):
+    """y += a x, z += b x, u += c x: one column into three right-hand sides."""
+    for r in range(x.shape[0]):
+        y[r] = _fma(x[r], a, y[r])
+        z[r] = _fma(x[r], b, z[r])
+        u[r] = _fma(x[r], c, u[r])
+
+
+@njit(cache=True, inline="always")
+def _dot3(x, y, z, u):
+    """(x . y, x . z, x . u), each in 2 partial sums (LLVM vectorises no single-sum
+    floating-point reduction without fastmath)."""
+    n = x.shape[0]
+    m = n - n % 2
+    y0 = y1 = z0 = z1 = u0 = u1 = 0.0
+    for r in range(0, m, 2):
+        y0 = _fma(x[r], y[r], y0)
+        y1 = _fma(x[r + 1], y[r + 1], y1)
+        z0 = _fma(x[r], z[r], z0)
+        z1 = _fma(x[r + 1], z[r + 1], z1)
+        u0 = _fma(x[r], u[r], u0)
+        u1 = _fma(x[r + 1], u[r + 1], u1)
+    if m < n:
+        y0 = _fma(x[m], y[m], y0)
+        z0 = _fma(x[m], z[m], z0)
+        u0 = _fma(x[m], u[m], u0)
+    return y0 + y1, z0 + z1, u0 + u1
+
+
+@njit(**_JIT)
+def sparse_cholesky(flat, col0, width, length, off, rows, rows_ptr, upd_ptr, upd_d, upd_p, upd_q, upd_rel, rel):
+    """In place A = L L^T of ConstraintDynamics' supernodal storage (its _sparse_structure):
+    supernode s owns the columns col0[s] .. + width[s], stored column by column from off[s],
+    each column over the rows rows[rows_ptr[s]:] (length[s] of them, its own columns first).
+    Left-looking: before s is factored, every earlier supernode d whose rows reach into s
+    (update u: rows p .. q of d are columns of s) subtracts L_d[p:] L_d[p:q]^T, scattered to the
+    positions rel[upd_rel[u]:] of s's rows; then s's own columns, left-looking too. Widths are
+    multiples of 3 (3 dofs a vehicle), so columns go three a pass. Returns 0, or the 1-based
+    column whose pivot was not positive (the matrix was not positive definite)."""
+    tmp = np.empty((3, length.max()))
+    for s in range(col0.shape[0]):
+        w, ms, o = width[s], length[s], off[s]
+        for u in range(upd_ptr[s], upd_ptr[s + 1]):
+            d, p, q, rp = upd_d[u], upd_p[u], upd_q[u], upd_rel[u]
+            ld, od = length[d], off[d]
+            m = ld - p
+            for c in range(0, q - p, 3):          # a vehicle's three target columns together
+                a0, a1, a2 = tmp[0, :m - c], tmp[1, :m - c], tmp[2, :m - c]
+                a0[:] = 0.0
+                a1[:] = 0.0
+                a2[:] = 0.0
+                for k in range(0, width[d], 3):
+                    b0 = od + k * ld + p + c
+                    x0, x1, x2 = flat[b0:b0 + m - c], flat[b0 + ld:b0 + ld + m - c], flat[b0 + 2 * ld:b0 + 2 * ld + m - c]
+                    _rank3(x0, x1, x2, a0, a1, a2)
+                tc = rows[rows_ptr[d] + p + c] - col0[s]
+                at = rel[rp + c:rp + m]
+                for j, acc in enumerate((a0, a1, a2)):
+                    dst = flat[o + (tc + j) * ms:]
+                    for r in range(j, acc.shape[0]):    # (rows above j: the upper triangle)
+                        dst[at[r]] -= acc[r]
+        for g in range(0, w, 3):      # the supernode's own columns, a vehicle at a time
+            a0, a1, a2 = tmp[0, :ms - g], tmp[1, :ms - g], tmp[2, :ms - g]
+            a0[:] = 0.0
+            a1[:] = 0.0
+            a2[:] = 0.0
+            for k in range(0, g, 3):
+                b0 = o + k * ms + g
+                _rank3(flat[b0:b0 + ms - g], flat[b0 + ms:b0 + 2 * ms - g], flat[b0 + 2 * ms:b0 + 3 * ms - g], a0, a1, a2)
+            for c2 in range(g, g + 3):
+                tgt = flat[o + c2 * ms + c2:o + (c2 + 1) * ms]
+                acc = (a0, a1, a2)[c2 - g][c2 - g:]
+                for r in range(tgt.shape[0]):
+                    tgt[r] -= acc[r]
+                for k in range(g, c2):
+                    bk = o + k * ms
+                    _axpy(-flat[bk + c2], flat[bk + c2:bk + ms], tgt)
+                piv = tgt[0]
+                if not piv > 0.0:
+                    return col0[s] + c2 + 1
+                dg = math.sqrt(piv)
+                tgt[0] = dg
+                for r in range(1, tgt.shape[0]):
+                    tgt[r] /= dg
+    return 0
+
+
+@njit(**_JIT)
+def sparse_solve(flat, col0, width, length, off, rows, rows_ptr, perm, b):
+    """x with L L^T x = b for each row of b (K, dof) (L from sparse_cholesky, of the matrix
+    reordered so that its dof k is dof perm[k]); three right-hand sides a sweep (padded with
+    zeros), so each factor column is read once for the three."""
+    nr, dof = b.shape
+    nz = nr + (-nr) % 3
+    z = np.zeros((nz, dof))
+    for f in range(nr):
+        for k in range(dof):
+            z[f, k] = b[f, perm[k]]
+    g = np.empty((3, length.max()))
+    for f0 in range(0, nz, 3):
+        z0, z1, z2 = z[f0], z[f0 + 1], z[f0 + 2]
+        for sweep in range(2):
+            forward = sweep == 0               # L y = b, then L^T x = y
+            for i in range(col0.shape[0]):
+                s = i if forward else col0.shape[0] - 1 - i
+                w, ms, o, c0 = width[s], length[s], off[s], col0[s]
+                at = rows[rows_ptr[s] + w:rows_ptr[s] + ms]
+                nb = at.shape[0]
+                g0, g1, g2 = g[0, :nb], g[1, :nb], g[2, :nb]
+                for r in range(nb):
+                    g0[r], g1[r], g2[r] = z0[at[r]], z1[at[r]], z2[at[r]]
+                o0, o1, o2 = z0[c0:c0 + w], z1[c0:c0 + w], z2[c0:c0 + w]
+                for j in range(w):
+                    c = j if forward else w - 1 - j
+                    col = flat[o + c * ms:o + (c + 1) * ms]
+                    if forward:
+                        y0, y1, y2 = o0[c] / col[c], o1[c] / col[c], o2[c] / col[c]
+                        o0[c], o1[c], o2[c] = y0, y1, y2
+                        _spread3(col[c + 1:w], -y0, o0[c + 1:], -y1, o1[c + 1:], -y2, o2[c + 1:])
+                        _spread3(col[w:], -y0, g0, -y1, g1, -y2, g2)
+                    else:
+                        a0, a1, a2 = _dot3(col[c + 1:w], o0[c + 1:], o1[c + 1:], o2[c + 1:])
+                        b0, b1, b2 = _dot3(col[w:], g0, g1, g2)
+                        o0[c] = (o0[c] - a0 - b0) / col[c]
+                        o1[c] = (o1[c] - a1 - b1) / col[c]
+                        o2[c] = (o2[c] - a2 - b2) / col[c]
+                if forward:
+                    for r in range(nb):
+                        z0[at[r]], z1[at[r]], z2[at[r]] = g0[r], g1[r], g2[r]
+    x = np.empty((nr, dof))
+    for f in range(nr):
+        for k in range(dof):
+            x[f, perm[k]] = z[f, k]
+    return x
 
 
 # ---- the coordinator's sub-step (Coordinator.step) -------------------------------------------
