@@ -140,13 +140,17 @@ def test_unsupported_command_and_param_round_trip(sim_vehicle, link_factory):
     assert link.set_param("MIS_TAKEOFF_ALT", 3.25) == pytest.approx(3.25)
 
 
-def test_a_stream_arriving_at_its_rate_confirms_set_message_interval_without_its_ack(sim_vehicle, link_factory):
+def test_a_stream_arriving_at_its_rate_confirms_set_message_interval_without_its_ack(sim_vehicle, request):
     """Every COMMAND_ACK lost (a lossy link at its worst): the stream's own frames at the asked
     rate, on the vehicle's clock, confirm the request; no resend. A rate the vehicle does not
     reach (its physics runs at 250 Hz), or a stream without a clock stamp, still needs the ACK:
     each times out after its retries."""
     sim = sim_vehicle(count=1, persona="ardupilot", speedup=SPEEDUP)     # streams nothing until asked
-    link = link_factory("pymavlink", f"udpin:127.0.0.1:{sim.send_port(0)}")
+    # one resend, not three: the two requests that must time out wait out every attempt, with the
+    # round trip's back-off doubling from one to the next (3 retries: 15 s of the test's 18 s); the
+    # one that must succeed does so on its first attempt (no retry, asserted below)
+    link = connect(f"udpin:127.0.0.1:{sim.send_port(0)}", 1, cfg=LinkConfig(command_retries=1), timeout_s=10.0)
+    request.addfinalizer(link.conn.close)
     link.wait_heartbeat(5)
     handle = link._handle
     link._handle = lambda m: None if m.get_type() == "COMMAND_ACK" else handle(m)
@@ -175,8 +179,10 @@ def test_parameters_over_either_backend(sim_vehicle, link_factory, backend, pers
         assert link.get_param(name) == pytest.approx(value)
     for name, value in strategy.fence_params(40.0, 150.0, "land").items():
         assert link.set_param(name, value) == pytest.approx(value)
+    # no vehicle answers a parameter it does not have: every attempt (param_retries + 1 = 8 over
+    # pymavlink) waits out its timeout, so keep each short
     with pytest.raises(CommandError, match="vehicle 1: PARAM_REQUEST_READ NO_SUCH_PARAM failed"):
-        link.get_param("NO_SUCH_PARAM", timeout_s=1.0)
+        link.get_param("NO_SUCH_PARAM", timeout_s=0.2)
 
 
 def test_client_to_listen_port_with_udpout(sim_vehicle, link_factory):
@@ -217,8 +223,9 @@ def test_signing_key_lets_us_command_and_locks_out_unsigned(sim_vehicle, link_fa
     with MavConnection(f"udpin:127.0.0.1:{sim.send_port(0)}", cfg) as conn:
         link = conn.vehicle(1)
         link.wait_heartbeat(5)
+        # arm() resends param_retries times (7 by default, with back-off: 16 s of silence), not command_retries
         with MavConnection(f"udpout:127.0.0.1:{sim.listen_port(0)}",
-                           LinkConfig(command_timeout_s=0.3, command_retries=1)) as rogue_conn:
+                           LinkConfig(command_timeout_s=0.3, command_retries=1, param_retries=1)) as rogue_conn:
             rogue = rogue_conn.vehicle(1)   # unsigned: the vehicle never takes it as a peer
             with pytest.raises(CommandError, match="vehicle 1: MAV_CMD_COMPONENT_ARM_DISARM failed: TIMEOUT"):
                 rogue.arm()
