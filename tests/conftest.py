@@ -17,6 +17,42 @@ from simproc import start_sim  # noqa: E402
 TIERS = ("conformance", "sitl")
 
 
+# The files that take longest on one worker, in seconds (measured with a CPU-bound process beside the
+# suite on the 2-core host; refresh with --durations=0 when they change a lot). pytest-xdist's
+# --dist loadfile hands each worker a whole file at a time, in the order of the collection
+# (pyproject.toml turns off its own reorder, which puts the files with most tests first: these,
+# with 1-5 tests each, all came last, and one worker flew the last of them while the other had
+# finished). Heaviest first, the many short files after them, fill both workers to the end.
+FILE_SECONDS = {
+    "tests/integration/test_links.py": 108,
+    "tests/integration/test_formation_run.py": 75,
+    "tests/integration/test_link_faults.py": 71,
+    "tests/integration/test_fly_safety.py": 71,
+    "tests/integration/test_mission_protocol.py": 60,
+    "tests/integration/test_resume.py": 48,
+    "tests/integration/test_security.py": 42,
+    "tests/integration/test_coordinator_loss.py": 41,
+    "tests/integration/test_fleet.py": 41,
+    "tests/integration/test_geofence.py": 40,
+    "tests/integration/test_vehicle_faults.py": 28,
+    "tests/integration/test_vehicle_loss.py": 28,
+    "tests/sim_vehicle/test_autopilot.py": 23,
+    "tests/integration/test_client_flows.py": 20,
+    "tests/mission/test_config_fuzz.py": 18,
+}
+
+
+def _order_files_heaviest_first(items) -> None:
+    """Keep each file's tests together and in order; files by FILE_SECONDS, then by test count
+    (what xdist's own reorder does), then as collected."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    files: dict[str, list] = {}
+    for it in items:
+        files.setdefault(os.path.relpath(str(it.path), root).replace(os.sep, "/"), []).append(it)
+    order = sorted(files, key=lambda f: (-FILE_SECONDS.get(f, 0), -len(files[f])))
+    items[:] = [it for f in order for it in files[f]]
+
+
 def pytest_collection_modifyitems(config, items):
     asked = config.getoption("markexpr") or ""
     for tier in TIERS:
@@ -26,6 +62,7 @@ def pytest_collection_modifyitems(config, items):
         if out:
             config.hook.pytest_deselected(items=out)
             items[:] = [it for it in items if not it.get_closest_marker(tier)]
+    _order_files_heaviest_first(items)
 
 
 @pytest.fixture
