@@ -24,8 +24,8 @@ TIERS = ("conformance", "sitl")
 # with 1-5 tests each, all came last, and one worker flew the last of them while the other had
 # finished). Heaviest first, the many short files after them, fill both workers to the end.
 FILE_SECONDS = {
-    "tests/integration/test_links.py": 108,
     "tests/integration/test_formation_run.py": 75,
+    "tests/integration/test_links.py": 70,       # 108 before its timeouts were shortened
     "tests/integration/test_link_faults.py": 71,
     "tests/integration/test_fly_safety.py": 71,
     "tests/integration/test_mission_protocol.py": 60,
