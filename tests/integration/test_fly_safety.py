@@ -16,6 +16,7 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -65,15 +66,35 @@ class Watch:
             assert time.monotonic() < end, f"{what} not within {wall_s:g} s wall"
             self.pump()
 
-    def finish(self, proc: subprocess.Popen, wall_s: float = 120.0) -> tuple[str, str]:
+    def finish(self, proc: subprocess.Popen, wall_s: float = 120.0, stderr=None) -> tuple[str, str]:
         """Wait for `fly` while reading the vehicles (their sockets must not fill), then read the
-        heartbeats the vehicles sent after it exited."""
+        heartbeats the vehicles sent after it exited. `stderr`: a StderrLines already reading it."""
         self.until(lambda: proc.poll() is not None, "formation fly exiting", wall_s)
-        out, err = proc.communicate()
+        out, err = proc.communicate() if stderr is None else (proc.stdout.read(), stderr.text())
         for c in self.clients:
             c.latest.pop("HEARTBEAT", None)
         self.until(lambda: all("HEARTBEAT" in c.latest for c in self.clients), "a heartbeat after the exit", 10.0)
         return out, err
+
+
+class StderrLines:
+    """`fly`'s stderr read line by line while it runs (its progress: "assembly phase 1/3 done")."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.lines: list[str] = []
+        self.thread = threading.Thread(target=self._read, args=(proc.stderr,), daemon=True)
+        self.thread.start()
+
+    def _read(self, f) -> None:
+        for line in iter(f.readline, ""):
+            self.lines.append(line)
+
+    def said(self, text: str) -> bool:
+        return any(text in line for line in list(self.lines))
+
+    def text(self) -> str:
+        self.thread.join(10)
+        return "".join(self.lines)
 
 
 def test_far_origin_exits_2_with_nothing_armed(tmp_path):
@@ -130,14 +151,19 @@ def test_an_error_after_arming_lands_every_vehicle(tmp_path, persona, how, code)
             proc = fly(TRIANGLE, sim, "--assemble-timeout", "0.1", out=tmp_path)
         else:
             proc = fly(TRIANGLE, sim, out=tmp_path)
-            # mid-assembly: every vehicle in the air, the first phase under way
-            watch.until(lambda: min(watch.peak_alt) > 3.0 or proc.poll() is not None, "the climb", 60.0)
+            stderr = StderrLines(proc)
+            # mid-assembly: every vehicle in the air, the first phase under way - or, by `fly`'s
+            # own word, the first phase (the climb) done and the second under way: a watcher
+            # starved of CPU (two test workers and a busy process on 2 cores) read the climb from
+            # its socket only after the whole mission, and the interrupt came after the landing
+            watch.until(lambda: min(watch.peak_alt) > 3.0 or stderr.said("assembly phase 1/3 done")
+                        or proc.poll() is not None, "the climb", 60.0)
             if how == "Ctrl-C":
                 proc.send_signal(signal.SIGINT)
             else:   # vehicle 2's barometer stops (PX4's `failure baro off`), from our ground station
                 clients[1].mav.command_long_send(2, 1, mav.MAV_CMD_INJECT_FAILURE, 0, mav.FAILURE_UNIT_SENSOR_BARO,
                                                  mav.FAILURE_TYPE_OFF, 0, 0, 0, 0, 0)
-        _, err = watch.finish(proc)
+        _, err = watch.finish(proc, stderr=None if how == "assembly timeout" else stderr)
     assert proc.returncode == code, err[-3000:]
     strategy = strategy_for(clients[0].latest["HEARTBEAT"].autopilot, 1)
     assert all(watch.armed_ever) and min(watch.peak_alt) > 1.0, (watch.peak_alt, err[-3000:])
