@@ -273,11 +273,16 @@ class MavClient:
             if time.monotonic() >= end:
                 return
 
-    def drain(self) -> None:
+    def drain(self, max_s: float = math.inf) -> None:
         """Read whatever queued up without waiting: a socket left unread fills, and the kernel then
-        drops what arrives next (a COMMAND_ACK waited for in vain)."""
+        drops what arrives next (a COMMAND_ACK waited for in vain). At most `max_s` of wall time:
+        a client starved of CPU may take in frames slower than the vehicle sends them, and then a
+        drain without a bound never returns."""
+        end = time.monotonic() + max_s
         while (m := self.conn.recv_msg()) is not None:
             self._take(m)
+            if time.monotonic() >= end:
+                return
 
     def wait(self, pred, what: str, wall_timeout: float = WALL_TIMEOUT_S):
         end = time.monotonic() + wall_timeout

@@ -53,9 +53,12 @@ class Watch:
 
     def pump(self, wall_s: float = 0.005) -> None:
         # everything queued, then a short sleep: time slices per client fell behind the vehicles'
-        # streams at speedup 5 (the watcher saw the climb only after the whole mission)
+        # streams at speedup 5 (the watcher saw the climb only after the whole mission). Each
+        # drain bounded: a watcher starved of CPU parsed slower than the vehicles streamed (at the
+        # coordinator's 50 Hz x speedup 5), its first drain never returned, and `until` never
+        # looked at its condition again - the Ctrl-C came after the landing
         for i, c in enumerate(self.clients):
-            c.drain()
+            c.drain(max_s=0.05)
             self.armed_ever[i] |= c.armed()
             self.peak_alt[i] = max(self.peak_alt[i], -c.latest["LOCAL_POSITION_NED"].z)
         time.sleep(wall_s)
@@ -72,6 +75,7 @@ class Watch:
         self.until(lambda: proc.poll() is not None, "formation fly exiting", wall_s)
         out, err = proc.communicate() if stderr is None else (proc.stdout.read(), stderr.text())
         for c in self.clients:
+            c.drain(max_s=30.0)     # what queued up before the exit: the heartbeat awaited next is fresh
             c.latest.pop("HEARTBEAT", None)
         self.until(lambda: all("HEARTBEAT" in c.latest for c in self.clients), "a heartbeat after the exit", 10.0)
         return out, err
