@@ -417,6 +417,9 @@ def fly_over_links(scenario: Scenario, out_dir: Path, endpoints: list[str], *, s
     return write_outputs(out_dir, traj, scenario, controller.edges, controller.desired, extra=extra, plots=plots)
 
 
+RUN_READY_TIMEOUT_S = 30.0   # wall s for `formation run`'s own vehicles to stream and pass pre-arm
+
+
 def run_live(scenario: Scenario, out_dir: Path, *, speedup: float, backend: str, overrides: dict,
              progress=None, link_faults: Impairment | None = None, plots: bool = True) -> dict:
     """`formation run`: start the built-in vehicles the scenario asks for and fly it over UDP.
@@ -438,8 +441,12 @@ def run_live(scenario: Scenario, out_dir: Path, *, speedup: float, backend: str,
                                                    seed=scenario.seed))
             _say(f"fault proxy on ports {proxy_base}..{proxy_base + n - 1}: {link_faults}")
         urls = sorted({e.url for e in sims.endpoints()}, key=lambda u: int(u.rsplit(':', 1)[1]))
+        # Through a lossy proxy every stream request and parameter takes several round trips: at
+        # 20 % loss on a loaded host a vehicle's streams took 3-25 s to set up, past the 30 s wait
+        # once ("not ready within 30 s"); the built-in vehicles are running, waiting longer is safe.
+        ready_s = RUN_READY_TIMEOUT_S * (3.0 if link_faults is not None else 1.0)
         report = fly_over_links(scenario, out_dir, urls, spawned=True, speedup=speedup, backend=backend,
-                                overrides=overrides, progress=progress, plots=plots)
+                                overrides=overrides, progress=progress, plots=plots, ready_timeout_s=ready_s)
         if proxy is not None:
             report["fault_proxy"] = {"impairment": dataclasses.asdict(link_faults), "routes": proxy.stats()}
             write_json_atomic(out_dir / "report.json", report)
