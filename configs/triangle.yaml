@@ -18,5 +18,5 @@ obstacles:
   - {type: ellipsoid, center: [15, 15, 0], radii: [5, 5, 30]}
 rate_hz: 50
 dt: 0.01
-duration: 40
+duration: 60     # s; the flight ends once settled: room for PX4 SIH's drag-limited cruise (settle 33-38 s)
 seed: 0

@@ -31,7 +31,10 @@ def test_px4_replay_of_the_real_tlog_reproduces_its_report(px4_3, tmp_path):
     live, again = sitlproc.report(tmp_path / "px4"), sitlproc.report(tmp_path / "replay")
     for key in ("settle_time_s", "formation_error_max_m", "formation_error_mean_m", "min_separation_m",
                 "max_tilt_rad", "max_speed_mps"):
-        assert again[key] == pytest.approx(live[key], rel=0.01, abs=1e-6), key
+        # settle_time_s is None (and must stay None) for a flight that did not reach
+        assert (again[key] is None) == (live[key] is None), key
+        if live[key] is not None:
+            assert again[key] == pytest.approx(live[key], rel=0.01, abs=1e-6), key
     assert again["reached"] == live["reached"]
 
 
