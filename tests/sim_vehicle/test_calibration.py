@@ -17,7 +17,11 @@ from sim_vehicle.personas import make_persona
 pytestmark = [pytest.mark.slow, pytest.mark.conformance]
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "sitl"
-SEEDS = (0, 1, 2)        # as many simulated runs as real ones stored
+# Simulated runs per persona. PX4's model wanders like EKF2 on SIH, and three runs' mean step is
+# mostly that wander: seeds 0-2 read a 12.8 % horizontal overshoot, 3-5 8.2 % (real: 8.5 %), and
+# which one a run meets depends on when it starts (reading two more parameters moved it); six
+# runs' mean is 9.5 %. ArduCopter's hovers within millimetres: three are enough.
+SEEDS = {"px4": tuple(range(6)), "ardupilot": (0, 1, 2)}
 
 
 @lru_cache
@@ -30,7 +34,7 @@ def real_figures(kind: str) -> dict:
 @lru_cache
 def sim_figures(persona: str) -> dict:
     traces = [steptest.Flight(steptest.InProcessLink(persona, seed=seed), persona).fly(log=lambda s: None)
-              for seed in SEEDS]
+              for seed in SEEDS[persona]]
     return steptest.ensemble_figures(traces)
 
 
