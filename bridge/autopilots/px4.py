@@ -67,8 +67,8 @@ class PX4Strategy(AutopilotStrategy):
     # SYS_AUTOSTART of PX4's SIH quadrotor (10040 sihsim_quadx in SITL, 1100 rc_quad_x_sih on a
     # flight controller): SIH publishes its model's SIH_MASS and SIH_KDV (1 kg, 1 N/(m/s) by default),
     # a drag of 1 m/s^2 per m/s that mc_pos_control has no feed-forward for. Uncompensated, it held
-    # the velocity loop ~1 m behind the reference at 5 m/s and cost 0.47 rad of tilt (measured on the
-    # px4-sih model: tilt 0.52 rad, settle 26.8 s; fed forward and budgeted: 0.30 rad, 22.4 s).
+    # the velocity loop ~1 m behind the reference at 5 m/s and cost 0.47 rad of tilt (real PX4 SITL
+    # x3, triangle: tilt 0.51-0.55 rad; fed forward and budgeted in the tilt cone: 0.27-0.35 rad).
     _SIH_QUAD_AUTOSTART = frozenset({1100, 10040})
 
     def uncompensated_drag_per_s(self, get_param) -> float:

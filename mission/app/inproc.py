@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from contracts.fleet import FleetSetpoint, FleetState
 from bridge.autopilots import strategy_for
+from contracts.fleet import FleetSetpoint, FleetState
 from contracts.frames import enu_to_ned, ned_to_enu
 from mission.config.types import Scenario
 from sim_vehicle.controller import CascadedController, FlightLimits, SetpointBatch
