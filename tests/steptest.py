@@ -317,6 +317,8 @@ class Flight:
         self.sp = None
         self.command(mav.MAV_CMD_NAV_LAND, attempts=5)
         self.wait(40.0, until=lambda: self.pos[-1][3] > z0 - 0.2)
+        # landed and disarmed (the autopilot's own landing detector): the vehicle can fly again
+        self.wait(30.0, until=lambda: not self.heartbeat.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
         self.params_read = params
         return {"pos": np.array(self.pos), "att": np.array(self.att),
                 "truth": np.array(self.truth).reshape(-1, 3), "seg": np.array(seg)}

@@ -17,18 +17,25 @@ def px4_3():
     fleet.stop()
 
 
+@pytest.fixture(scope="module")
+def px4_triangle(px4_3, tmp_path_factory):
+    """The triangle flown once for the module: its report checked, its tlog replayed."""
+    out = tmp_path_factory.mktemp("px4") / "px4"
+    return fly(px4_3, out), out
+
+
 # ---------------------------------------------------------------- PX4 SITL, speed factor 3
-def test_px4_triangle_speedup_3(px4_3, tmp_path):
-    proc = fly(px4_3, tmp_path / "px4")
-    assert_flown(proc, tmp_path / "px4", settle_s=22.0, formation_error_m=0.15, tilt_rad=0.35)
+def test_px4_triangle_speedup_3(px4_triangle):
+    proc, out = px4_triangle
+    assert_flown(proc, out, settle_s=22.0, formation_error_m=0.15, tilt_rad=0.35)
 
 
-def test_px4_replay_of_the_real_tlog_reproduces_its_report(px4_3, tmp_path):
-    proc = fly(px4_3, tmp_path / "px4")
+def test_px4_replay_of_the_real_tlog_reproduces_its_report(px4_triangle, tmp_path):
+    proc, out = px4_triangle
     assert proc.returncode in (0, 3), proc.stderr[-3000:]
-    rep = formation("replay", tmp_path / "px4" / "flight.tlog", "--out", tmp_path / "replay", timeout=300)
+    rep = formation("replay", out / "flight.tlog", "--out", tmp_path / "replay", timeout=300)
     assert rep.returncode == 0, rep.stderr[-2000:]
-    live, again = sitlproc.report(tmp_path / "px4"), sitlproc.report(tmp_path / "replay")
+    live, again = sitlproc.report(out), sitlproc.report(tmp_path / "replay")
     for key in ("settle_time_s", "formation_error_max_m", "formation_error_mean_m", "min_separation_m",
                 "max_tilt_rad", "max_speed_mps"):
         # settle_time_s is None (and must stay None) for a flight that did not reach

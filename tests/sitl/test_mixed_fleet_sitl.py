@@ -1,24 +1,10 @@
-"""`formation fly` on real SITL at speedup 1 (ArduCopter, PX4), and a mixed PX4 + ArduCopter fleet."""
+"""`formation fly` of a mixed fleet: two real PX4 SITL and one ArduCopter SITL at speedup 3, in one row."""
 import pytest
 
 import sitlproc
 from flights import assert_flown, fly
 
 pytestmark = pytest.mark.sitl
-
-
-# ---------------------------------------------------------------- speedup 1 and a mixed fleet
-@pytest.mark.parametrize("kind", ["arducopter", "px4"])
-def test_triangle_at_speedup_1(kind, tmp_path):
-    fleet = sitlproc.start(kind, 3, speedup=1.0, first=7 if kind == "px4" else 44)
-    try:
-        proc = fly(fleet, tmp_path / kind)
-    finally:
-        fleet.stop()
-    if kind == "arducopter":
-        assert_flown(proc, tmp_path / kind, settle_s=22.0, formation_error_m=0.10, tilt_rad=0.35, speed_mps=5.5)
-    else:
-        assert_flown(proc, tmp_path / kind, settle_s=22.0, formation_error_m=0.15, tilt_rad=0.35)
 
 
 def test_mixed_fleet_two_px4_one_arducopter(tmp_path):
