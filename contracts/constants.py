@@ -1,4 +1,4 @@
-"""Conventions both ends of the wire share: PX4's SITL port layout and home, PX4's custom_mode.
+"""Conventions both ends of the wire share: PX4's SITL port layout and home, PX4's custom_mode, g.
 
 PX4 SITL layout (also sim-vehicle's and `formation run`'s): vehicle i sends to PX4_BASE_PORT + i
 (where the ground station listens) and listens on PX4_BASE_PORT + PX4_LISTEN_OFFSET + i, system
@@ -18,6 +18,7 @@ AP_TCP_BASE = 5760
 AP_TCP_STEP = 10
 
 PX4_SITL_HOME = (47.397742, 8.545594, 488.0)   # PX4 SITL's default home (lat, lon deg, alt m AMSL)
+GRAVITY_MPS2 = 9.80665                          # standard gravity (PX4 CONSTANTS_ONE_G)
 
 
 # px4_custom_mode.h: custom_mode = main_mode << 16 | sub_mode << 24

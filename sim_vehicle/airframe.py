@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-GRAVITY_MPS2 = 9.80665  # standard gravity, m/s^2 (PX4 CONSTANTS_ONE_G)
+from contracts.constants import GRAVITY_MPS2
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim_vehicle.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
+from contracts.constants import GRAVITY_MPS2
+from sim_vehicle.airframe import DEFAULT_AIRFRAME, Airframe
 from sim_vehicle.kernels import physics_step
 
 _U64 = np.uint64

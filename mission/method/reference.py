@@ -20,10 +20,11 @@ import dataclasses
 
 import numpy as np
 
+from contracts.constants import GRAVITY_MPS2
 from mission.config.types import LimitParams
 from mission.method import kernels
 
-G = 9.80665
+G = GRAVITY_MPS2
 # Linear drag over mass of the default airframe (0.3 N s/m / 1.5 kg). A real airframe's is similar;
 # it only shifts how much of the tilt budget goes to holding speed.
 VEHICLE_DRAG_PER_S = 0.2

@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim_vehicle.airframe import DEFAULT_AIRFRAME, GRAVITY_MPS2, Airframe
+from contracts.constants import GRAVITY_MPS2
+from sim_vehicle.airframe import DEFAULT_AIRFRAME, Airframe
 from sim_vehicle.physics import QuadFleet, Wind, quat_from_euler, quat_to_euler, quat_to_rotmat
 
 G = GRAVITY_MPS2
