@@ -54,6 +54,8 @@ PROFILE = (
     Segment("ramp", RAMP_S, vel=(-RAMP_MPS, 0, 0), ramp=True),
     Segment("ramp_hold", STEP_HOLD_S),         # hold the ramp's end point
 )
+# The position steps alone (what the side-by-side SITL test compares, tests/sitl): PROFILE's start.
+STEP_PROFILE = PROFILE[:9]
 # Read from the vehicle before each flight and stored with its trace: the parameters its behaviour
 # (and the persona's calibration) comes from.
 PARAMS = {
@@ -126,6 +128,8 @@ def figures(trace: dict) -> dict:
         a = _window(att, s[0], s[1])
         m["tilt_max_rad"] = float(_tilt(a).max()) if len(a) else math.nan
         out[name] = m
+    if len(seg) <= names.index("ramp_hold"):
+        return out          # STEP_PROFILE: no velocity step, no ramp
     s = seg[names.index("vel_step")]
     p = _window(pos, s[0], s[1])
     m = step_metrics(p[:, 0] - s[0], p[:, 4], 0.0, VEL_STEP_MPS)
@@ -149,13 +153,15 @@ def _tilt(att: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------- flying --
 class Flight:
-    """Flies PROFILE on one MAVLink vehicle. `link` has send(msg) and poll() -> list of received
+    """Flies PROFILE (or STEP_PROFILE) on one MAVLink vehicle. `link` has send(msg) and poll() -> list of received
     messages (advancing the vehicle: a socket wait, or stepping an in-process simulator)."""
 
-    def __init__(self, link, kind: str, target_system: int = 1):
+    def __init__(self, link, kind: str, target_system: int = 1, profile: tuple[Segment, ...] = PROFILE):
         if kind not in ("px4", "ardupilot"):
             raise ValueError(f"kind must be px4 or ardupilot, got {kind!r}")
-        self.link, self.kind, self.sys = link, kind, target_system
+        if profile != PROFILE[:len(profile)]:
+            raise ValueError("a profile is PROFILE or its start (the figures find segments by position)")
+        self.link, self.kind, self.sys, self.profile = link, kind, target_system, profile
         self.t = math.nan               # vehicle time, s (latest time_boot_ms seen)
         self.pos: list[tuple] = []
         self.att: list[tuple] = []
@@ -252,7 +258,7 @@ class Flight:
 
     # --- the profile -----------------------------------------------------------------------
     def fly(self, log=print) -> dict:
-        """Take off, fly PROFILE, land; returns the trace (see the module docstring)."""
+        """Take off, fly the profile, land; returns the trace (see the module docstring)."""
         self.link.send(mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
         if not self.wait(0.0, until=lambda: self.heartbeat is not None and not math.isnan(self.t),
                          wall_timeout_s=5.0):
@@ -290,7 +296,8 @@ class Flight:
         self.wait(5.0)
         log(f"hovering at t={self.t:.1f} s; profile")
         seg = []
-        for s in PROFILE:
+        profile = self.profile
+        for s in profile:
             t0 = self.t
             here = np.array(self.pos[-1][1:4])
             if s.vel is not None and not s.ramp:
@@ -302,9 +309,9 @@ class Flight:
                 p = tuple(start)
                 self.sp = lambda t, start=start, v=v, t0=t0: (MASK_POS_VEL, tuple(start + v * (t - t0)), tuple(v))
             else:
-                if seg and PROFILE[len(seg) - 1].vel is not None:   # hold where the velocity / ramp went
-                    target = np.array([here[0], here[1], hover[2]]) if not PROFILE[len(seg) - 1].ramp else \
-                        np.array(seg[-1][2:5]) + np.array(PROFILE[len(seg) - 1].vel) * PROFILE[len(seg) - 1].duration_s
+                if seg and profile[len(seg) - 1].vel is not None:   # hold where the velocity / ramp went
+                    target = np.array([here[0], here[1], hover[2]]) if not profile[len(seg) - 1].ramp else \
+                        np.array(seg[-1][2:5]) + np.array(profile[len(seg) - 1].vel) * profile[len(seg) - 1].duration_s
                 else:
                     target = hover + np.array(s.offset)
                 p = tuple(target)
@@ -442,9 +449,10 @@ def ensemble_figures(traces: list[dict]) -> dict:
     figs = [figures(tr) for tr in traces]
     for key in ("hover_std_m", "hover_err_max_m"):
         out[key] = float(np.mean([f[key] for f in figs]))
-    out["vel_step"] = {k: float(np.mean([f["vel_step"][k] for f in figs])) for k in ("tilt_max_rad", "speed_max_mps")}
-    out["ramp"] = {k: float(np.mean([f["ramp"][k] for f in figs])) for k in ("lag_mean_m", "end_overshoot_m",
-                                                                             "tilt_max_rad")}
+    if all("ramp" in f for f in figs):
+        out["vel_step"] = {k: float(np.mean([f["vel_step"][k] for f in figs])) for k in ("tilt_max_rad", "speed_max_mps")}
+        out["ramp"] = {k: float(np.mean([f["ramp"][k] for f in figs])) for k in ("lag_mean_m", "end_overshoot_m",
+                                                                                 "tilt_max_rad")}
     return out
 
 

@@ -1,5 +1,5 @@
 """Real PX4 SITL and ArduCopter SITL at speedup 1, flown side by side with the personas calibrated on
-them: the step profile (tests/steptest.py) on three of each, then `formation fly` of the triangle
+them: the position steps (tests/steptest.py STEP_PROFILE) on three of each, then `formation fly` of the triangle
 on each real fleet, held to the issue's quality targets and to its model flown the same way at the
 same time (tests/sim_vehicle/test_calibration.py compares with the stored real flights instead).
 
@@ -45,7 +45,8 @@ def _fly_profiles(flights: list[tuple[str, int, str]]) -> list[dict]:
     def one(k, url, sysid, persona):
         link = steptest.UdpLink(url)
         try:
-            traces[k] = steptest.Flight(link, persona, target_system=sysid).fly(log=lambda s: None)
+            traces[k] = steptest.Flight(link, persona, target_system=sysid,
+                                        profile=steptest.STEP_PROFILE).fly(log=lambda s: None)
         finally:
             link.close()
     threads = [threading.Thread(target=one, args=(k, *f)) for k, f in enumerate(flights)]
