@@ -186,8 +186,6 @@ class Autopilot:
         self.limits.z_vel_max_up[:] = p.si(s, "z_vel_max_up")
         self.limits.z_vel_max_dn[:] = p.si(s, "z_vel_max_dn")
         self.limits.tilt_max[:] = p.si(s, "tilt_max")
-        path = p.si(s, "z_path_accel")
-        self.limits.z_path_accel = np.where(np.isfinite(path), path, 0.0)
 
     def si(self, key: str) -> np.ndarray:
         return self.persona.si(self.params, key)

@@ -83,10 +83,6 @@ class FlightLimits:
     z_vel_max_up: np.ndarray  # MPC_Z_VEL_MAX_UP, m/s
     z_vel_max_dn: np.ndarray  # MPC_Z_VEL_MAX_DN, m/s
     tilt_max: np.ndarray  # MPC_TILTMAX_AIR, rad
-    # ArduCopter WPNAV_ACCEL_Z, m/s^2: where above the model's own vertical path acceleration
-    # (ControllerGains.shape_acc_z, calibrated on the real one's steps at its default) it raises
-    # it; None or 0: the model's
-    z_path_accel: np.ndarray | None = None
 
     @classmethod
     def default(cls, n: int) -> "FlightLimits":
@@ -213,19 +209,9 @@ class CascadedController:
         self._prev_omega = np.zeros((n, 3))  # last gyro reading, for the rate D term
         self._last_t: float | None = None
         self._no_stamp = np.full(n, np.nan)
-        self._no_path_accel = np.zeros(n)
         # Outputs of the last update, for telemetry and tests.
         self.acc_sp = np.zeros((n, 3))
         self.rate_sp = np.zeros((n, 3))
-
-    def _path_accel_z(self) -> np.ndarray:
-        z = self.limits.z_path_accel
-        if z is None:
-            return self._no_path_accel
-        z = np.ascontiguousarray(z, dtype=float)
-        if z.shape != (self.n,) or not np.all(z >= 0.0):   # (NaN fails too)
-            raise ValueError(f"FlightLimits.z_path_accel must be ({self.n},) and >= 0, got {z!r}")
-        return z
 
     def reset(self, mask: np.ndarray) -> None:
         """Zero the integrators of the vehicles in the (n,) bool mask (e.g. on arming)."""
@@ -266,8 +252,7 @@ class CascadedController:
             c(sp.pos), c(sp.vel), c(sp.acc), c(sp.yaw), c(sp.yaw_rate), c(sp.stamp) if has_stamp else self._no_stamp,
             has_stamp, STAMP_AGE_MAX_S,
             xy_vel_max, z_vel_max_up, z_vel_max_dn, tilt_max,
-            self._shaping, self._shape_acc_max, self._path_accel_z(), self._shape_jerk_max,
-            self.shape_pos, self.shape_vel, self.shape_acc,
+            self._shaping, self._shape_acc_max, self._shape_jerk_max, self.shape_pos, self.shape_vel, self.shape_acc,
             self._kp_pos, self._kp_vel, self._ki_vel, self._kd_vel, self._drag_ff, float(g.vel_i_max),
             self._yaw_weight, self._att_gain, self._rate_p, self._rate_i, self._rate_d, self._rate_max,
             float(g.rate_i_max), self._inertia, float(self.airframe.mass_kg),

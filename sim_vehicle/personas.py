@@ -329,7 +329,6 @@ class PX4(Persona):
         "battery_mah": ("BAT1_CAPACITY", 1.0), "bat_drain_s": ("SIM_BAT_DRAIN", 1.0),
         "bat_min": ("SIM_BAT_MIN_PCT", 0.01), "failure_injection": ("SYS_FAILURE_EN", 1.0),
         "wp_radius": ("NAV_ACC_RAD", 1.0), "wp_alt_radius": ("NAV_MC_ALT_RAD", 1.0), "wp_accel": ("MPC_ACC_HOR", 1.0),
-        "z_path_accel": None,
     }
     external_mode = Mode.OFFBOARD
     default_mode = Mode.POSCTL
@@ -488,9 +487,6 @@ class ArduPilot(Persona):
         _p("WPNAV_SPEED", "f", 1000.0, 20.0, 2000.0, "cm/s", "max horizontal speed"),
         _p("WPNAV_RADIUS", "f", 200.0, 5.0, 1000.0, "cm", "AUTO waypoint radius"),
         _p("WPNAV_ACCEL", "f", 250.0, 50.0, 500.0, "cm/s^2", "AUTO horizontal acceleration"),
-        _p("WPNAV_ACCEL_Z", "f", 100.0, 50.0, 500.0, "cm/s^2", "vertical acceleration of GUIDED's/AUTO's path "
-           "(here it raises the model's, see FlightLimits.z_path_accel)"),
-        _p("PILOT_ACCEL_Z", "f", 250.0, 50.0, 500.0, "cm/s^2", "a pilot's vertical acceleration (no pilot here: read only)"),
         _p("WPNAV_SPEED_UP", "f", 250.0, 10.0, 1000.0, "cm/s", "max climb rate"),
         _p("WPNAV_SPEED_DN", "f", 150.0, 10.0, 500.0, "cm/s", "max descent rate"),
         _p("LAND_SPEED", "f", 50.0, 30.0, 200.0, "cm/s", "final landing descent rate"),
@@ -522,7 +518,6 @@ class ArduPilot(Persona):
         "battery_mah": ("BATT_CAPACITY", 1.0), "bat_drain_s": None, "bat_min": None,
         "failure_injection": None, "cruise_speed": ("WPNAV_SPEED", 0.01),
         "wp_radius": ("WPNAV_RADIUS", 0.01), "wp_alt_radius": ("WPNAV_RADIUS", 0.01), "wp_accel": ("WPNAV_ACCEL", 0.01),
-        "z_path_accel": ("WPNAV_ACCEL_Z", 0.01),
     }
     external_mode = Mode.GUIDED
     default_mode = Mode.MANUAL

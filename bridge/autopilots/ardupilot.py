@@ -43,16 +43,6 @@ class ArduCopterStrategy(AutopilotStrategy):
         # Copter's WPNAV speeds are in cm/s
         return {"WPNAV_SPEED": 100.0 * xy_mps, "WPNAV_SPEED_UP": 100.0 * up_mps, "WPNAV_SPEED_DN": 100.0 * down_mps}
 
-    def tracking_params(self, get_param) -> dict[str, float]:
-        # GUIDED shapes its targets into a path whose vertical acceleration is WPNAV_ACCEL_Z
-        # (mode_guided.cpp pva_control_start), 1 m/s^2 by default: ArduCopter SITL climbed
-        # metres behind the reference (a 5 m/s^2 climb start), PX4 SIH beside it did not. Raised to
-        # the vehicle's own PILOT_ACCEL_Z (2.5 m/s^2 by default; what it climbs at under a pilot),
-        # ArduCopter SITL x3 at speedup 3: formation error 0.108 -> 0.086 m, settle 21.5 -> 21.2 s,
-        # max speed 5.25 -> 5.36 m/s (5 m/s^2: 0.072 m, but 6.5 m/s catching up the climb).
-        path, pilot = float(get_param("WPNAV_ACCEL_Z")), float(get_param("PILOT_ACCEL_Z"))
-        return {"WPNAV_ACCEL_Z": pilot} if pilot > path else {}
-
     # FENCE_ACTION: 0 report, 1 RTL, 2 land, 3 SmartRTL, 4 brake, 5 SmartRTL or land
     _FENCE_ACTIONS = {"hold": 4, "land": 2}
 

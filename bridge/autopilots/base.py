@@ -113,12 +113,6 @@ class AutopilotStrategy(ABC):
         """The dialect's parameters (name -> value, in the order to set them) that make the vehicle
         itself "land" or "hold" once the coordinator is gone (its setpoints or heartbeats stop)."""
 
-    def tracking_params(self, get_param: Callable[[str], float]) -> dict[str, float]:
-        """The dialect's parameters (name -> value) that let its offboard mode follow a reference
-        within the vehicle's own envelope where its defaults would lag it, from the vehicle's own
-        parameters (get_param reads one); none where the mode tracks the stream as given."""
-        return {}
-
     def uncompensated_drag_per_s(self, get_param: Callable[[str], float]) -> float:
         """The airframe's linear drag over mass (1/s) that the autopilot's velocity control leaves
         to its integrator, where the vehicle says what it is (0: unknown, or compensated onboard).

@@ -102,8 +102,7 @@ def _configure_onboard(fleet: LinkFleet, scenario: Scenario, *, coordinator_loss
     """Set each vehicle's own parameters, the vehicles in parallel (over a lossy link a parameter
     takes a few round trips, one vehicle after another it took 12 s for three):
     - velocity limits above the reference's (as `--fast` does), so the autopilot never clips a
-      reference the coordinator already made feasible, and where its defaults would lag one, what
-      it needs to follow it within its own envelope (AutopilotStrategy.tracking_params);
+      reference the coordinator already made feasible;
     - the scenario's geofence as a backstop containing the fence the coordinator clamps to (see
       Geofence.onboard_limits);
     - with ``coordinator_loss``, what the vehicle does by itself once the coordinator is gone
@@ -122,11 +121,6 @@ def _configure_onboard(fleet: LinkFleet, scenario: Scenario, *, coordinator_loss
             return
         for name, value in link.strategy.velocity_limit_params(xy, up, dn).items():
             link.set_param(name, value)
-        tracking = link.strategy.tracking_params(link.get_param)
-        for name, value in tracking.items():
-            link.set_param(name, value)
-        if tracking:
-            link.note("tracking", ", ".join(f"{k}={v:g}" for k, v in tracking.items()))
         i = fleet.links.index(link)
         fleet.drag_per_s[i] = link.strategy.uncompensated_drag_per_s(link.get_param)
         if fleet.drag_per_s[i] > 0:

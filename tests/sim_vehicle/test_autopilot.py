@@ -192,18 +192,6 @@ def test_param_set_over_mavlink_changes_limits_and_uses_bytewise_ints():
     assert len([m for _, m in rig.out if m.get_type() == "PARAM_VALUE"]) == len(PX4.params)
 
 
-def _param_reader(rig, strategy, asked):
-    """get_param(name) over PARAM_REQUEST_READ on the rig, each name asked recorded."""
-    def get(name):
-        asked.append(name)
-        rig.out.clear()
-        rig.feed(mav.MAVLink_param_request_read_message(1, 1, name.encode(), -1))
-        answers = [m for _, m in rig.out if m.get_type() == "PARAM_VALUE"]
-        assert len(answers) == 1, f"{name}: no PARAM_VALUE"
-        return strategy.decode_param(answers[0].param_value, answers[0].param_type)
-    return get
-
-
 def test_px4_sih_airframe_publishes_its_drag_as_px4_sih_does():
     """The px4-sih model answers SYS_AUTOSTART 10040 (sihsim_quadx), SIH_MASS and SIH_KDV as real
     PX4 SIH does (1 kg, 1 N/(m/s)), and PX4Strategy reads a 1 m/s^2 per m/s drag to feed forward from
@@ -211,27 +199,23 @@ def test_px4_sih_airframe_publishes_its_drag_as_px4_sih_does():
     never asked."""
     from bridge.autopilots import PX4Strategy
 
-    px4, asked = PX4Strategy(), []
-    assert px4.uncompensated_drag_per_s(_param_reader(Rig("px4", airframe="px4-sih"), px4, asked)) == 1.0
+    def reader(rig, asked):
+        def get(name):
+            asked.append(name)
+            rig.out.clear()
+            rig.feed(mav.MAVLink_param_request_read_message(1, 1, name.encode(), -1))
+            answers = [m for _, m in rig.out if m.get_type() == "PARAM_VALUE"]
+            assert len(answers) == 1, f"{name}: no PARAM_VALUE"
+            return PX4Strategy().decode_param(answers[0].param_value, answers[0].param_type)
+        return get
+
+    asked = []
+    assert PX4Strategy().uncompensated_drag_per_s(reader(Rig("px4", airframe="px4-sih"), asked)) == 1.0
     assert asked == ["SYS_AUTOSTART", "SIH_KDV", "SIH_MASS"]
     asked = []
     ideal = Rig("px4")
-    assert px4.uncompensated_drag_per_s(_param_reader(ideal, px4, asked)) == 0.0
+    assert PX4Strategy().uncompensated_drag_per_s(reader(ideal, asked)) == 0.0
     assert asked == ["SYS_AUTOSTART"] and "SIH_KDV" not in ideal.ap.params.index
-
-
-def test_guided_path_acceleration_is_raised_to_the_pilots_as_on_arducopter():
-    """The ArduPilot persona answers WPNAV_ACCEL_Z 100 and PILOT_ACCEL_Z 250 cm/s^2 (Copter's
-    defaults); ArduCopterStrategy raises GUIDED's path acceleration to the pilot's, and once set the
-    model's vertical path follows it (FlightLimits.z_path_accel, m/s^2); nothing left to raise."""
-    from bridge.autopilots import ArduCopterStrategy
-
-    rig, ap, asked = Rig("ardupilot", airframe="arducopter-sitl"), ArduCopterStrategy(), []
-    assert ap.tracking_params(_param_reader(rig, ap, asked)) == {"WPNAV_ACCEL_Z": 250.0}
-    assert sorted(asked) == ["PILOT_ACCEL_Z", "WPNAV_ACCEL_Z"]
-    rig.feed(mav.MAVLink_param_set_message(1, 1, b"WPNAV_ACCEL_Z", 250.0, mav.MAV_PARAM_TYPE_REAL32))
-    np.testing.assert_allclose(rig.ap.limits.z_path_accel, [2.5])
-    assert ap.tracking_params(_param_reader(rig, ap, [])) == {}
 
 
 # ---------------------------------------------------------- state machine --

@@ -69,7 +69,7 @@ def test_limits_and_gains_come_from_the_real_parameters(persona):
     p = make_persona(persona)
     defaults = {d.name: d.default for d in p.params}
     for name in (("MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN", "MPC_TILTMAX_AIR") if persona == "px4"
-                 else ("WPNAV_SPEED", "WPNAV_SPEED_UP", "WPNAV_SPEED_DN", "WPNAV_ACCEL_Z", "ANGLE_MAX")):
+                 else ("WPNAV_SPEED", "WPNAV_SPEED_UP", "WPNAV_SPEED_DN", "ANGLE_MAX")):
         assert defaults[name] == pytest.approx(params[name], rel=1e-6), name
     m = persona_model(p)
     if persona == "px4":

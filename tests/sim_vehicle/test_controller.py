@@ -310,25 +310,3 @@ def test_any_state_and_setpoint_gives_bounded_finite_motor_commands(euler, omega
         assert np.all(np.isfinite(cmd)) and np.all((cmd >= 0) & (cmd <= 1))
         fleet.step(cmd)
     assert np.all(np.isfinite(fleet.pos)) and np.all(np.isfinite(ctrl.vel_int)) and np.all(np.isfinite(ctrl.rate_int))
-
-
-def test_a_raised_path_acceleration_raises_the_shaped_climb_and_nothing_else():
-    # ArduCopter's GUIDED path (the arducopter-sitl model: 2.5 m/s^2 vertically); vehicle 1 has
-    # WPNAV_ACCEL_Z 5 m/s^2 (FlightLimits.z_path_accel), vehicle 0 the model's own (0: none given)
-    from sim_vehicle.models import ARDUCOPTER_SITL as m
-    fleet = QuadFleet(2, m.airframe)
-    fleet.pos[:, 2] = ALT
-    fleet.on_ground[:] = False
-    fleet.motor[:] = m.airframe.hover_command
-    limits = FlightLimits.default(2)
-    limits.z_vel_max_up[:] = 8.0
-    limits.z_path_accel = np.array([0.0, 5.0])
-    ctrl = CascadedController(2, m.airframe, m.gains, limits)
-    fly(fleet, ctrl, SetpointBatch.hold(fleet.pos.copy(), np.zeros(2)), 1.0)
-    climb = fly(fleet, ctrl, SetpointBatch.hold(fleet.pos + np.array([0.0, 0.0, -20.0]), np.zeros(2)), 3.0,
-                record=lambda f: -ctrl.shape_acc[:, 2].copy())
-    assert climb[:, 0].max() == pytest.approx(m.gains.shape_acc_z, rel=1e-6)
-    assert 4.0 < climb[:, 1].max() <= 5.0 + 1e-9      # (the jerk limit's ramp, then the shaper's braking)
-    with pytest.raises(ValueError, match="z_path_accel"):
-        limits.z_path_accel = np.array([np.nan, 1.0])
-        ctrl.update(fleet.t, fleet, SetpointBatch.hold(fleet.pos.copy(), np.zeros(2)))
