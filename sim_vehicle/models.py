@@ -63,8 +63,10 @@ PX4_SIH = VehicleModel(
 
 ARDUCOPTER_SITL = VehicleModel(
     DEFAULT_AIRFRAME,
-    # The path's limits are ArduCopter's: WPNAV_ACCEL 2.5 m/s^2, PSC_JERK_XY 5 m/s^3, vertically
-    # GUIDED's PILOT_ACCEL_Z 2.5 m/s^2 and PSC_JERK_Z 5 m/s^3. PSC_VELXY_P 2 and PSC_VELZ_P 5 are
+    # The path's limits are ArduCopter's: WPNAV_ACCEL 2.5 m/s^2, PSC_JERK_XY 5 m/s^3, PSC_JERK_Z
+    # 5 m/s^3; vertically 2.5 m/s^2, fitted to the measured up/down steps (GUIDED's path is limited
+    # by WPNAV_ACCEL_Z, 1 m/s^2 at its default, mode_guided.cpp: a 2 m step does not tell the two
+    # apart within the jerk limit; the triangle's long climb does). PSC_VELXY_P 2 and PSC_VELZ_P 5 are
     # its own; the rest is fitted to the measured steps, as this cascade is not its structure (its
     # PIDs differentiate the filtered error, its vertical integrator sits in an acceleration loop,
     # its attitude targets are shaped by ATC_INPUT_TC): with PSC_POSXY_P 1, PSC_VELXY_I 1 and D 0.25

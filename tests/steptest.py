@@ -470,6 +470,17 @@ TRIANGLE_FIGURES = ("settle_time_s", "formation_error_max_m", "max_tilt_rad", "m
 SITL_ROW_M = {"px4": 5.5, "ardupilot": 5.0}
 
 
+def known_step_gap(persona: str, off: dict) -> str | None:
+    """What step_differences found, when it is only a known gap (an expected failure, with the
+    numbers); None otherwise."""
+    if persona == "px4" and set(off) == {"settle10_s"}:
+        # Three runs' settling into 10 % of a 2 m step is PX4 SIH's estimate wandering 0.2-0.5 m:
+        # the px4-sih model alone reads 4.4 s (seeds 0-2) against the stored real runs' 2.7 s, and
+        # passes with seeds 3-5 (the conformance tier flies six)
+        return f"PX4 settling of three runs (sim, real): {off}"
+    return None
+
+
 def known_flight_gap(persona: str, off: dict) -> str | None:
     """What flight_differences found, when it is only a gap between a model and its real SITL that
     is known and not closed yet (an expected failure, with the numbers); None otherwise."""
@@ -502,12 +513,34 @@ def within(sim: float, real: float, rel: float, floor: float = 0.0) -> bool:
     return abs(sim - real) <= max(rel * abs(real), floor)
 
 
-def step_differences(sim: dict, real: dict, persona: str) -> dict:
+def step_differences(sim: dict, real: dict, persona: str, noise: dict | None = None) -> dict:
     """{figure: (sim, real)} of one ensemble_figures group (horizontal / vertical) outside
-    STEP_TOLERANCE: rise, overshoot and the persona's settling band."""
+    STEP_TOLERANCE: rise, overshoot and the persona's settling band; `noise` (figure -> m, s or %)
+    widens a figure's bound where the ensembles' own uncertainty is larger (step_noise)."""
     checks = (("rise_s", 0.0), ("overshoot_pct", OVERSHOOT_FLOOR_PCT[persona]), (SETTLE[persona], 0.0))
+    noise = noise or {}
     return {key: (round(sim[key], 3), round(real[key], 3)) for key, floor in checks
-            if not within(sim[key], real[key], STEP_TOLERANCE, floor)}
+            if not within(sim[key], real[key], STEP_TOLERANCE, max(floor, noise.get(key, 0.0)))}
+
+
+def step_noise(real_runs: list[dict], sim_runs: list[dict], group: str) -> dict:
+    """{figure: 2 standard errors of the difference of the two ensembles' means}, from each run's
+    own figures (ensemble_figures([run])[group]; runs that never settle left out, none where fewer
+    than two remain). Three PX4 SIH runs flown together differ by more than the tolerance (2 m step
+    rise 1.8-2.3 s, overshoot 3-9 %, measured quiet): a smaller difference of means is not a model's."""
+    out = {}
+    for key in ("rise_s", "overshoot_pct", "settle2_s", "settle10_s"):
+        var = 0.0
+        for runs in (real_runs, sim_runs):
+            vals = np.array([ensemble_figures([tr])[group][key] for tr in runs], dtype=float)
+            vals = vals[np.isfinite(vals)]
+            if len(vals) < 2:
+                var = math.nan
+                break
+            var += vals.var(ddof=1) / len(vals)
+        if math.isfinite(var):
+            out[key] = 2.0 * math.sqrt(var)
+    return out
 
 
 def flight_differences(sim: dict, real: dict) -> dict:

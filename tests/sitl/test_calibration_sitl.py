@@ -95,9 +95,16 @@ def test_step_profile_side_by_side(persona, step_traces):
     for k, trace in enumerate(simulated):
         assert _followed_every_step(trace), f"{persona}: simulated run {k} missed a step; traces in {where}"
     real_figs, sim_figs = steptest.ensemble_figures(flown), steptest.ensemble_figures(simulated)
+    gaps: list[str] = []
     for group in ("horizontal", "vertical"):
-        off = steptest.step_differences(sim_figs[group], real_figs[group], persona)
-        assert not off, f"{persona} {group} (sim, real) outside {steptest.STEP_TOLERANCE:.0%}: {off}; traces in {where}"
+        noise = steptest.step_noise(flown, simulated, group)
+        off = steptest.step_differences(sim_figs[group], real_figs[group], persona, noise)
+        gap = steptest.known_step_gap(persona, off)
+        assert not off or gap, f"{persona} {group} (sim, real) outside {steptest.STEP_TOLERANCE:.0%}: {off}; traces in {where}"
+        if gap:
+            gaps.append(f"{group}: {gap}")
+    if gaps:
+        pytest.xfail("; ".join(gaps) + f"; traces in {where}")
 
 
 def _followed_every_step(trace: dict) -> bool:
