@@ -7,6 +7,7 @@ Example: sim-vehicle --count 3 --speedup 5
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import os
 import signal
@@ -263,4 +264,9 @@ def main(argv=None) -> int:
     for i in range(config.count):
         counts = " ".join(f"{k}={v}" for k, v in server.counters(i).items())
         print(f"vehicle {config.instance + i}: {counts}", flush=True)
+    if argv is None:
+        # the command, about to exit: the interpreter's last garbage collection walks numba's
+        # compiled kernels, 0.3 s of CPU (more on a loaded host); frozen objects are not
+        # collected (atexit handlers and the flush of sys.stdout/stderr still run)
+        gc.freeze()
     return 0

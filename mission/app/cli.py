@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import sys
@@ -379,6 +380,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("\nformation: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if argv is None:
+            # the command, about to exit: the interpreter's last garbage collection walks numba's
+            # compiled kernels, ~0.3 s of CPU; frozen objects are not collected (atexit handlers
+            # and the flush of sys.stdout/stderr still run, every output file is closed by now)
+            gc.freeze()
 
 
 if __name__ == "__main__":
