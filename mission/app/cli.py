@@ -66,7 +66,8 @@ def cmd_run(args) -> int:
         from mission.app.live import run_live
         report = run_live(scenario, out_dir, speedup=args.speedup, backend=args.backend,
                           overrides=_overrides(args), progress=Progress(scenario.duration_s, scenario.name),
-                          link_faults=_impairment(args) if args.link_faults else None, plots=args.plots)
+                          link_faults=_impairment(args) if args.link_faults else None, plots=args.plots,
+                          sim_params=args.sim_param)
     _print_summary(report, out_dir)
     return _exit_code(report)
 
@@ -273,6 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--persona", help="the built-in vehicles' autopilot, px4 or ardupilot (default: the config's sim.persona)")
     r.add_argument("--airframe", help="the built-in vehicles' model: auto (the persona's calibrated one, default: "
                                       "the config's sim.airframe), px4-sih, arducopter-sitl or ideal")
+    r.add_argument("--sim-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set a parameter on every built-in vehicle at start (sim-vehicle --param), e.g. "
+                        "SIM_BAT_DRAIN=60 (PX4 SITL's fast battery)")
     r.add_argument("--link-faults", action="store_true",
                    help="put a fault proxy between vehicles and coordinator (see --loss/--latency/...)")
     _fault_args(r)
@@ -369,6 +373,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if getattr(args, "speedup", 1.0) is not None and getattr(args, "speedup", 1.0) <= 0:
         parser.error(f"--speedup: must be > 0 (got {args.speedup})")
+    if getattr(args, "fast", False) and getattr(args, "sim_param", None):
+        parser.error("--sim-param: for the built-in UDP vehicles (--fast has no sim-vehicle)")
     try:
         return args.func(args)
     except ConfigError as e:

@@ -421,8 +421,10 @@ RUN_READY_TIMEOUT_S = 30.0   # wall s for `formation run`'s own vehicles to stre
 
 
 def run_live(scenario: Scenario, out_dir: Path, *, speedup: float, backend: str, overrides: dict,
-             progress=None, link_faults: Impairment | None = None, plots: bool = True) -> dict:
-    """`formation run`: start the built-in vehicles the scenario asks for and fly it over UDP.
+             progress=None, link_faults: Impairment | None = None, plots: bool = True,
+             sim_params: tuple[str, ...] = ()) -> dict:
+    """`formation run`: start the built-in vehicles the scenario asks for and fly it over UDP;
+    ``sim_params`` ("NAME=VALUE") are set on every vehicle at start (sim-vehicle --param).
 
     With ``link_faults`` a FaultProxy sits between the vehicles and the coordinator: the vehicles
     send to a port range above theirs, the proxy relays (impaired, in both directions) to the
@@ -430,6 +432,7 @@ def run_live(scenario: Scenario, out_dir: Path, *, speedup: float, backend: str,
     n, base = scenario.vehicles.count, scenario.sim.base_port
     proxy_base = base + 2 * max(PX4_LISTEN_OFFSET, n)
     extra = ("--target-port", str(proxy_base)) if link_faults is not None else ()
+    extra += tuple(a for p in sim_params for a in ("--param", p))
     with contextlib.ExitStack() as stack:
         sims = stack.enter_context(SimVehicles(scenario, speedup, extra_args=extra))
         _say(f"started {n} simulated {scenario.sim.persona} vehicle(s) in {len(sims.procs)} process(es), "
