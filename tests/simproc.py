@@ -34,6 +34,7 @@ from bridge.tlog import read_tlog
 from contracts.constants import PX4_LISTEN_OFFSET
 from mission.app.live import setpoint_timing
 from mission.app.replay import FlightMeta
+from mission.config.load import load_scenario
 
 READY_TIMEOUT_S = 15.0
 REPO = Path(__file__).resolve().parents[1]
@@ -44,6 +45,17 @@ TRIANGLE_SLOTS = ("0,4,0", "4,4,0", "4,0,0")      # triangle.yaml's vehicles.spa
 # do what they are told: `formation run` and sim-vehicle are started with this airframe unless a
 # test asks for another (tests/sim_vehicle/test_calibration.py flies the calibrated ones).
 IDEAL = "ideal"
+# Landing as each persona lands, only quicker from height: 2.5 m/s, tapering (PX4) or stepping
+# (ArduCopter) down to the persona's own final landing speed over the last 4 m. A UDP flight ends
+# in a landing from 10-30 m that its test needs to end landed and disarmed, and the default profile
+# (PX4 1.5 m/s, slowing to 0.7 m/s below 10 m; ArduCopter 0.5 m/s below 10 m) spent up to 28 s of
+# vehicle time on it. Not steeper: with 3 m/s stepping down to 0.7 m/s at 2 m, one PX4 vehicle of
+# a loaded suite run sat on the ground in AUTO.LAND, hopping, and never detected its landing (not
+# reproduced alone). `formation run` gets it unless a test gives its own --sim-param;
+# start_sim(fast_landing=True). The default profile is tests/sim_vehicle/test_autopilot.py's and
+# test_coordinator_loss.py's (its failsafe landing).
+FAST_LANDING = {"px4": ("MPC_Z_V_AUTO_DN=2.5", "MPC_LAND_ALT1=4", "MPC_LAND_ALT2=1.5"),
+                "ardupilot": ("LAND_SPEED_HIGH=250", "LAND_ALT_LOW=400")}
 
 
 def formation(*args, timeout: float = 240.0, plots: bool = False) -> subprocess.CompletedProcess:
@@ -76,11 +88,16 @@ def stop(proc: subprocess.Popen, grace_s: float = 15.0) -> None:
 
 def formation_popen(*args, merge_stderr: bool = True, plots: bool = False) -> subprocess.Popen:
     """`formation ARGS...` started in the background (text pipes; stderr into stdout unless told).
-    A run or fly writes no PNG plots unless asked (matplotlib costs ~6 s of CPU per flight)."""
+    A run or fly writes no PNG plots unless asked (matplotlib costs ~6 s of CPU per flight); a
+    run's vehicles are IDEAL and land FAST_LANDING unless the arguments say otherwise."""
     if args and args[0] in ("run", "fly") and not plots:
         args = (*args, "--no-plots")
     if args and args[0] == "run" and "--airframe" not in args:
         args = (*args, "--airframe", IDEAL)
+    if args and args[0] == "run" and "--fast" not in args and "--sim-param" not in args:
+        strs = [str(a) for a in args]
+        persona = strs[strs.index("--persona") + 1] if "--persona" in strs else load_scenario(strs[1]).sim.persona
+        args = (*args, *(a for p in FAST_LANDING[persona] for a in ("--sim-param", p)))
     return subprocess.Popen([sys.executable, "-m", "mission.app.cli", *map(str, args)], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT if merge_stderr else subprocess.PIPE,
                             text=True)
@@ -184,9 +201,10 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
 
 @contextlib.contextmanager
 def start_sim(count: int = 1, persona: str = "px4", speedup: float = 5.0, extra=(), gcs_link: bool = False,
-              airframe: str | None = IDEAL):
+              airframe: str | None = IDEAL, fast_landing: bool = False):
     """Run sim-vehicle until the with-block ends (killed on exit, also on failure). The tests fly
-    `--airframe ideal` unless they ask for another (None: the persona's calibrated default).
+    `--airframe ideal` unless they ask for another (None: the persona's calibrated default);
+    fast_landing: the FAST_LANDING profile, for flights that land from height.
     Without gcs_link it has the API link only: its default GCS ports (18570+i, 5760+10i) are
     fixed, and tests run in parallel; a test that wants the GCS link passes free ports in `extra`."""
     for attempt in range(3):   # another test may grab the ports between our check and the bind
@@ -196,6 +214,8 @@ def start_sim(count: int = 1, persona: str = "px4", speedup: float = 5.0, extra=
                *map(str, extra)]
         if airframe is not None:
             cmd += ["--airframe", airframe]
+        if fast_landing:
+            cmd += [a for p in FAST_LANDING[persona] for a in ("--param", p)]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                 env=dict(os.environ, PYTHONUNBUFFERED="1"))
         output: list[str] = []

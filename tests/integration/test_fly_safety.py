@@ -122,7 +122,8 @@ def test_far_origin_exits_2_with_nothing_armed(tmp_path):
 
 def test_origin_from_the_first_vehicles_home(tmp_path):
     out = tmp_path / "out"
-    with start_sim(count=3, persona="px4", speedup=SPEEDUP, extra=("--home", ARDUPILOT_HOME)) as sim, \
+    with start_sim(count=3, persona="px4", speedup=SPEEDUP, extra=("--home", ARDUPILOT_HOME),
+                   fast_landing=True) as sim, \
             watch_vehicles(sim, 3) as clients:
         watch = Watch(clients)
         home = clients[0].latest.get("HOME_POSITION") or clients[0].wait(
@@ -146,7 +147,7 @@ def test_origin_from_the_first_vehicles_home(tmp_path):
 def test_an_error_after_arming_lands_every_vehicle(tmp_path, persona, how, code):
     spawn = [a for p in ("0,0,0", "3,0,0", "6,0,0") for a in ("--spawn", p)]   # in a row, off the slots
     extra = ("--param", "SYS_FAILURE_EN=1") if how == "a sensor failure" else ()
-    with start_sim(count=3, persona=persona, speedup=SPEEDUP, extra=(*spawn, *extra)) as sim, \
+    with start_sim(count=3, persona=persona, speedup=SPEEDUP, extra=(*spawn, *extra), fast_landing=True) as sim, \
             watch_vehicles(sim, 3) as clients:
         watch = Watch(clients)
         if how == "assembly timeout":

@@ -156,7 +156,7 @@ def test_fly_ardupilot_vehicles_in_guided(tmp_path):
     reached over UDP is the shared flight's (test_udp_run_flies_the_triangle), in-process the
     targets' (a full mission costs ~15 s more here)."""
     import numpy as np
-    with start_sim(count=3, persona="ardupilot", speedup=SPEEDUP) as sim:
+    with start_sim(count=3, persona="ardupilot", speedup=SPEEDUP, fast_landing=True) as sim:
         endpoints = []
         for i in range(3):
             endpoints += ["--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}"]

@@ -11,14 +11,12 @@
 """
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from pymavlink import mavutil
-from simproc import MavClient, free_base_port
+from simproc import MavClient, formation, free_base_port
 
 from bridge.tlog import direction_of, read_tlog
 from mission.app.replay import FlightMeta
@@ -60,10 +58,8 @@ def test_formation_run_clamps_a_path_that_climbs_above_the_fence(tmp_path):
     cfg = REPO / "configs" / "fenced_triangle.yaml"
     scenario = load_scenario(cfg)
     ceiling = scenario.geofence.max_altitude_m
-    res = subprocess.run([sys.executable, "-m", "mission.app.cli", "run", "--no-plots", str(cfg), "--speedup", str(SPEEDUP),
-                          "--base-port", str(free_base_port(3)), "--out", str(tmp_path),
-                          "--airframe", "ideal"],   # the coordinator's clamp on exact vehicles (simproc.IDEAL)
-                         cwd=REPO, capture_output=True, text=True, timeout=150)
+    # the coordinator's clamp on exact vehicles (simproc.IDEAL, as formation() starts them)
+    res = formation("run", cfg, "--speedup", SPEEDUP, "--base-port", free_base_port(3), "--out", tmp_path, timeout=150)
     assert res.returncode == 0, res.stderr[-3000:]
     r = json.loads((tmp_path / "report.json").read_text())
     assert r["reached"]

@@ -64,7 +64,7 @@ def sim(tmp_path_factory):
     hold = tmp_path_factory.mktemp("config") / "triangle_hold.yaml"
     hold.write_text(Path(TRIANGLE).read_text() + "failsafe: {coordinator_lost: hold}\n")
     extra = [a for s in SLOTS for a in ("--spawn", s)]
-    with start_sim(count=3, persona="px4", speedup=SPEEDUP, extra=extra) as proc, \
+    with start_sim(count=3, persona="px4", speedup=SPEEDUP, extra=extra, fast_landing=True) as proc, \
             watch_vehicles(proc, 3, need=("LOCAL_POSITION_NED", "HEARTBEAT", "EXTENDED_SYS_STATE")) as clients:
         endpoints = [a for i in range(3) for a in ("--endpoint", f"udpin:127.0.0.1:{proc.send_port(i)}")]
         yield clients, endpoints, hold

@@ -258,7 +258,7 @@ def test_formation_fly_takes_the_key_from_the_scenario(tmp_path):
     signed = tmp_path / "signed_triangle.yaml"
     signed.write_text((REPO / "configs" / "triangle.yaml").read_text() + "security: {key_file: fleet.key}\n")
     with start_sim(count=3, persona="px4", speedup=SPEEDUP,
-                   extra=("--signing-key-file", str(key_path), *spawn_args(TRIANGLE_SLOTS))) as sim:
+                   extra=("--signing-key-file", str(key_path), *spawn_args(TRIANGLE_SLOTS)), fast_landing=True) as sim:
         endpoints = []
         for i in range(3):
             endpoints += ["--endpoint", f"udpin:127.0.0.1:{sim.send_port(i)}"]

@@ -34,10 +34,10 @@ def test_low_battery_and_motor_failure_leave_the_formation(tmp_path):
     scenario = load_scenario(PENTAGON)
     spawn = scenario.vehicles.spawn
     with contextlib.ExitStack() as stack:
-        crew = stack.enter_context(start_sim(count=3, speedup=SPEEDUP, extra=spawn_args(spawn[:3])))
+        crew = stack.enter_context(start_sim(count=3, speedup=SPEEDUP, extra=spawn_args(spawn[:3]), fast_landing=True))
         low = stack.enter_context(start_sim(count=1, speedup=SPEEDUP, extra=(
             "--instance", LOW, *spawn_args(spawn[LOW:LOW + 1]), "--param", "SIM_BAT_DRAIN=13",
-            "--param", "SIM_BAT_MIN_PCT=5")))
+            "--param", "SIM_BAT_MIN_PCT=5"), fast_landing=True))
         broken = stack.enter_context(start_sim(count=1, speedup=SPEEDUP, extra=(
             "--instance", BROKEN, *spawn_args(spawn[BROKEN:BROKEN + 1]), "--param", "SYS_FAILURE_EN=1")))
         endpoints = []

@@ -36,7 +36,7 @@ def test_killed_vehicle_is_dropped_and_the_rest_finish(tmp_path):
     scenario = load_scenario(PENTAGON)
     with contextlib.ExitStack() as stack:
         spawn = scenario.vehicles.spawn
-        crew = stack.enter_context(start_sim(count=4, speedup=SPEEDUP, extra=spawn_args(spawn[:4])))
+        crew = stack.enter_context(start_sim(count=4, speedup=SPEEDUP, extra=spawn_args(spawn[:4]), fast_landing=True))
         doomed = stack.enter_context(start_sim(count=1, speedup=SPEEDUP, extra=(
             "--instance", LOST_VEHICLE, *spawn_args(spawn[LOST_VEHICLE:]))))
         endpoints = []
