@@ -17,28 +17,31 @@ from simproc import start_sim  # noqa: E402
 TIERS = ("conformance", "sitl")
 
 
-# The files that take longest on one worker, in seconds (measured with a CPU-bound process beside the
-# suite on the 2-core host; refresh with --durations=0 when they change a lot). pytest-xdist's
+# The files that take longest on one worker, in seconds (measured on the 2-core host beside a PX4
+# SITL fleet; refresh with --durations=0 when they change a lot). pytest-xdist's
 # --dist loadfile hands each worker a whole file at a time, in the order of the collection
 # (pyproject.toml turns off its own reorder, which puts the files with most tests first: these,
 # with 1-5 tests each, all came last, and one worker flew the last of them while the other had
 # finished). Heaviest first, the many short files after them, fill both workers to the end.
 FILE_SECONDS = {
-    "tests/integration/test_formation_run.py": 75,
+    "tests/integration/test_formation_run.py": 73,
     "tests/integration/test_links.py": 70,       # 108 before its timeouts were shortened
-    "tests/integration/test_link_faults.py": 71,
-    "tests/integration/test_fly_safety.py": 71,
-    "tests/integration/test_mission_protocol.py": 60,
-    "tests/integration/test_resume.py": 48,
-    "tests/integration/test_security.py": 42,
-    "tests/integration/test_coordinator_loss.py": 41,
-    "tests/integration/test_fleet.py": 41,
-    "tests/integration/test_geofence.py": 40,
-    "tests/integration/test_vehicle_faults.py": 28,
-    "tests/integration/test_vehicle_loss.py": 28,
-    "tests/sim_vehicle/test_autopilot.py": 23,
-    "tests/integration/test_client_flows.py": 20,
-    "tests/mission/test_config_fuzz.py": 18,
+    "tests/integration/test_fly_safety.py": 69,
+    "tests/integration/test_link_faults.py": 62,
+    "tests/integration/test_mission_protocol.py": 47,
+    "tests/integration/test_coordinator_loss.py": 33,
+    "tests/integration/test_fleet.py": 33,
+    "tests/integration/test_resume.py": 32,
+    "tests/integration/test_security.py": 31,
+    "tests/integration/test_geofence.py": 30,
+    "tests/integration/test_vehicle_faults.py": 27,
+    "tests/integration/test_vehicle_loss.py": 24,
+    "tests/mission/app/test_sweep.py": 22,
+    "tests/sim_vehicle/test_autopilot.py": 21,
+    "tests/integration/test_bad_input.py": 12,
+    "tests/integration/test_disturbances.py": 12,
+    "tests/integration/test_client_flows.py": 11,
+    "tests/mission/test_config_fuzz.py": 11,
 }
 
 
