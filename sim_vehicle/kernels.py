@@ -149,7 +149,7 @@ def _shape(i, ax, m, p_in, v_in, a_in, pos_given, sp, sv, sa, acc_max, jerk_max,
 def controller_step(dt, t, pos, vel, acc, quat, omega, on_ground,
                     sp_pos, sp_vel, sp_acc, sp_yaw, sp_yaw_rate, stamp, has_stamp, stamp_age_max,
                     xy_vel_max, z_vel_max_up, z_vel_max_dn, tilt_max,
-                    shaping, shape_acc_max, path_accel_z, shape_jerk_max, shape_pos, shape_vel, shape_acc,
+                    shaping, shape_acc_max, shape_jerk_max, shape_pos, shape_vel, shape_acc,
                     kp_pos, kp_vel, ki_vel, kd_vel, drag_ff, vel_i_max,
                     yaw_weight, att_gain, rate_p, rate_i, rate_d, rate_max, rate_i_max,
                     inertia, mass, t_min, t_max, mix, f_max,
@@ -194,9 +194,8 @@ def controller_step(dt, t, pos, vel, acc, quat, omega, on_ground,
                 if not (pos_given[ax[0]] or vel_given[ax[0]]):
                     continue
                 lim[0], lim[1] = (xy_vel_max[i], xy_vel_max[i]) if grp == 0 else (z_vel_max_up[i], z_vel_max_dn[i])
-                acc_max = shape_acc_max[0] if grp == 0 else max(shape_acc_max[1], path_accel_z[i])
                 _shape(i, ax, m, p_in, v_in, a_in, pos_given[ax[0]], shape_pos, shape_vel, shape_acc,
-                       acc_max, shape_jerk_max[grp], lim, dt)
+                       shape_acc_max[grp], shape_jerk_max[grp], lim, dt)
                 for c in range(m):   # a velocity-only setpoint flies the path it integrates to
                     k = ax[c]
                     p_in[k], v_in[k], a_in[k] = shape_pos[i, k], shape_vel[i, k], shape_acc[i, k]
