@@ -98,7 +98,9 @@ def test_low_battery_and_motor_failure_leave_the_formation(tmp_path):
     assert traj["t"][-1] >= DURATION_S - 0.1 and traj["active"][-1].tolist() == [True, True, True, False, False]
     assert np.all(traj["pos"][-1, :3, 0] > scenario.vehicles.spawn[:3, 0] + 5.0)   # on their way east (~11 m)
     segments = json.loads((tmp_path / "flight.json").read_text())["segments"]
-    assert len(segments) >= 3 and not {LOW, BROKEN} & set(np.ravel(segments[-1]["edges"]).tolist())
+    # a reconfiguration per cycle that dropped vehicles (both in one cycle: one, measured once at t = 9.08 s)
+    drop_cycles = {e["t"] for e in dropped.values()}
+    assert len(segments) >= 1 + len(drop_cycles) and not {LOW, BROKEN} & set(np.ravel(segments[-1]["edges"]).tolist())
     assert len(segments[-1]["edges"]) == 3                  # 3 survivors: 3n - 6 = 3, a rigid triangle
     # the low-battery vehicle landed and disarmed (the broken one fell; it is not asked to)
     low_events = [e["event"] for e in report["events"] if e.get("sysid") == LOW + 1]
