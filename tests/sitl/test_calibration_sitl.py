@@ -99,7 +99,7 @@ def test_step_profile_side_by_side(persona, step_traces):
     for group in ("horizontal", "vertical"):
         noise = steptest.step_noise(flown, simulated, group)
         off = steptest.step_differences(sim_figs[group], real_figs[group], persona, noise)
-        gap = steptest.known_step_gap(persona, off)
+        gap = steptest.known_step_gap(persona, group, off)
         assert not off or gap, f"{persona} {group} (sim, real) outside {steptest.STEP_TOLERANCE:.0%}: {off}; traces in {where}"
         if gap:
             gaps.append(f"{group}: {gap}")

@@ -62,4 +62,5 @@ class TestMissionOnRealSitl:
             pytest.skip("MAVSDK's mission plugin is flown against PX4 (as test_mission_protocol does)")
         url = fleet.endpoints[0].replace("udpin:", "udpin://")
         gcs[0].close()     # MAVSDK takes the API link's port
-        asyncio.run(asyncio.wait_for(test_mission_protocol.mavsdk_mission(url), timeout=200))
+        # a pass takes 20-25 s of wall time at speed 2; the failures waited out 130 s of the tier
+        asyncio.run(asyncio.wait_for(test_mission_protocol.mavsdk_mission(url), timeout=60))
