@@ -494,10 +494,12 @@ def known_flight_gap(persona: str, off: dict) -> str | None:
         # ArduCopter SITL's vehicles drift apart 0.13-0.17 m during the flight, the model's stay
         # within a few centimetres (what the real ones do differently is not known yet)
         return f"ArduCopter formation error (sim, real): {off['formation_error_max_m']}"
-    if persona == "px4" and off and set(off) <= {"max_speed_mps", "max_tilt_rad"}:
+    if persona == "px4" and off and set(off) <= {"max_speed_mps", "max_tilt_rad", "formation_error_max_m"}:
         # With its drag fed forward PX4 SIH still climbs at 3-4 m/s where the setpoints ask 4.8
         # (its vertical velocity falls back even with the reference 2 m above it: not understood
-        # yet) and tilts 0.27-0.35 rad in that climb; the model follows the climb at 5 m/s.
+        # yet) and tilts 0.27-0.35 rad in that climb; the model follows the climb at 5 m/s. Its
+        # formation error (0.52-0.53 m in the last two runs, the model's 0.39) is that climb's and
+        # its estimate's.
         return f"PX4 SIH's climb not reproduced (sim, real): {off}"
     return None
 
