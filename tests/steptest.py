@@ -537,10 +537,11 @@ def step_noise(real_runs: list[dict], sim_runs: list[dict], group: str) -> dict:
     than two remain). Three PX4 SIH runs flown together differ by more than the tolerance (2 m step
     rise 1.8-2.3 s, overshoot 3-9 %, measured quiet): a smaller difference of means is not a model's."""
     out = {}
+    per_run = [[ensemble_figures([tr])[group] for tr in runs] for runs in (real_runs, sim_runs)]
     for key in ("rise_s", "overshoot_pct", "settle2_s", "settle10_s"):
         var = 0.0
-        for runs in (real_runs, sim_runs):
-            vals = np.array([ensemble_figures([tr])[group][key] for tr in runs], dtype=float)
+        for figs in per_run:
+            vals = np.array([f[key] for f in figs], dtype=float)
             vals = vals[np.isfinite(vals)]
             if len(vals) < 2:
                 var = math.nan
